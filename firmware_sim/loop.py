@@ -1,0 +1,92 @@
+"""The closed loop: plant, controller and disturbance schedule at the control period T."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from firmware_sim.plant import Plant
+from tiltgen.config import Disturbance
+from tiltgen.error_model import TRACKED
+from tiltgen.model import NQ, p_nominal
+from tiltgen.reference import Reference
+
+
+class Controller(Protocol):
+    """Anything that maps (time, measured state) to an input, once per control period."""
+
+    def __call__(self, t: float, x_s: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A simulated flight: ``x[k]`` at ``t[k]``; ``u[k]`` (saturated) held over [t[k], t[k+1])."""
+
+    t: np.ndarray  # (n + 1,)
+    x: np.ndarray  # (n + 1, 20)
+    u: np.ndarray  # (n, 4)
+
+    @property
+    def diverged(self) -> bool:
+        return not np.all(np.isfinite(self.x))
+
+
+def disturbance_force(disturbances: Sequence[Disturbance], t: float) -> np.ndarray:
+    """The generalized force of every disturbance switched on at or before ``t``."""
+    F = np.zeros(NQ)
+    for d in disturbances:
+        if d.time <= t:
+            F += np.asarray(d.force)
+    return F
+
+
+def simulate(
+    plant: Plant,
+    controller: Controller,
+    x0: np.ndarray,
+    duration: float,
+    mass_scale: float = 1.0,
+    disturbances: Sequence[Disturbance] = (),
+) -> Trajectory:
+    """Fly ``duration`` seconds from ``x0``; disturbances switch at control-period boundaries.
+
+    Stops early (the rest of the arrays stay NaN) if the state leaves the finite numbers.
+    """
+    n = round(duration / plant.period)
+    t = np.arange(n + 1) * plant.period
+    x = np.full((n + 1, x0.size), np.nan)
+    u = np.full((n, plant.u_min.size), np.nan)
+    x[0] = x0
+    for k in range(n):
+        u[k] = plant.saturate(np.asarray(controller(t[k], x[k]), dtype=float))
+        p = p_nominal(mass_scale, disturbance_force(disturbances, t[k]))
+        x[k + 1] = plant.step(x[k], u[k], p)
+        if not np.all(np.isfinite(x[k + 1])):
+            break
+    return Trajectory(t=t, x=x, u=u)
+
+
+class TrackingController:
+    """Forms the augmented error state x_a of eq. (5) and applies u = u_r + u_tilde (eq. (18)).
+
+    ``law(x_a)`` returns u_tilde. The integral states follow the Euler rule of eq. (6):
+    x_a(k) carries the integrals up to k - 1, then they advance by T times the current error.
+    """
+
+    def __init__(
+        self, reference: Reference, law: Callable[[np.ndarray], np.ndarray], period: float
+    ) -> None:
+        self.reference = reference
+        self.law = law
+        self.period = period
+        self.integral = np.zeros(len(TRACKED))
+
+    def __call__(self, t: float, x_s: np.ndarray) -> np.ndarray:
+        x_sr, u_r = self.reference(t)
+        error = x_s - x_sr
+        x_a = np.concatenate((error, self.integral))
+        self.integral = self.integral + self.period * error[list(TRACKED)]
+        return u_r + self.law(x_a)

@@ -1,0 +1,32 @@
+"""Shared fixtures: the default configuration and what is derived from it, built once."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from tiltgen.config import Config, load_config
+from tiltgen.equilibrium import Equilibrium, solve_equilibrium
+from tiltgen.model import TiltrotorModel, build_model
+
+
+@pytest.fixture(scope="session")
+def config() -> Config:
+    return load_config()
+
+
+@pytest.fixture(scope="session")
+def model(config: Config) -> TiltrotorModel:
+    return build_model(config.vehicle)
+
+
+@pytest.fixture(scope="session")
+def frictionless_model(config: Config) -> TiltrotorModel:
+    vehicle = dataclasses.replace(config.vehicle, friction_tilt=0.0, friction_load=0.0)
+    return build_model(vehicle)
+
+
+@pytest.fixture(scope="session")
+def hover(model: TiltrotorModel) -> Equilibrium:
+    return solve_equilibrium(model, (0.0, 0.0, 3.0))
