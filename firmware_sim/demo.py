@@ -1,9 +1,8 @@
-"""The hover-and-track demonstration: the nonlinear tiltrotor flies the reference circle under the
-configured disturbance schedule, for the paper's three mass cases.
+"""Closed-loop runs of the paper's section 6: the nonlinear tiltrotor flies the reference circle
+under the configured disturbance schedule, for each mass case and each controller.
 
-Until the explicit MPC exists, the controller is the unconstrained LQR of the nominal error model
-(eq. (7)) with the MPC weights of eq. (9): a stand-in that exercises the model, the reference, the
-error model and the simulator end to end.
+Controllers: ``mpc`` (online MPC on the nominal model: exactly the QP the explicit solver
+partitions) and ``mpc-ltv`` (online MPC re-linearised along the reference, Andrade et al. 2016).
 """
 
 from __future__ import annotations
@@ -14,66 +13,79 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.loop import TrackingController, simulate
+from firmware_sim.loop import TrackingController, Trajectory, simulate
 from firmware_sim.metrics import FlightMetrics, flight_metrics
+from firmware_sim.online_mpc import OnlineMPC, Status
 from firmware_sim.plant import build_plant
-from tiltgen.config import Config
-from tiltgen.equilibrium import solve_equilibrium
-from tiltgen.error_model import build_error_model
-from tiltgen.model import NQ, Q_NAMES, U_NAMES, build_model
-from tiltgen.reference import build_reference
-from tiltgen.terminal_cost import lqr
+from tiltgen.error_model import ltv_model
+from tiltgen.model import NQ, Q_NAMES, U_NAMES
+from tiltgen.pipeline import Design
 
 CASES = {"nominal": 1.0, "heavy": 1.3, "light": 0.7}
 """The paper's three cases: tiltrotor mass scale (section 6)."""
 
 
+def online_mpc(design: Design, variant: str) -> OnlineMPC:
+    """The online MPC baseline, ``variant`` 'mpc' (nominal model) or 'mpc-ltv'."""
+    mpc = design.config.mpc
+    ltv = ltv_model(design.model, design.reference, mpc.period) if variant == "mpc-ltv" else None
+    return OnlineMPC(design.condensed, design.terminal, mpc, design.error_model.B_z, ltv)
+
+
+CONTROLLERS: dict[str, Callable[[Design], OnlineMPC]] = {
+    "mpc": lambda d: online_mpc(d, "mpc"),
+    "mpc-ltv": lambda d: online_mpc(d, "mpc-ltv"),
+}
+
+
 @dataclass(frozen=True)
-class CaseResult:
+class Run:
+    """One flight: controller, case, trajectory, metrics, per-step status counts, wall time."""
+
+    controller: str
     case: str
+    trajectory: Trajectory
     metrics: FlightMetrics
+    status_counts: dict[str, int]
     wall_seconds: float
 
+    @property
+    def label(self) -> str:
+        return f"{self.controller}/{self.case}"
 
-def run_cases(
-    config: Config, cases: tuple[str, ...] = tuple(CASES), duration: float | None = None
-) -> list[CaseResult]:
-    """Fly each case of ``cases`` for ``duration`` s (default: the configured duration)."""
-    model = build_model(config.vehicle)
-    reference = build_reference(model, config.reference, solve_equilibrium(model))
-    error_model = build_error_model(model, reference, config.mpc.period)
-    K, _ = lqr(error_model.A_bar_z, error_model.B_z, config.mpc.Sigma_rho, config.mpc.Sigma_lambda)
-    plant = build_plant(model, config.mpc.period, config.simulation.substeps)
+
+def fly(design: Design, controller: str, case: str, duration: float | None = None) -> Run:
+    """Fly ``controller`` in ``case`` for ``duration`` s (default: the configured duration)."""
+    config = design.config
+    plant = build_plant(design.model, config.mpc.period, config.simulation.substeps)
+    law = CONTROLLERS[controller](design)
+    tracking = TrackingController(design.reference, law, config.mpc.period)
     x0 = np.concatenate((config.simulation.q0, np.zeros(NQ)))
-    duration = config.simulation.duration if duration is None else duration
-    results = []
-    for case in cases:
-        controller = TrackingController(reference, lambda x_a: K @ x_a, config.mpc.period)
-        start = time.perf_counter()
-        trajectory = simulate(
-            plant, controller, x0, duration, CASES[case], config.simulation.disturbances
-        )
-        wall = time.perf_counter() - start
-        x_sr, _ = reference(trajectory.t)
-        results.append(CaseResult(case, flight_metrics(trajectory, x_sr), wall))
-    return results
+    seconds = config.simulation.duration if duration is None else duration
+    start = time.perf_counter()
+    trajectory = simulate(plant, tracking, x0, seconds, CASES[case], config.simulation.disturbances)
+    wall = time.perf_counter() - start
+    x_sr, _ = design.reference(trajectory.t)
+    counts = {s.name: law.status.count(s) for s in Status if s in law.status}
+    return Run(controller, case, trajectory, flight_metrics(trajectory, x_sr), counts, wall)
 
 
-def format_report(results: list[CaseResult]) -> str:
+def format_report(runs: list[Run]) -> str:
     """Markdown tables: MSE per output, total variation per input, and a flight summary."""
 
-    def table(title: str, names: tuple[str, ...], value: Callable[[CaseResult, str], float]) -> str:
-        head = f"| {title} | " + " | ".join(r.case for r in results) + " |"
-        rule = "|---|" + "---|" * len(results)
-        rows = [
-            f"| {n} | " + " | ".join(f"{value(r, n):.4g}" for r in results) + " |" for n in names
-        ]
+    def table(title: str, names: tuple[str, ...], value: Callable[[Run, str], float]) -> str:
+        head = f"| {title} | " + " | ".join(r.label for r in runs) + " |"
+        rule = "|---|" + "---|" * len(runs)
+        rows = [f"| {n} | " + " | ".join(f"{value(r, n):.4g}" for r in runs) + " |" for n in names]
         return "\n".join([head, rule, *rows])
 
     summary = {
         "max position error (m)": lambda r: r.metrics.max_position_error,
         "position error, last 5 s (m)": lambda r: r.metrics.final_position_error,
-        "max load angle |gamma| (rad)": lambda r: r.metrics.max_load_angle,
+        "max load angle abs(gamma) (rad)": lambda r: r.metrics.max_load_angle,
+        "steps without a QP solution": lambda r: sum(
+            n for s, n in r.status_counts.items() if s != Status.SOLVED.name
+        ),
         "wall time (s)": lambda r: r.wall_seconds,
     }
     return "\n\n".join(

@@ -72,12 +72,12 @@ def simulate(
 class TrackingController:
     """Forms the augmented error state x_a of eq. (5) and applies u = u_r + u_tilde (eq. (18)).
 
-    ``law(x_a)`` returns u_tilde. The integral states follow the Euler rule of eq. (6):
+    ``law(x_a, t)`` returns u_tilde. The integral states follow the Euler rule of eq. (6):
     x_a(k) carries the integrals up to k - 1, then they advance by T times the current error.
     """
 
     def __init__(
-        self, reference: Reference, law: Callable[[np.ndarray], np.ndarray], period: float
+        self, reference: Reference, law: Callable[[np.ndarray, float], np.ndarray], period: float
     ) -> None:
         self.reference = reference
         self.law = law
@@ -89,4 +89,4 @@ class TrackingController:
         error = x_s - x_sr
         x_a = np.concatenate((error, self.integral))
         self.integral = self.integral + self.period * error[list(TRACKED)]
-        return u_r + self.law(x_a)
+        return u_r + self.law(x_a, t)

@@ -9,6 +9,8 @@ import pytest
 from tiltgen.config import Config, load_config
 from tiltgen.equilibrium import Equilibrium, solve_equilibrium
 from tiltgen.model import TiltrotorModel, build_model
+from tiltgen.pipeline import Design
+from tiltgen.pipeline import design as build_design
 
 
 @pytest.fixture(scope="session")
@@ -30,3 +32,8 @@ def frictionless_model(config: Config) -> TiltrotorModel:
 @pytest.fixture(scope="session")
 def hover(model: TiltrotorModel) -> Equilibrium:
     return solve_equilibrium(model, (0.0, 0.0, 3.0))
+
+
+@pytest.fixture(scope="session")
+def design(config: Config) -> Design:
+    return build_design(config)

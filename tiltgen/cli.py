@@ -21,13 +21,20 @@ from tiltgen.config import PRESETS, Config, ConfigError, load_config
 from tiltgen.equilibrium import EquilibriumError, solve_equilibrium
 from tiltgen.error_model import StabilizabilityError
 from tiltgen.model import Q_NAMES, U_NAMES, build_model
+from tiltgen.mpqp import MPQP, MPQPError, load_mpqp, save_mpqp
+from tiltgen.terminal_cost import TerminalCostError
 
 INPUT_ERRORS: tuple[type[Exception], ...] = (
     ConfigError,
     EquilibriumError,
     StabilizabilityError,
+    TerminalCostError,
+    MPQPError,
 )
 """Exceptions that mean bad input: one line on stderr and exit code 2."""
+
+MPQP_FILE = "mpqp.npz"
+"""``synth`` keeps a copy of its input beside ``partition.npz``: ``verify DIR`` stands alone."""
 
 
 class Group(click.Group):
@@ -103,24 +110,99 @@ def equilibrium(
     default="all",
     show_default=True,
 )
+@click.option(
+    "--controller",
+    "controllers",
+    default="mpc",
+    show_default=True,
+    help="Comma-separated: mpc (online, nominal model), mpc-ltv (online, LTV model).",
+)
 @click.option("--duration", type=float, help="Seconds of flight (default: from the configuration).")
-def demo(config_path: Path | None, preset: str, cases: str, duration: float | None) -> None:
-    """Fly the hover-and-track scenario on the nonlinear model and print a summary."""
-    from firmware_sim.demo import CASES, format_report, run_cases
+def demo(
+    config_path: Path | None, preset: str, cases: str, controllers: str, duration: float | None
+) -> None:
+    """Fly the MPC on the nonlinear tiltrotor along the reference and print the paper's tables."""
+    from firmware_sim.demo import CASES, CONTROLLERS, fly, format_report
+    from tiltgen.pipeline import design
 
-    config = load_config(config_path, preset)
-    selected = tuple(CASES) if cases == "all" else (cases,)
+    names = [c.strip() for c in controllers.split(",")]
+    unknown = [c for c in names if c not in CONTROLLERS]
+    if unknown:
+        raise click.BadParameter(f"unknown controller {unknown[0]!r}", param_hint="--controller")
     if duration is not None and not (np.isfinite(duration) and duration > 0):
         raise click.BadParameter("must be a positive number of seconds", param_hint="--duration")
-    click.echo(f"tiltgen {__version__}: configuration {config.name} ({config.hash})")
-    click.echo(report_header(config, duration))
-    click.echo(format_report(run_cases(config, selected, duration)))
-
-
-def report_header(config: Config, duration: float | None) -> str:
+    config = load_config(config_path, preset)
+    selected = tuple(CASES) if cases == "all" else (cases,)
     seconds = config.simulation.duration if duration is None else duration
-    return (
-        f"hover-and-track: {seconds:g} s along the circle from q0 = {list(config.simulation.q0)}, "
-        f"{len(config.simulation.disturbances)} disturbances, controller: LQR on the nominal "
-        "error model (stand-in until the explicit MPC lands)\n"
+    click.echo(f"tiltgen {__version__}: configuration {config.name} ({config.hash})")
+    click.echo(
+        f"{seconds:g} s along the circle from q0 = {list(config.simulation.q0)} with "
+        f"{len(config.simulation.disturbances)} disturbances; cases: {', '.join(selected)}\n"
     )
+    d = design(config)
+    runs = [fly(d, c, case, duration) for c in names for case in selected]
+    click.echo(format_report(runs))
+
+
+def _design_mpqp(config: Config) -> MPQP:
+    from tiltgen.pipeline import design
+
+    d = design(config)
+    click.echo(
+        f"mp-QP of {config.name} ({config.hash}): nz = {d.condensed.qp.H.shape[0]}, "
+        f"nth = {len(d.condensed.theta_lb)}, constraints {len(d.condensed.qp.W)} -> "
+        f"{len(d.condensed.W)} after redundancy removal; terminal cost kappa = "
+        f"{d.terminal.kappa:.6g}, certificate margin <= {d.terminal.margins.max():.2e} ||L||",
+        err=True,
+    )
+    return d.mpqp()
+
+
+@main.command("mpqp")
+@config_options
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+def mpqp_cmd(config_path: Path | None, preset: str, out: Path) -> None:
+    """Build the condensed MPC of a configuration and write it as a solver-neutral mp-QP (npz)."""
+    save_mpqp(_design_mpqp(load_config(config_path, preset)), out)
+    click.echo(str(out))
+
+
+@main.command()
+@click.option(
+    "--mpqp",
+    "mpqp_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Solve this mp-QP file instead of building one from a configuration.",
+)
+@config_options
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+def synth(mpqp_path: Path | None, config_path: Path | None, preset: str, out: Path) -> None:
+    """Solve an mp-QP exactly into critical regions: writes OUT/partition.npz (and OUT/mpqp.npz)."""
+    from tiltgen.partition import save_partition
+    from tiltgen.solver import solve
+
+    if mpqp_path is not None:
+        problem = load_mpqp(mpqp_path)
+    else:
+        problem = _design_mpqp(load_config(config_path, preset))
+    partition = solve(problem)
+    save_mpqp(problem, out / MPQP_FILE)
+    path = save_partition(partition, out)
+    seconds = partition.meta.get("seconds_total", float("nan"))
+    click.echo(f"{partition.n_regions} regions in {seconds:.1f} s -> {path}")
+
+
+@main.command("verify")
+@click.argument("directory", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option("--samples", type=click.IntRange(min=1), default=10_000, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--tol", type=float, default=1e-6, show_default=True)
+def verify_cmd(directory: Path, samples: int, seed: int, tol: float) -> None:
+    """Check a partition against an independent QP solver on random parameters (exit 1: failed)."""
+    from tiltgen.partition import load_partition, verify
+
+    report = verify(load_partition(directory), load_mpqp(directory / MPQP_FILE), samples, seed, tol)
+    for name, value in asdict(report).items():
+        click.echo(f"{name:>28}: {value}")
+    if not report.passed:
+        raise SystemExit(1)

@@ -164,12 +164,14 @@ class MPCSettings:
     input_weights: Vec4 = _check(_positive_each, "Sigma_lambda diagonal")
     state_min: tuple[float, ...] = field(metadata={"doc": "x_s lower bounds (eq. (14))"})
     state_max: tuple[float, ...] = field(metadata={"doc": "x_s upper bounds (eq. (14))"})
+    parameter_box: tuple[float, ...] = _check(_positive_each, "half-widths of the x_a box")
 
     def _validate(self, path: str) -> None:
-        for name in ("state_weights", "state_min", "state_max"):
-            if len(getattr(self, name)) != 20:
+        lengths = {"state_weights": 20, "state_min": 20, "state_max": 20, "parameter_box": 24}
+        for name, length in lengths.items():
+            if len(getattr(self, name)) != length:
                 got = len(getattr(self, name))
-                raise ConfigError(f"{path}.{name}: expected 20 entries, got {got}")
+                raise ConfigError(f"{path}.{name}: expected {length} entries, got {got}")
         if self.control_horizon > self.horizon:
             raise ConfigError(f"{path}.control_horizon: must be <= horizon ({self.horizon})")
         if not all(lo < hi for lo, hi in zip(self.state_min, self.state_max, strict=True)):

@@ -92,6 +92,23 @@ def _hover_input(model: TiltrotorModel, q: np.ndarray, acc: np.ndarray) -> np.nd
     return np.linalg.lstsq(Bq, tau, rcond=None)[0]
 
 
+def ltv_model(model: TiltrotorModel, reference: Reference, T: float) -> ca.Function:
+    """t -> A_z(t) of eq. (6): the augmented, discretised Jacobian at (x_sr(t), u_r(t)).
+
+    This is the time-varying model of the LTV MPC of Andrade et al. (2016); B_z does not vary.
+    """
+    t = ca.SX.sym("t")
+    x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+    A = ca.Function("A", [x, u], [ca.jacobian(model.f(x, u, ca.DM(p_nominal())), x)])
+    x_sr, u_r, _ = reference.function(t)
+    A_t = A(x_sr, u_r)
+    n_i = len(TRACKED)
+    A_a = ca.vertcat(
+        ca.horzcat(A_t, ca.DM.zeros(NX, n_i)), ca.horzcat(output_matrix(), ca.DM.zeros(n_i, n_i))
+    )
+    return ca.Function("A_z", [t], [ca.DM.eye(NA) + A_a * T], ["t"], ["A_z"])
+
+
 def build_error_model(model: TiltrotorModel, reference: Reference, T: float) -> ErrorModel:
     """Nominal A_bar_z at hover and the vertex models over the box of reference accelerations.
 

@@ -1,0 +1,132 @@
+"""Our explicit mp-QP solver against PPOPT (geometric, graph, combinatorial_graph) on classic MPC
+mp-QPs, side by side in one run.
+
+PPOPT is installed into the running environment on first use (``pip install ppopt cvxopt``; it is
+a benchmark-only dependency). Each PPOPT algorithm runs in a subprocess with a time limit so a
+slow or hanging one cannot stall the benchmark. PPOPT's form ``min 1/2 x'Qx + theta'H'x s.t.
+Ax <= b + F theta, A_t theta <= b_t`` maps one to one onto ours (Q = H, H = F, F = S).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from tiltgen import examples
+from tiltgen.mpqp import MPQP, load_mpqp, save_mpqp
+from tiltgen.partition import verify
+from tiltgen.solver import solve
+
+ALGORITHMS = ("geometric", "graph", "combinatorial_graph")
+
+PROBLEMS: dict[str, Callable[[], MPQP]] = {
+    "double_integrator_N5": lambda: examples.double_integrator(5),
+    "double_integrator_N10": lambda: examples.double_integrator(10),
+    "double_integrator_N20": lambda: examples.double_integrator(20),
+    "random_3x1_N4": lambda: examples.random_system(3, 1, 4, seed=1),
+    "random_4x2_N3_unstable": lambda: examples.random_system(4, 2, 3, seed=2, unstable=True),
+    "masses_2_N4": lambda: examples.oscillating_masses(2, 4),
+    "masses_3_N3": lambda: examples.oscillating_masses(3, 3),
+}
+
+
+def ensure_ppopt() -> bool:
+    """Install PPOPT and cvxopt with pip if missing; whether PPOPT can be imported."""
+    if importlib.util.find_spec("ppopt") is None or importlib.util.find_spec("cvxopt") is None:
+        print("installing ppopt and cvxopt for the benchmark ...", flush=True)
+        subprocess.run(
+            [sys.executable, "-m", "pip", "install", "-q", "ppopt", "cvxopt"], check=False
+        )
+        importlib.invalidate_caches()
+    return importlib.util.find_spec("ppopt") is not None
+
+
+def ppopt_child(mpqp_path: str, algorithm: str) -> None:
+    """Subprocess entry: solve with one PPOPT algorithm, print regions and seconds as JSON."""
+    from ppopt.mp_solvers.solve_mpqp import mpqp_algorithm, solve_mpqp
+    from ppopt.mpqp_program import MPQP_Program
+
+    p = load_mpqp(mpqp_path)
+    eye = np.eye(p.nth)
+    prog = MPQP_Program(
+        A=np.array(p.G),
+        b=p.w.reshape(-1, 1),
+        c=np.zeros((p.nz, 1)),
+        H=np.array(p.F),
+        Q=np.array(p.H),
+        A_t=np.vstack([eye, -eye]),
+        b_t=np.concatenate([p.theta_ub, -p.theta_lb]).reshape(-1, 1),
+        F=np.array(p.S),
+    )
+    t0 = time.perf_counter()
+    sol = solve_mpqp(prog, getattr(mpqp_algorithm, algorithm))
+    seconds = time.perf_counter() - t0
+    print(json.dumps({"regions": len(sol.critical_regions), "seconds": seconds}))
+
+
+def run_ppopt(mpqp_path: Path, algorithm: str, timeout: float) -> dict:
+    """One PPOPT algorithm in a subprocess: regions and seconds, or a status on failure."""
+    cmd = [sys.executable, "-m", "bench.bench_solver", "--ppopt-child", str(mpqp_path), algorithm]
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
+    except subprocess.TimeoutExpired:
+        return {"status": f">{timeout:.0f}s"}
+    lines = [line for line in out.stdout.splitlines() if line.startswith("{")]
+    if out.returncode != 0 or not lines:
+        return {"status": "error"}
+    return {"status": "ok", **json.loads(lines[-1])}
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Print the comparison table."""
+    parser = argparse.ArgumentParser(prog="python -m bench.bench_solver", description=__doc__)
+    parser.add_argument("--timeout", type=float, default=120.0, help="seconds per PPOPT run")
+    parser.add_argument("--problems", nargs="*", default=list(PROBLEMS), choices=list(PROBLEMS))
+    parser.add_argument("--verify-samples", type=int, default=5000)
+    parser.add_argument("--ppopt-child", nargs=2, metavar=("MPQP", "ALGO"), help=argparse.SUPPRESS)
+    # Run from ``python -m bench`` (argv None), the command line belongs to the runner.
+    args = parser.parse_args([] if argv is None and __name__ != "__main__" else argv)
+    if args.ppopt_child:
+        ppopt_child(*args.ppopt_child)
+        return
+    have_ppopt = ensure_ppopt()
+    head = f"{'problem':24} {'nz':>3} {'nth':>3} {'nc':>4} | {'ours':>6} {'s':>7} {'verify':>8}"
+    head += "".join(f" | {a[:12]:>12} {'s':>7}" for a in ALGORITHMS) + " | ratio"
+    print(head)
+    print("-" * len(head))
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.problems:
+            p = PROBLEMS[name]()
+            path = Path(tmp) / f"{name}.npz"
+            save_mpqp(p, path)
+            t0 = time.perf_counter()
+            part = solve(p, progress=False)
+            ours = time.perf_counter() - t0
+            report = verify(part, p, samples=args.verify_samples)
+            row = f"{name:24} {p.nz:>3} {p.nth:>3} {p.nc:>4} | {part.n_regions:>6} {ours:>7.2f}"
+            row += f" {'ok' if report.passed else 'FAIL':>4} {report.max_abs_error:.0e}"
+            same = []
+            for algo in ALGORITHMS:
+                res = run_ppopt(path, algo, args.timeout) if have_ppopt else {"status": "n/a"}
+                if res["status"] == "ok":
+                    row += f" | {res['regions']:>12} {res['seconds']:>7.2f}"
+                    if res["regions"] == part.n_regions:
+                        same.append(res["seconds"])
+                else:
+                    row += f" | {res['status']:>12} {'':>7}"
+            row += f" | {ours / min(same):.3f}" if same else " |   -"
+            print(row, flush=True)
+    print("ratio: our seconds / fastest PPOPT algorithm with the same region count")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""The online MPC the paper compares against: the condensed QP of eq. (15)-(16) solved at every
+control period with DAQP (a dual active-set solver, exact and built for embedded use).
+
+Two variants: ``nominal`` solves exactly the mp-QP that the explicit solver partitions (the nominal
+model A_bar_z, reduced constraints); ``ltv`` re-condenses at every step with A_z(k) linearised at
+the current reference (Andrade et al. 2016), with all constraints of eq. (16).
+
+Status codes (``OnlineMPC.status``, one per call):
+  SOLVED (0)      the QP was solved; u_tilde is its first move.
+  INFEASIBLE (-1) no input meets the constraints at this state: u_tilde falls back to the terminal
+                  gain, u_tilde = K x_a clamped to the input-error bounds of eq. (13).
+  NONFINITE (-2)  the error state has NaN or Inf entries: u_tilde = 0 (feed-forward only).
+  FAILED (-3)     the QP solver stopped without a solution (e.g. cycling): the same fallback as
+                  INFEASIBLE.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import casadi as ca
+import daqp
+import numpy as np
+
+from tiltgen.condense import CondensedMPC, condensed_qp
+from tiltgen.config import MPCSettings
+from tiltgen.model import NU
+from tiltgen.terminal_cost import TerminalCost
+
+_DAQP_INFEASIBLE = -1
+
+
+class Status(enum.IntEnum):
+    SOLVED = 0
+    INFEASIBLE = -1
+    NONFINITE = -2
+    FAILED = -3
+
+
+def solve_condensed(
+    H: np.ndarray, f: np.ndarray, G: np.ndarray, b: np.ndarray
+) -> tuple[np.ndarray | None, int]:
+    """min 1/2 z'Hz + f'z s.t. G z <= b with DAQP: (z, DAQP exit flag), z None if it failed."""
+    z, _, exitflag, _ = daqp.solve(
+        H, f, G, b, np.full(len(b), -1e30), np.zeros(len(b), dtype=np.int32)
+    )
+    return (np.asarray(z) if exitflag >= 0 else None), exitflag
+
+
+@dataclass
+class OnlineMPC:
+    """u_tilde(x_a, t) from the condensed QP solved online; ``ltv``: t -> A_z(t) (LTV variant)."""
+
+    condensed: CondensedMPC
+    terminal: TerminalCost
+    settings: MPCSettings
+    B_z: np.ndarray
+    ltv: ca.Function | None = None
+    status: list[Status] = field(default_factory=list)
+
+    def fallback(self, x_a: np.ndarray) -> np.ndarray:
+        bounds = self.condensed.bounds
+        return np.clip(self.terminal.K @ x_a, bounds.u_tilde_min, bounds.u_tilde_max)
+
+    def __call__(self, x_a: np.ndarray, t: float) -> np.ndarray:
+        if not np.all(np.isfinite(x_a)):
+            self.status.append(Status.NONFINITE)
+            return np.zeros(NU)
+        if self.ltv is None:
+            c = self.condensed
+            H, F, G, W, E = c.qp.H, c.qp.F, c.G, c.W, c.E
+        else:
+            s = self.settings
+            qp = condensed_qp(
+                np.array(self.ltv(t)),
+                self.B_z,
+                s.horizon,
+                s.control_horizon,
+                s.Sigma_rho,
+                s.Sigma_lambda,
+                self.terminal.L,
+                self.condensed.bounds,
+            )
+            H, F, G, W, E = qp.H, qp.F, qp.G, qp.W, qp.E
+        z, exitflag = solve_condensed(np.array(H), F.T @ x_a, np.array(G), W + E @ x_a)
+        if z is None:
+            self.status.append(Status.INFEASIBLE if exitflag == _DAQP_INFEASIBLE else Status.FAILED)
+            return self.fallback(x_a)
+        self.status.append(Status.SOLVED)
+        return z[:NU]

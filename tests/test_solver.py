@@ -1,0 +1,216 @@
+"""The explicit solver on hand-worked, degenerate and classic MPC mp-QPs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import scipy.optimize
+
+from tiltgen import examples
+from tiltgen.mpqp import MPQP, MPQPError, solve_qp
+from tiltgen.partition import Partition, save_partition, verify
+from tiltgen.solver import solve
+
+
+def _by_active(part: Partition) -> dict[tuple[int, ...], int]:
+    return {part.active_set(i): i for i in range(part.n_regions)}
+
+
+def _halfspaces(part: Partition, i: int) -> set[tuple[float, ...]]:
+    A, b = part.region(i)
+    return {tuple(np.round(np.append(a, bi), 9)) for a, bi in zip(A, b, strict=True)}
+
+
+def _unit(*row: float) -> tuple[float, ...]:
+    """Row (a, b) of a't <= b normalised as the partition stores it."""
+    row = np.array(row, dtype=float)
+    return tuple(np.round(row / np.linalg.norm(row[:-1]), 9))
+
+
+def test_hand_1d_exact():
+    part = solve(examples.hand_1d(), progress=False)
+    assert part.n_regions == 3
+    regions = _by_active(part)
+    assert set(regions) == {(), (0,), (1,)}
+    # theta <= -1: z = 1;  |theta| <= 1: z = -theta;  theta >= 1: z = -1
+    expected = {
+        (0,): ({_unit(1, -1), _unit(-1, 2)}, [[0.0]], [1.0]),
+        (): ({_unit(1, 1), _unit(-1, 1)}, [[-1.0]], [0.0]),
+        (1,): ({_unit(-1, -1), _unit(1, 2)}, [[0.0]], [-1.0]),
+    }
+    for active, (rows, K, c) in expected.items():
+        i = regions[active]
+        assert _halfspaces(part, i) == rows
+        np.testing.assert_allclose(part.K[i], K, atol=1e-12)
+        np.testing.assert_allclose(part.c[i], c, atol=1e-12)
+    assert sorted(part.neighbours(regions[()])) == sorted([regions[(0,)], regions[(1,)]])
+
+
+def test_hand_2d_exact():
+    part = solve(examples.hand_2d(), progress=False)
+    assert part.n_regions == 6
+    regions = _by_active(part)
+    box = {
+        "x+": _unit(1, 0, 3),
+        "x-": _unit(-1, 0, 3),
+        "y+": _unit(0, 1, 3),
+        "y-": _unit(0, -1, 3),
+    }
+    expected = {
+        (): {_unit(1, 0, 1), _unit(0, 1, 1), _unit(1, 1, 1.5), box["x-"], box["y-"]},
+        (0,): {_unit(-1, 0, -1), _unit(0, 1, 0.5), box["x+"], box["y-"]},
+        (1,): {_unit(0, -1, -1), _unit(1, 0, 0.5), box["y+"], box["x-"]},
+        # the strip |theta1 - theta2| <= 0.5 reaches the box corner (3, 3)
+        (2,): {_unit(-1, -1, -1.5), _unit(1, -1, 0.5), _unit(-1, 1, 0.5), box["x+"], box["y+"]},
+        (0, 2): {_unit(0, -1, -0.5), _unit(-1, 1, -0.5), box["x+"]},
+        (1, 2): {_unit(-1, 0, -0.5), _unit(1, -1, -0.5), box["y+"]},
+    }
+    assert set(regions) == set(expected)
+    for active, rows in expected.items():
+        assert _halfspaces(part, regions[active]) == rows, active
+    for theta in np.random.default_rng(1).uniform(-3, 3, size=(200, 2)):
+        z = part.evaluate(theta)
+        assert z is not None
+        np.testing.assert_allclose(z, solve_qp(examples.hand_2d(), theta)[0], atol=1e-9)
+    # adjacency is symmetric and the interior region touches all but the two vertex regions
+    for i in range(part.n_regions):
+        for j in part.neighbours(i):
+            assert i in part.neighbours(j)
+    assert len(part.neighbours(regions[()])) == 3
+
+
+DEGENERATE = [
+    examples.duplicated_constraints,
+    examples.primal_degenerate,
+    examples.lower_dimensional,
+    examples.weakly_active,
+    examples.dual_degenerate,
+]
+
+
+@pytest.mark.parametrize("make", DEGENERATE, ids=lambda f: f.__name__)
+def test_degenerate_no_holes_no_overlaps(make):
+    p = make()
+    part = solve(p, progress=False)
+    report = verify(part, p, samples=3000, seed=3)
+    assert report.holes == 0
+    assert report.overlaps_with_different_laws == 0
+    assert report.infeasible_but_claimed == 0
+    assert report.passed, report
+    _assert_no_full_dimensional_overlap(part)
+    assert part.meta["unresolved_witnesses"] == 0 and part.meta["unresolved_samples"] == 0
+
+
+def test_duplicated_constraints_same_partition_as_hand_1d():
+    part = solve(examples.duplicated_constraints(), progress=False)
+    ref = solve(examples.hand_1d(), progress=False)
+    assert part.n_regions == 3
+    np.testing.assert_allclose(np.sort(part.c[:, 0]), np.sort(ref.c[:, 0]), atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("make", "regions"),
+    [
+        (lambda: examples.double_integrator(5), 51),
+        (lambda: examples.random_system(3, 1, 4, seed=1), 33),
+        (lambda: examples.random_system(4, 2, 3, seed=2, unstable=True), 189),
+    ],
+    ids=["double_integrator_N5", "random_3x1", "random_4x2_unstable"],
+)
+def test_mpc_examples(make, regions):
+    p = make()
+    part = solve(p, progress=False)
+    assert part.n_regions == regions
+    report = verify(part, p, samples=2000)
+    assert report.passed, report
+    assert report.max_abs_error < 1e-8
+    # every optimal active set met by sampling is a region (up to lower-dimensional ones)
+    found = {part.active_set(i) for i in range(part.n_regions)}
+    rng = np.random.default_rng(7)
+    for theta in rng.uniform(p.theta_lb, p.theta_ub, size=(300, p.nth)):
+        i = part.locate(theta)
+        sol = solve_qp(p, theta)
+        assert (i >= 0) == (sol is not None)
+    assert len(found) == part.n_regions
+
+
+def test_minimal_h_representation():
+    """Every stored row is a facet: dropping it lets an LP go beyond it."""
+    p = examples.random_system(3, 1, 4, seed=1)
+    part = solve(p, progress=False)
+    for i in range(part.n_regions):
+        A, b = part.region(i)
+        for k in range(A.shape[0]):
+            others = np.delete(np.arange(A.shape[0]), k)
+            res = scipy.optimize.linprog(
+                -A[k], A_ub=A[others], b_ub=b[others] + 1e-12, bounds=(None, None)
+            )
+            unbounded = res.status == 3
+            assert unbounded or (res.status == 0 and -res.fun > b[k] + 1e-9), (i, k)
+
+
+def test_deterministic():
+    p = examples.random_system(4, 2, 3, seed=2, unstable=True)
+    a, b = solve(p, progress=False), solve(p, progress=False)
+    for f in dataclasses.fields(Partition):
+        if f.name != "meta":
+            np.testing.assert_array_equal(getattr(a, f.name), getattr(b, f.name))
+    assert a.meta["mpqp_hash"] == b.meta["mpqp_hash"] == p.content_hash()
+
+
+def test_meta_has_timings_and_settings():
+    part = solve(examples.hand_1d(), progress=False)
+    meta = part.meta
+    assert meta["n_regions"] == 3 and meta["seconds_total"] >= 0
+    assert meta["settings"]["tolerances"]["lowdim"] > 0
+    assert {"seconds_exploration", "ldp_solves", "candidates_tested"} <= set(meta)
+
+
+def test_infeasible_everywhere_raises_without_output(tmp_path):
+    with pytest.raises(MPQPError, match="infeasible for every parameter") as info:
+        part = solve(examples.infeasible_everywhere(), progress=False)
+        save_partition(part, tmp_path)
+    assert "\n" not in str(info.value)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_fixed_parameter():
+    """A parameter with lb == ub is held fixed; the law still covers it."""
+    p = examples.hand_2d()
+    p = p.replace(theta_lb=np.array([-3.0, 0.7]), theta_ub=np.array([3.0, 0.7]))
+    part = solve(p, progress=False)
+    assert part.n_regions == 3  # theta2 = 0.7 crosses the interior, edge 2 and edge 0 -> no
+    for t1 in np.linspace(-3, 3, 41):
+        theta = np.array([t1, 0.7])
+        np.testing.assert_allclose(part.evaluate(theta), solve_qp(p, theta)[0], atol=1e-9)
+
+
+def test_parameter_only_constraint():
+    """A constraint without z restricts the feasible parameters (theta <= 1)."""
+    p = examples.hand_1d()
+    p = MPQP(
+        H=p.H, F=p.F, G=np.vstack([p.G, [[0.0]]]), w=np.append(p.w, 1.0),
+        S=np.vstack([p.S, [[-1.0]]]), theta_lb=p.theta_lb, theta_ub=p.theta_ub,
+    )  # fmt: skip
+    part = solve(p, progress=False)
+    assert part.n_regions == 2
+    assert part.locate(np.array([1.5])) == -1
+    assert verify(part, p, samples=500).passed
+
+
+def _assert_no_full_dimensional_overlap(part: Partition) -> None:
+    """No two regions share an interior point (an LP with a margin per pair)."""
+    for i in range(part.n_regions):
+        for j in range(i + 1, part.n_regions):
+            A = np.vstack([part.region(i)[0], part.region(j)[0]])
+            b = np.concatenate([part.region(i)[1], part.region(j)[1]])
+            # max r s.t. A theta + r <= b (rows have unit norm): the inscribed ball radius
+            res = scipy.optimize.linprog(
+                np.r_[np.zeros(A.shape[1]), -1.0],
+                A_ub=np.hstack([A, np.ones((A.shape[0], 1))]),
+                b_ub=b,
+                bounds=[(None, None)] * A.shape[1] + [(None, 1.0)],
+            )
+            assert res.status != 0 or -res.fun < 1e-7, (i, j)

@@ -1,0 +1,232 @@
+"""The condensed MPC of paper section 4 as a multi-parametric QP in the error state x_a.
+
+Predictions x_hat = P u_hat + Q x_a(k) (eq. (8)) over N steps with M free moves; after the M-th
+move the input error is zero (u = u_r), which is the paper's P. The cost of eq. (9), in the matrix
+form of eq. (11) with W_y = blkdiag(Sigma_rho, ..., Sigma_rho, L) and W_u = blkdiag(Sigma_lambda),
+is  u_hat' H u_hat + 2 x_a' F u_hat + x_a' Y x_a  with H = P'W_y P + W_u, F = Q'W_y P, Y = Q'W_y Q
+(eq. (15), halved). The constraints of eq. (16), G u_hat <= W + E x_a, bound the input errors by
+eq. (13) (actuator limits minus the reference's extremes) and the predicted state errors by
+eq. (14) (environment limits minus the reference's extremes); the integral states are not bounded.
+
+Rows that no (u_hat, x_a) with x_a in the parameter box can make active are removed before
+anything downstream sees them (one LP each), and the rest are scaled to unit norm in (u_hat, x_a).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize
+
+from tiltgen.config import Config
+from tiltgen.error_model import XA_NAMES_INTEGRAL, ErrorModel
+from tiltgen.model import NU, U_NAMES, X_NAMES
+from tiltgen.mpqp import MPQP
+from tiltgen.reference import Reference
+from tiltgen.terminal_cost import TerminalCost
+
+XA_NAMES = X_NAMES + XA_NAMES_INTEGRAL
+
+
+@dataclass(frozen=True)
+class CondensedMPC:
+    """The nominal condensed QP and the constraints left after redundancy removal over the box.
+
+    ``G, W, E`` are the surviving rows of ``qp.G, qp.W, qp.E``; the parameter box is
+    theta_lb <= x_a <= theta_ub.
+    """
+
+    qp: CondensedQP
+    G: np.ndarray
+    W: np.ndarray
+    E: np.ndarray
+    theta_lb: np.ndarray
+    theta_ub: np.ndarray
+    bounds: ErrorBounds
+
+    def mpqp(self, meta: dict | None = None) -> MPQP:
+        """The solver-neutral form: min 1/2 z'Hz + (F' theta)'z s.t. G z <= W + E theta."""
+        return MPQP(
+            H=self.qp.H,
+            F=self.qp.F.T,
+            G=self.G,
+            w=self.W,
+            S=self.E,
+            theta_lb=self.theta_lb,
+            theta_ub=self.theta_ub,
+            meta={
+                "theta_names": list(XA_NAMES),
+                "z_names": [f"{n}[{j}]" for j in range(self.qp.H.shape[0] // NU) for n in U_NAMES],
+                "constraints_before_reduction": len(self.qp.W),
+                **(meta or {}),
+            },
+        )
+
+
+def prediction_matrices(
+    A: np.ndarray, B: np.ndarray, N: int, M: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """P and Q of eq. (8): block (i, j) of P is A^(i-j) B for i >= j (x(k+i+1) from u(k+j))."""
+    n, m = B.shape
+    powers = [np.eye(n)]
+    for _ in range(N):
+        powers.append(A @ powers[-1])
+    P = np.zeros((N * n, M * m))
+    for i in range(N):
+        for j in range(min(i + 1, M)):
+            P[i * n : (i + 1) * n, j * m : (j + 1) * m] = powers[i - j] @ B
+    Q = np.vstack(powers[1:])
+    return P, Q
+
+
+def reference_ranges(reference: Reference, samples: int = 4001) -> tuple[np.ndarray, ...]:
+    """(x_sr min, x_sr max, u_r min, u_r max) over one lap of the periodic reference."""
+    t = np.linspace(0.0, 2 * np.pi / reference.spec.omega, samples)
+    x_sr, u_r = reference(t)
+    return x_sr.min(axis=0), x_sr.max(axis=0), u_r.min(axis=0), u_r.max(axis=0)
+
+
+def remove_redundant(
+    G: np.ndarray,
+    W: np.ndarray,
+    E: np.ndarray,
+    theta_lb: np.ndarray,
+    theta_ub: np.ndarray,
+    tol: float = 1e-9,
+) -> np.ndarray:
+    """Indices of the rows of G u <= W + E x that are not implied by the others and the box.
+
+    A row is redundant if max g_i'u - e_i'x over the remaining rows and the box does not exceed
+    w_i; rows are tested one at a time against those still kept, so duplicates keep one copy.
+    """
+    n_u = G.shape[1]
+    A = np.hstack([G, -E])  # in (u, x) space
+    bounds = [(None, None)] * n_u + list(zip(theta_lb, theta_ub, strict=True))
+    keep = np.ones(len(W), dtype=bool)
+    for i in range(len(W)):
+        keep[i] = False
+        others = np.flatnonzero(keep)
+        result = scipy.optimize.linprog(
+            -A[i], A_ub=A[others], b_ub=W[others], bounds=bounds, method="highs"
+        )
+        # Unbounded or larger than w_i: the row cuts the set, keep it.
+        keep[i] = result.status == 3 or (
+            result.status == 0 and -result.fun > W[i] + tol * (1 + abs(W[i]))
+        )
+    return np.flatnonzero(keep)
+
+
+@dataclass(frozen=True)
+class ErrorBounds:
+    """Bounds on the input errors (eq. (13)) and on the state errors x_s - x_sr (eq. (14))."""
+
+    u_tilde_min: np.ndarray
+    u_tilde_max: np.ndarray
+    x_tilde_min: np.ndarray
+    x_tilde_max: np.ndarray
+
+
+def error_bounds(config: Config, reference: Reference) -> ErrorBounds:
+    """Eq. (13)-(14): the limits minus the reference's extremes over one lap."""
+    x_r_min, x_r_max, u_r_min, u_r_max = reference_ranges(reference)
+    return ErrorBounds(
+        u_tilde_min=np.asarray(config.vehicle.u_min) - u_r_min,
+        u_tilde_max=np.asarray(config.vehicle.u_max) - u_r_max,
+        x_tilde_min=np.asarray(config.mpc.state_min) - x_r_min,
+        x_tilde_max=np.asarray(config.mpc.state_max) - x_r_max,
+    )
+
+
+@dataclass(frozen=True)
+class CondensedQP:
+    """Eq. (11)-(16) for one model (A_z, B_z): cost and all constraints, before any reduction."""
+
+    P: np.ndarray
+    Q: np.ndarray
+    W_y: np.ndarray
+    W_u: np.ndarray
+    H: np.ndarray
+    F: np.ndarray
+    Y: np.ndarray
+    G: np.ndarray
+    W: np.ndarray
+    E: np.ndarray
+
+    def cost(self, u_hat: np.ndarray, x_a: np.ndarray) -> float:
+        """J of eq. (11) for an input-error sequence and an initial error."""
+        return float(u_hat @ self.H @ u_hat + 2 * x_a @ self.F @ u_hat + x_a @ self.Y @ x_a)
+
+
+def condensed_qp(
+    A_z: np.ndarray,
+    B_z: np.ndarray,
+    N: int,
+    M: int,
+    Sigma_rho: np.ndarray,
+    Sigma_lambda: np.ndarray,
+    L: np.ndarray,
+    bounds: ErrorBounds,
+) -> CondensedQP:
+    """The condensed QP of eq. (8)-(16) for the model (A_z, B_z) and terminal cost L."""
+    P, Q = prediction_matrices(A_z, B_z, N, M)
+    n = A_z.shape[0]
+    W_y = np.kron(np.eye(N), Sigma_rho)
+    W_y[-n:, -n:] = L
+    W_u = np.kron(np.eye(M), Sigma_lambda)
+    H = P.T @ W_y @ P + W_u
+    n_s = len(bounds.x_tilde_max)  # the integral states are not bounded
+    bounded = np.concatenate([np.arange(k * n, k * n + n_s) for k in range(N)])
+    P_s, Q_s = P[bounded], Q[bounded]
+    I_u = np.eye(P.shape[1])
+    m = P.shape[1] // len(bounds.u_tilde_max)
+    return CondensedQP(
+        P=P,
+        Q=Q,
+        W_y=W_y,
+        W_u=W_u,
+        H=0.5 * (H + H.T),
+        F=Q.T @ W_y @ P,
+        Y=Q.T @ W_y @ Q,
+        G=np.vstack([I_u, -I_u, P_s, -P_s]),
+        W=np.concatenate(
+            [
+                np.tile(bounds.u_tilde_max, m),
+                -np.tile(bounds.u_tilde_min, m),
+                np.tile(bounds.x_tilde_max, N),
+                -np.tile(bounds.x_tilde_min, N),
+            ]
+        ),
+        E=np.vstack([np.zeros((2 * P.shape[1], n)), -Q_s, Q_s]),
+    )
+
+
+def condense(
+    config: Config, error_model: ErrorModel, terminal: TerminalCost, reference: Reference
+) -> CondensedMPC:
+    """Build eq. (8)-(16) for the nominal model A_bar_z (eq. (7)) and reduce the constraints."""
+    mpc = config.mpc
+    bounds = error_bounds(config, reference)
+    qp = condensed_qp(
+        error_model.A_bar_z,
+        error_model.B_z,
+        mpc.horizon,
+        mpc.control_horizon,
+        mpc.Sigma_rho,
+        mpc.Sigma_lambda,
+        terminal.L,
+        bounds,
+    )
+    half = np.asarray(mpc.parameter_box)
+    keep = remove_redundant(qp.G, qp.W, qp.E, -half, half)
+    # Unit rows in (u_hat, x_a) space: the predicted-state rows span eight orders of magnitude.
+    scale = 1.0 / np.linalg.norm(np.hstack([qp.G, qp.E])[keep], axis=1)
+    return CondensedMPC(
+        qp=qp,
+        G=qp.G[keep] * scale[:, None],
+        W=qp.W[keep] * scale,
+        E=qp.E[keep] * scale[:, None],
+        theta_lb=-half,
+        theta_ub=half,
+        bounds=bounds,
+    )

@@ -1,0 +1,236 @@
+"""The explicit solution of an mp-QP: a polyhedral partition with an affine law per region.
+
+Region ``i`` is ``{theta : A[r] @ theta <= b[r]}`` for the rows ``r`` in
+``row_offsets[i]:row_offsets[i+1]`` (a minimal H-representation with unit-norm rows, box rows
+included where they are facets); on it the minimiser is ``z = K[i] @ theta + c[i]``. Ragged
+per-region lists (active sets, adjacency) are stored flat with an offsets array in the same
+convention. :func:`verify` referees a partition against the QP solved point by point with an
+independent solver (Clarabel's interior point, polished to the exact active-set solution).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tiltgen.artifacts import load_meta, save_npz
+from tiltgen.mpqp import MPQP, MPQPError, ReferenceQP
+
+__all__ = ["Partition", "VerifyReport", "load_partition", "save_partition", "verify"]
+
+PARTITION_FILE = "partition.npz"
+_ARRAYS = (
+    "theta_lb",
+    "theta_ub",
+    "K",
+    "c",
+    "A",
+    "b",
+    "row_offsets",
+    "active_sets",
+    "active_set_offsets",
+    "adjacency",
+    "adjacency_offsets",
+    "interior_points",
+)
+
+
+@dataclass(frozen=True, eq=False)
+class Partition:
+    """Critical regions, their affine laws, active sets and adjacency.
+
+    ``active_sets[active_set_offsets[i]:active_set_offsets[i+1]]`` are the constraint indices
+    (sorted) active in region ``i``; ``adjacency[adjacency_offsets[i]:adjacency_offsets[i+1]]``
+    are the regions (sorted) met just across a non-box facet of region ``i`` (symmetric).
+    ``interior_points[i]`` lies inside region ``i`` with a positive margin.
+    """
+
+    theta_lb: np.ndarray
+    theta_ub: np.ndarray
+    K: np.ndarray
+    c: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    row_offsets: np.ndarray
+    active_sets: np.ndarray
+    active_set_offsets: np.ndarray
+    adjacency: np.ndarray
+    adjacency_offsets: np.ndarray
+    interior_points: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in _ARRAYS:
+            dtype = np.int64 if "offsets" in name or name in ("active_sets", "adjacency") else None
+            value = np.array(getattr(self, name), dtype=dtype or np.float64)
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        nr = self.K.shape[0]
+        ok = (
+            self.c.shape[0] == nr
+            and self.row_offsets.shape == (nr + 1,)
+            and self.active_set_offsets.shape == (nr + 1,)
+            and self.adjacency_offsets.shape == (nr + 1,)
+            and self.A.shape[0] == self.b.shape[0] == (self.row_offsets[-1] if nr else 0)
+            and self.interior_points.shape == (nr, self.theta_lb.shape[0])
+        )
+        if not ok:
+            raise MPQPError("inconsistent partition arrays (region counts or offsets disagree)")
+
+    @property
+    def n_regions(self) -> int:
+        """Number of critical regions."""
+        return self.K.shape[0]
+
+    def region(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """The H-representation ``(A_i, b_i)`` of region ``i``."""
+        lo, hi = self.row_offsets[i], self.row_offsets[i + 1]
+        return self.A[lo:hi], self.b[lo:hi]
+
+    def active_set(self, i: int) -> tuple[int, ...]:
+        """The active constraints of region ``i``."""
+        lo, hi = self.active_set_offsets[i], self.active_set_offsets[i + 1]
+        return tuple(int(j) for j in self.active_sets[lo:hi])
+
+    def neighbours(self, i: int) -> tuple[int, ...]:
+        """Regions adjacent to region ``i``."""
+        lo, hi = self.adjacency_offsets[i], self.adjacency_offsets[i + 1]
+        return tuple(int(j) for j in self.adjacency[lo:hi])
+
+    def containing(self, theta: np.ndarray, tol: float = 1e-7) -> np.ndarray:
+        """Indices of all regions containing ``theta`` within ``tol`` (boolean per region)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        return contains_matrix(self.A, self.b, self.row_offsets, theta.reshape(1, -1), tol)[:, 0]
+
+    def locate(self, theta: np.ndarray, tol: float = 1e-7) -> int:
+        """Lowest-index region containing ``theta`` (within ``tol``), or -1 (sequential search)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        if np.any(theta < self.theta_lb - tol) or np.any(theta > self.theta_ub + tol):
+            return -1
+        hits = np.flatnonzero(self.containing(theta, tol))
+        return int(hits[0]) if hits.size else -1
+
+    def evaluate(self, theta: np.ndarray, tol: float = 1e-7) -> np.ndarray | None:
+        """The explicit law at ``theta``, or None outside the partition."""
+        i = self.locate(theta, tol)
+        return None if i < 0 else self.K[i] @ np.asarray(theta, dtype=np.float64) + self.c[i]
+
+
+def contains_matrix(
+    A: np.ndarray, b: np.ndarray, row_offsets: np.ndarray, thetas: np.ndarray, tol: float
+) -> np.ndarray:
+    """Boolean (n_regions, n_points): region i (rows ``row_offsets[i]:row_offsets[i+1]`` of
+    ``A theta <= b``) contains point j within ``tol``.
+
+    Vectorised over all rows at once, in chunks of points to bound memory.
+    """
+    thetas = np.atleast_2d(thetas)
+    nr = row_offsets.shape[0] - 1
+    out = np.zeros((nr, thetas.shape[0]), dtype=bool)
+    if nr == 0:
+        return out
+    if A.shape[0] == 0:
+        out[:] = True
+        return out
+    chunk = max(1, int(2e7 // A.shape[0]))
+    starts = np.minimum(row_offsets[:-1], A.shape[0] - 1)
+    empty = row_offsets[1:] == row_offsets[:-1]
+    for j in range(0, thetas.shape[0], chunk):
+        viol = (A @ thetas[j : j + chunk].T - b[:, None] > tol).astype(np.int32)
+        counts = np.add.reduceat(viol, starts, axis=0)
+        # reduceat gives the row itself for an empty range; a region without rows is the box.
+        counts[empty] = 0
+        out[:, j : j + chunk] = counts == 0
+    return out
+
+
+def save_partition(partition: Partition, directory: str | Path) -> Path:
+    """Write ``directory/partition.npz`` atomically and return its path."""
+    path = Path(directory) / PARTITION_FILE
+    save_npz(path, {name: getattr(partition, name) for name in _ARRAYS}, partition.meta)
+    return path
+
+
+def load_partition(directory: str | Path) -> Partition:
+    """Read a partition written by :func:`save_partition` (raises :class:`MPQPError`)."""
+    path = Path(directory)
+    if path.is_dir():
+        path = path / PARTITION_FILE
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            missing = [name for name in _ARRAYS if name not in npz]
+            if missing:
+                raise MPQPError(f"{path}: not a partition file, missing {', '.join(missing)}")
+            arrays = {name: npz[name] for name in _ARRAYS}
+            meta = load_meta(npz)
+    except MPQPError:
+        raise
+    except (OSError, ValueError) as exc:
+        raise MPQPError(f"{path}: cannot read partition: {exc}") from None
+    return Partition(**arrays, meta=meta)
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """What :func:`verify` found on random parameters.
+
+    ``max_abs_error`` is the largest ``|z_partition - z_referee|_inf`` over points that are
+    feasible and located; ``unpolished`` counts points where the referee could not certify an
+    exact active-set solution (their error is still measured against the interior point).
+    """
+
+    samples: int
+    feasible: int
+    max_abs_error: float
+    holes: int
+    overlaps_with_different_laws: int
+    infeasible_but_claimed: int
+    unpolished: int
+    passed: bool
+
+
+def verify(
+    partition: Partition, mpqp: MPQP, samples: int = 10000, seed: int = 0, tol: float = 1e-6
+) -> VerifyReport:
+    """Referee ``partition`` on ``samples`` uniform random parameters in the box.
+
+    Each QP is solved by :class:`~tiltgen.mpqp.ReferenceQP` (Clarabel's interior point, not DAQP,
+    which synthesis uses, polished to the exact active-set solution).
+    Counts holes (QP feasible, no region), points in two regions whose laws differ by more than
+    ``tol``, and infeasible points claimed by a region; ``passed`` if all are zero and the law
+    error is at most ``tol * max(1, |z|_inf)``.
+    """
+    if partition.theta_lb.shape != mpqp.theta_lb.shape or partition.K.shape[1:] != (
+        mpqp.nz,
+        mpqp.nth,
+    ):
+        raise MPQPError("partition and mp-QP have different sizes")
+    rng = np.random.default_rng(seed)
+    thetas = rng.uniform(mpqp.theta_lb, mpqp.theta_ub, size=(samples, mpqp.nth))
+    inside = contains_matrix(partition.A, partition.b, partition.row_offsets, thetas, tol)
+    referee = ReferenceQP(mpqp.H, mpqp.G)
+    max_err, holes, overlaps, claimed, unpolished, feasible, passed_err = 0.0, 0, 0, 0, 0, 0, True
+    for j in range(samples):
+        theta = thetas[j]
+        regions = np.flatnonzero(inside[:, j])
+        ref = referee.solve(mpqp.F @ theta, mpqp.w + mpqp.S @ theta)
+        if ref is None:
+            claimed += int(regions.size > 0)
+            continue
+        z_ref = ref.z
+        feasible += 1
+        unpolished += int(not ref.exact)
+        if regions.size == 0:
+            holes += 1
+            continue
+        laws = partition.K[regions] @ theta + partition.c[regions]
+        if np.max(np.abs(laws - laws[0])) > tol * max(1.0, float(np.max(np.abs(laws[0])))):
+            overlaps += 1
+        err = float(np.max(np.abs(laws[0] - z_ref)))
+        max_err = max(max_err, err)
+        passed_err &= err <= tol * max(1.0, float(np.max(np.abs(z_ref))))
+    passed = passed_err and holes == 0 and overlaps == 0 and claimed == 0
+    return VerifyReport(samples, feasible, max_err, holes, overlaps, claimed, unpolished, passed)

@@ -1,0 +1,43 @@
+"""The stages of the method composed for one configuration: model -> equilibrium -> reference ->
+error model -> terminal cost -> condensed mp-QP. Each field is the output of one stage."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tiltgen.condense import CondensedMPC, condense
+from tiltgen.config import Config
+from tiltgen.equilibrium import Equilibrium, solve_equilibrium
+from tiltgen.error_model import ErrorModel, build_error_model
+from tiltgen.model import TiltrotorModel, build_model
+from tiltgen.mpqp import MPQP
+from tiltgen.reference import Reference, build_reference
+from tiltgen.terminal_cost import TerminalCost, terminal_cost
+
+
+@dataclass(frozen=True)
+class Design:
+    """Everything the explicit MPC is designed from, for ``config``."""
+
+    config: Config
+    model: TiltrotorModel
+    equilibrium: Equilibrium
+    reference: Reference
+    error_model: ErrorModel
+    terminal: TerminalCost
+    condensed: CondensedMPC
+
+    def mpqp(self) -> MPQP:
+        """The solver-neutral mp-QP, tagged with the configuration it came from."""
+        return self.condensed.mpqp({"config": self.config.name, "config_hash": self.config.hash})
+
+
+def design(config: Config) -> Design:
+    """Run the design stages of paper sections 2-4 for ``config``."""
+    model = build_model(config.vehicle)
+    equilibrium = solve_equilibrium(model)
+    reference = build_reference(model, config.reference, equilibrium)
+    error_model = build_error_model(model, reference, config.mpc.period)
+    terminal = terminal_cost(error_model, config.mpc.Sigma_rho, config.mpc.Sigma_lambda)
+    condensed = condense(config, error_model, terminal, reference)
+    return Design(config, model, equilibrium, reference, error_model, terminal, condensed)

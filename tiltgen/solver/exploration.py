@@ -1,0 +1,330 @@
+"""Exploration of the critical regions of an mp-QP.
+
+Combinatorial adjacency exploration after Arnström & Axehill, "A high-performant
+multi-parametric quadratic programming solver", CDC 2024 (ParametricDAQP.jl): active sets are
+tested by one least-distance feasibility problem each and the frontier moves by adding or
+removing one constraint. Here the moves are steered by the facets of each region found, which
+the output needs anyway (minimal H-representation): beyond every facet a witness point is probed
+by solving the QP there (the geometric step of Bemporad et al., 2002), and the set differing by
+that facet's constraint is queued too. Sets violating LICQ are not regions but their subsets are
+explored; degenerate ties are broken lexicographically (see :mod:`.subproblems`).
+
+Completeness is checked, not assumed: every witness must end up inside a region unless the QP
+is infeasible there, and so must a fixed number of seeded random parameters; points that are
+not covered seed further exploration (repair rounds), and what stays uncovered is reported in
+the partition's ``meta``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+
+import daqp
+import numpy as np
+from tqdm import tqdm
+
+from tiltgen.mpqp import MPQP, MPQPError
+from tiltgen.partition import Partition, contains_matrix
+from tiltgen.solver.ldp import LDPForm, to_ldp
+from tiltgen.solver.subproblems import DUAL, INF, PRIMAL, Candidate, Status, Subproblems, Tolerances
+
+_LOCATE_TOL = 1e-9  # in the normalised box
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Settings of :func:`solve` (all recorded in ``Partition.meta``)."""
+
+    tolerances: Tolerances = field(default_factory=Tolerances)
+    coverage_samples: int = 1000  # seeded random parameters that must be covered
+    repair_rounds: int = 4  # rounds of re-seeding from uncovered points
+    max_regions: int = 2_000_000
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class _Region:
+    active: tuple[int, ...]  # LDP rows
+    A: np.ndarray  # facets in t
+    b: np.ndarray
+    law: np.ndarray  # z = law (t; 1)
+    center: np.ndarray
+
+
+@dataclass
+class _Probe:
+    """A witness point beyond a facet of region ``source`` and the QP's active set there."""
+
+    source: int
+    point: np.ndarray
+    active: tuple[int, ...]
+    found_in: int = -1  # region containing the point
+
+
+class _Explorer:
+    def __init__(self, ldp: LDPForm, settings: SolverSettings, bar: tqdm) -> None:
+        self.ldp = ldp
+        self.settings = settings
+        self.sub = Subproblems(ldp, settings.tolerances)
+        self.queue: deque[tuple[tuple[int, ...], np.ndarray]] = deque()
+        self.seen: set[int] = set()
+        self.regions: list[_Region] = []
+        self.by_active: dict[tuple[int, ...], int] = {}
+        self.probes: list[_Probe] = []
+        self.status_counts = {s.value: 0 for s in Status}
+        self.bar = bar
+
+    def push(self, active: tuple[int, ...], hint: np.ndarray) -> bool:
+        """Queue ``active`` unless it was queued before; whether it is new."""
+        mask = 0
+        for i in active:
+            mask |= 1 << i
+        if mask in self.seen:
+            return False
+        self.seen.add(mask)
+        self.queue.append((active, hint))
+        return True
+
+    def run(self) -> None:
+        """Test queued active sets until the frontier is empty."""
+        while self.queue:
+            if len(self.regions) >= self.settings.max_regions:
+                raise MPQPError(f"more than {self.settings.max_regions} regions: stopped")
+            active, hint = self.queue.popleft()
+            cand = self.sub.evaluate(active, hint)
+            self.status_counts[cand.status.value] += 1
+            if cand.status is Status.REGION:
+                self._add_region(cand)
+            elif cand.status is Status.LICQ_BROKEN:
+                for k in range(len(active)):
+                    self.push(active[:k] + active[k + 1 :], hint)
+            elif cand.status is Status.LEX_REJECTED:
+                for i in cand.weak_add:
+                    self.push(tuple(sorted((*active, i))), hint)
+                for j in cand.weak_drop:
+                    self.push(tuple(x for x in active if x != j), hint)
+
+    def _add_region(self, cand: Candidate) -> None:
+        rows, witnesses, center = self.sub.facets(cand)
+        index = len(self.regions)
+        self.regions.append(_Region(cand.active, cand.A[rows], cand.b[rows], cand.law, center))
+        self.by_active[cand.active] = index
+        # Beyond each facet, the QP's active set at the witness and the set differing by the
+        # facet's constraint (the same set unless the problem is degenerate there).
+        for r, witness in zip(rows, witnesses, strict=True):
+            kind, i = cand.kinds[r], int(cand.index[r])
+            if kind == PRIMAL:
+                neighbour = tuple(sorted((*cand.active, i)))
+            elif kind == DUAL:
+                neighbour = tuple(x for x in cand.active if x != i)
+            else:
+                continue
+            probe = self.sub.active_set_at(witness)
+            if probe is not None:
+                self.probes.append(_Probe(index, witness, probe))
+                self.push(probe, witness)
+            self.push(neighbour, witness)
+        self.bar.update(1)
+        if index % 64 == 0:
+            self.bar.set_postfix(frontier=len(self.queue), tested=len(self.seen), refresh=False)
+
+    def seed_point(self, t: np.ndarray) -> bool:
+        """Queue the QP's active set at ``t``; whether that set is new (False if infeasible)."""
+        active = self.sub.active_set_at(t)
+        return active is not None and self.push(active, t)
+
+    def stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All regions' facets as one row block with offsets."""
+        offsets = np.zeros(len(self.regions) + 1, dtype=np.int64)
+        offsets[1:] = np.cumsum([r.b.size for r in self.regions])
+        if not self.regions:
+            return np.zeros((0, self.ldp.nf)), np.zeros(0), offsets
+        return (
+            np.vstack([r.A for r in self.regions]),
+            np.concatenate([r.b for r in self.regions]),
+            offsets,
+        )
+
+    def first_region(self, points: np.ndarray) -> np.ndarray:
+        """Per point (rows), the lowest-index region containing it, or -1."""
+        if points.shape[0] == 0:
+            return np.zeros(0, dtype=np.intp)
+        A, b, offsets = self.stacked()
+        inside = contains_matrix(A, b, offsets, points, _LOCATE_TOL)
+        return np.where(inside.any(axis=0), inside.argmax(axis=0), -1)
+
+    def resolve_probes(self) -> list[_Probe]:
+        """Match witnesses to the regions containing them; return the uncovered feasible ones."""
+        open_probes = []
+        for probe in self.probes:
+            if probe.found_in >= 0:
+                continue
+            j = self.by_active.get(probe.active, -1)
+            if j >= 0 and np.all(
+                self.regions[j].A @ probe.point <= self.regions[j].b + _LOCATE_TOL
+            ):
+                probe.found_in = j
+            else:
+                open_probes.append(probe)
+        points = np.array([p.point for p in open_probes]).reshape(-1, self.ldp.nf)
+        for probe, j in zip(open_probes, self.first_region(points), strict=True):
+            probe.found_in = int(j)
+        return [p for p in open_probes if p.found_in < 0]
+
+    def repair(self, probes: list[_Probe], points: np.ndarray, rng: np.random.Generator) -> bool:
+        """Seed exploration around uncovered points: QPs at nearby points, all +-1 sets of the
+        region the point was probed from; whether anything new was queued."""
+        new = False
+        for probe in probes:
+            active = self.regions[probe.source].active
+            for i in range(self.ldp.m):
+                if i in active:
+                    new |= self.push(tuple(x for x in active if x != i), probe.point)
+                else:
+                    new |= self.push(tuple(sorted((*active, i))), probe.point)
+        for t in [p.point for p in probes] + list(points):
+            for radius in (1e-6, 1e-5, 1e-4, 1e-3):
+                for d in rng.standard_normal((4, self.ldp.nf)):
+                    new |= self.seed_point(np.clip(t + radius * d / np.linalg.norm(d), -1.0, 1.0))
+        return new
+
+
+def solve(
+    mpqp: MPQP, *, progress: bool | None = None, settings: SolverSettings | None = None
+) -> Partition:
+    """Explicit solution of ``mpqp`` over its parameter box: the exact critical regions.
+
+    Returns a :class:`~tiltgen.partition.Partition` whose regions are full-dimensional, in
+    minimal H-representation, cover the feasible parameters and do not overlap; lower-
+    dimensional regions are dropped. The regions come in a deterministic order (breadth-first
+    from the active set at the box centre). ``progress=None`` shows a progress bar only when
+    stderr is a terminal. Raises :class:`~tiltgen.mpqp.MPQPError` if the QP is infeasible for
+    every parameter in the box.
+    """
+    settings = settings or SolverSettings()
+    if progress is None:
+        progress = sys.stderr.isatty()
+    t_start = time.perf_counter()
+    ldp = to_ldp(mpqp)
+    if ldp.nf == 0:
+        raise MPQPError("the parameter box has zero width in every direction")
+    rng = np.random.default_rng(settings.seed)
+    with tqdm(desc="regions", unit="reg", disable=not progress, leave=False) as bar:
+        ex = _Explorer(ldp, settings, bar)
+        start = _start_point(ldp, ex.sub)
+        ex.seed_point(start)
+        ex.run()
+        t_explore = time.perf_counter() - t_start
+        samples = rng.uniform(-1.0, 1.0, size=(settings.coverage_samples, ldp.nf))
+        samples = samples[[ex.sub.active_set_at(t) is not None for t in samples]]
+        rounds = 0
+        while True:
+            # Witnesses and samples outside every region seed the QP's active set there; when
+            # that finds nothing new, repair rounds search around them more widely.
+            open_probes = ex.resolve_probes()
+            open_samples = samples[ex.first_region(samples) < 0]
+            new = False
+            for t in [p.point for p in open_probes] + list(open_samples):
+                new |= ex.seed_point(t)
+            if not new and (open_probes or open_samples.size) and rounds < settings.repair_rounds:
+                rounds += 1
+                new = ex.repair(open_probes, open_samples, rng)
+            if not new:
+                break
+            ex.run()
+    if not ex.regions:
+        raise MPQPError(
+            "the feasible parameter set has no interior in the box (no full-dimensional region)"
+        )
+    t_total = time.perf_counter() - t_start
+    meta = {
+        "solver": "tiltgen.solver (combinatorial adjacency + facet witnesses, lexicographic)",
+        "mpqp_hash": mpqp.content_hash(),
+        "nz": mpqp.nz,
+        "nth": mpqp.nth,
+        "nc": mpqp.nc,
+        "n_regions": len(ex.regions),
+        "candidates_tested": len(ex.seen),
+        "candidate_status": ex.status_counts,
+        "ldp_solves": ex.sub.n_ldp,
+        "ldp_fallbacks": ex.sub.n_fallback,
+        "qp_fallbacks": ex.sub.n_qp_fallback,
+        "repair_rounds": rounds,
+        "unresolved_witnesses": len(open_probes),
+        "unresolved_samples": int(open_samples.shape[0]),
+        "coverage_samples_feasible": int(samples.shape[0]),
+        "seconds_exploration": t_explore,
+        "seconds_coverage": t_total - t_explore,
+        "seconds_total": t_total,
+        "settings": asdict(settings),
+        "daqp_version": getattr(daqp, "__version__", "unknown"),
+    }
+    meta.update({k: v for k, v in mpqp.meta.items() if k in ("name", "config_hash")})
+    return _assemble(ex, ldp, mpqp, meta)
+
+
+def _start_point(ldp: LDPForm, sub: Subproblems) -> np.ndarray:
+    """A feasible normalised parameter: the box centre if feasible, else one from a lifted LDP."""
+    t = np.zeros(ldp.nf)
+    if sub.active_set_at(t) is not None:
+        return t
+    # Feasibility in (t, u): M u - E_t t <= E_c, the box and the parameter constraints.
+    nf, nz = ldp.nf, ldp.nz
+    A = np.vstack(
+        [
+            np.hstack([-ldp.E[:, :-1], ldp.M]),
+            np.hstack([ldp.param_A, np.zeros((ldp.param_b.size, nz))]),
+        ]
+    )
+    b = np.concatenate([ldp.E[:, -1], ldp.param_b])
+    upper = np.concatenate([np.ones(nf), np.full(nz, INF), b])
+    lower = np.concatenate([-np.ones(nf), np.full(nz, -INF), np.full(b.size, -INF)])
+    x, _, flag, _ = daqp.solve(
+        np.eye(nf + nz), np.zeros(nf + nz), A, upper, lower, np.zeros(upper.size, dtype=np.int32)
+    )
+    if flag not in (1, 2):
+        raise MPQPError("the QP is infeasible for every parameter in the box")
+    return np.asarray(x[:nf])
+
+
+def _assemble(ex: _Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
+    """The partition in the original parameters, with symmetric adjacency from the witnesses."""
+    nr = len(ex.regions)
+    neighbours: list[set[int]] = [set() for _ in range(nr)]
+    for probe in ex.probes:
+        if probe.found_in >= 0 and probe.found_in != probe.source:
+            neighbours[probe.source].add(probe.found_in)
+            neighbours[probe.found_in].add(probe.source)
+    A_blocks, b_blocks, K, c, actives = [], [], [], [], []
+    for r in ex.regions:
+        A_th, b_th = ldp.halfspaces_to_theta(r.A, r.b)
+        A_blocks.append(A_th)
+        b_blocks.append(b_th)
+        Kr, cr = ldp.law_to_theta(r.law)
+        K.append(Kr)
+        c.append(cr)
+        actives.append(np.sort(ldp.rows[list(r.active)]))
+    return Partition(
+        theta_lb=mpqp.theta_lb,
+        theta_ub=mpqp.theta_ub,
+        K=np.array(K).reshape(nr, mpqp.nz, mpqp.nth),
+        c=np.array(c).reshape(nr, mpqp.nz),
+        A=np.vstack(A_blocks) if nr else np.zeros((0, mpqp.nth)),
+        b=np.concatenate(b_blocks) if nr else np.zeros(0),
+        row_offsets=_offsets([blk.size for blk in b_blocks]),
+        active_sets=np.concatenate(actives).astype(np.int64) if nr else np.zeros(0, np.int64),
+        active_set_offsets=_offsets([a.size for a in actives]),
+        adjacency=np.array([j for s in neighbours for j in sorted(s)], dtype=np.int64),
+        adjacency_offsets=_offsets([len(s) for s in neighbours]),
+        interior_points=ldp.theta(np.array([r.center for r in ex.regions]).reshape(nr, ldp.nf)),
+        meta=meta,
+    )
+
+
+def _offsets(sizes: list[int]) -> np.ndarray:
+    out = np.zeros(len(sizes) + 1, dtype=np.int64)
+    out[1:] = np.cumsum(sizes)
+    return out

@@ -1,0 +1,142 @@
+"""The mp-QP rewritten as a normalised multi-parametric least-distance problem (mp-LDP).
+
+With ``H = L L'`` and ``z = L^-T u - H^-1 F theta`` the QP becomes
+``min 1/2 |u|^2  s.t.  M u <= E (t; 1)`` (Arnström & Axehill, CDC 2024, Sec. III), where the
+rows of ``M = G L^-T`` are scaled to unit norm and the free parameters are scaled to the box
+``t in [-1, 1]^nf`` (``theta = center + scale * t``), which makes every tolerance relative.
+Constraints whose ``M`` row vanishes do not involve ``z``: they are parameter constraints
+``0 <= E_i (t; 1)`` and restrict the feasible parameter set directly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from tiltgen.mpqp import MPQP, MPQPError
+
+# A row of M with norm below this (relative to the largest) does not involve z.
+_ZERO_ROW = 1e-10
+
+
+@dataclass(frozen=True, eq=False)
+class LDPForm:
+    """A normalised mp-LDP equivalent to an :class:`~tiltgen.mpqp.MPQP`.
+
+    ``rows[i]`` is the original constraint index of LDP row ``i``. ``param_A t <= param_b`` are
+    the (non-trivial, unit-norm) parameter constraints. ``free`` marks parameters with a box of
+    positive width; fixed ones are held at their bound.
+    """
+
+    M: np.ndarray  # (m, nz) unit rows
+    MM: np.ndarray  # (m, m) = M M'
+    E: np.ndarray  # (m, nf + 1): right-hand side E[:, :nf] t + E[:, nf]
+    rows: np.ndarray  # (m,) original constraint indices
+    LM: np.ndarray  # (nz, m) = L^-T M', maps u = M_A' nu to z
+    K0: np.ndarray  # (nz, nf + 1): z = LM u + K0 (t; 1)
+    param_A: np.ndarray  # (np, nf)
+    param_b: np.ndarray  # (np,)
+    center: np.ndarray  # (nth,)
+    scale: np.ndarray  # (nth,), zero for fixed parameters
+    free: np.ndarray  # (nth,) bool
+
+    @property
+    def m(self) -> int:
+        """Number of LDP rows (constraints that involve z)."""
+        return self.M.shape[0]
+
+    @property
+    def nz(self) -> int:
+        """Number of decision variables."""
+        return self.M.shape[1]
+
+    @property
+    def nf(self) -> int:
+        """Number of free parameters."""
+        return int(self.free.sum())
+
+    def rhs(self, t: np.ndarray) -> np.ndarray:
+        """``E (t; 1)`` for one normalised parameter."""
+        return self.E[:, :-1] @ t + self.E[:, -1]
+
+    def params_ok(self, t: np.ndarray, tol: float) -> bool:
+        """Whether ``t`` satisfies the parameter constraints (within ``tol``)."""
+        return bool(np.all(self.param_A @ t <= self.param_b + tol))
+
+    def theta(self, t: np.ndarray) -> np.ndarray:
+        """Parameters from normalised free parameters (points as rows or one vector)."""
+        t = np.asarray(t)
+        out = np.broadcast_to(self.center, (*t.shape[:-1], self.center.size)).copy()
+        out[..., self.free] += t * self.scale[self.free]
+        return out
+
+    def to_t(self, theta: np.ndarray) -> np.ndarray:
+        """Normalised free parameters of ``theta`` (points as rows or one vector)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        return (theta[..., self.free] - self.center[self.free]) / self.scale[self.free]
+
+    def halfspaces_to_theta(self, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rows ``A t <= b`` as unit-norm rows in ``theta`` (zero columns for fixed ones)."""
+        s = self.scale[self.free]
+        At = A / s
+        bt = b + At @ self.center[self.free]
+        full = np.zeros((A.shape[0], self.center.size))
+        full[:, self.free] = At
+        norms = np.linalg.norm(full, axis=1)
+        return full / norms[:, None], bt / norms
+
+    def law_to_theta(self, Kt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """An affine law ``z = Kt (t; 1)`` as ``(K, c)`` with ``z = K theta + c``."""
+        s = self.scale[self.free]
+        K = np.zeros((Kt.shape[0], self.center.size))
+        K[:, self.free] = Kt[:, :-1] / s
+        c = Kt[:, -1] - K[:, self.free] @ self.center[self.free]
+        return K, c
+
+
+def to_ldp(mpqp: MPQP) -> LDPForm:
+    """The normalised mp-LDP of ``mpqp`` (raises MPQPError if no parameter can be feasible)."""
+    L = np.linalg.cholesky(mpqp.H)
+    free = mpqp.theta_ub > mpqp.theta_lb
+    center = np.where(free, 0.5 * (mpqp.theta_lb + mpqp.theta_ub), mpqp.theta_lb)
+    scale = np.where(free, 0.5 * (mpqp.theta_ub - mpqp.theta_lb), 0.0)
+    HF = scipy.linalg.cho_solve((L, True), mpqp.F)
+    # z = L^-T u - H^-1 F theta turns the cost into 1/2 |u|^2 and the constraints into
+    # M u <= w + (S + G H^-1 F) theta.
+    M = scipy.linalg.solve_triangular(L, mpqp.G.T, lower=True).T
+    D = mpqp.S + mpqp.G @ HF
+    E = np.hstack([D[:, free] * scale[free], (mpqp.w + D @ center)[:, None]])
+    norms = np.linalg.norm(M, axis=1)
+    involve = norms > _ZERO_ROW * max(1.0, float(norms.max(initial=0.0)))
+    M = M[involve] / norms[involve, None]
+    Eldp = E[involve] / norms[involve, None]
+    param_A, param_b = _parameter_rows(-E[~involve, :-1], E[~involve, -1])
+    LM = scipy.linalg.solve_triangular(L.T, M.T, lower=False)
+    K0 = -np.hstack([HF[:, free] * scale[free], (HF @ center)[:, None]])
+    return LDPForm(
+        M=M,
+        MM=M @ M.T,
+        E=Eldp,
+        rows=np.flatnonzero(involve),
+        LM=LM,
+        K0=K0,
+        param_A=param_A,
+        param_b=param_b,
+        center=center,
+        scale=scale,
+        free=free,
+    )
+
+
+def _parameter_rows(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit-norm parameter constraints ``A t <= b``, without the ones the box implies."""
+    norms = np.linalg.norm(A, axis=1)
+    flat = norms <= 1e-12 * max(1.0, float(np.abs(b).max(initial=0.0)))
+    if np.any(b[flat] < -1e-9 * max(1.0, float(np.abs(b).max(initial=0.0)))):
+        raise MPQPError("the QP is infeasible for every parameter (a constraint without z fails)")
+    A, b = A[~flat] / norms[~flat, None], b[~flat] / norms[~flat]
+    # max over the box [-1, 1]^nf of a't is |a|_1: such a row can never bind.
+    binding = np.abs(A).sum(axis=1) > b
+    return A[binding], b[binding]

@@ -1,0 +1,349 @@
+"""Subproblems of the explicit solver: the critical region of one active set, its feasibility and
+minimal H-representation, and the QP at one parameter; all least-distance problems for DAQP.
+
+For an active set ``A`` of the mp-LDP ``min 1/2|u|^2 s.t. M u <= E (t; 1)`` (Arnström & Axehill,
+CDC 2024, eq. (5)-(7)): ``nu = (M_A M_A')^-1 E_A (t; 1)``, ``lambda = -nu``, ``u = M_A' nu``; the
+region is ``lambda(t) >= 0`` (dual rows) and ``M_i u(t) <= E_i (t; 1)`` for ``i`` not in ``A``
+(primal rows), intersected with the box and the parameter constraints.
+
+Degeneracy is resolved by a lexicographic perturbation of the right-hand side,
+``E_i -> E_i + eps^(i+1)`` (the classic lexicographic rule of Jones & Morari, 2006): rows that
+vanish identically on a region (weakly active constraints, several active sets with one law)
+then have a definite sign, so at most one of the candidate active sets survives at each point
+and full-dimensional regions cannot overlap.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import daqp
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+
+from tiltgen.mpqp import ReferenceQP
+from tiltgen.solver.ldp import LDPForm
+
+INF = 1e30
+_DAQP_OK = (1, 2)  # optimal, soft optimal
+_DAQP_INFEASIBLE = -1
+
+
+# What a row of a region's H-representation comes from (plain ints: compared in hot loops).
+PRIMAL = 0  # a constraint not in the active set must hold
+DUAL = 1  # a multiplier of the active set must stay non-negative
+PARAM = 2  # a parameter constraint (constraint without z)
+BOX = 3  # the parameter box
+
+
+class Status(enum.Enum):
+    """The outcome of testing one active set."""
+
+    REGION = "region"  # full-dimensional critical region
+    LICQ_BROKEN = "licq"  # more rows than nz or dependent rows: never a region itself
+    LEX_REJECTED = "lex"  # optimal only with a weakly active row, on the wrong side of eps
+    EMPTY = "empty"  # empty or lower-dimensional
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Tolerances in the normalised parameter box ``[-1, 1]^nf`` (unit-norm rows)."""
+
+    lowdim: float = 1e-7  # Chebyshev-type radius below which a region is dropped
+    facet: float = 1e-9  # a row is a facet if dropping it adds a point this far beyond it
+    witness: float = 1e-5  # how far beyond a facet the neighbour is probed
+    zero: float = 1e-10  # a row with |a| and |b| below this vanishes identically
+    licq: float = 1e-6  # smallest singular value of M_A (unit rows) for LICQ
+    daqp: float = 1e-11  # DAQP primal tolerance in the feasibility problems
+    feasible: float = 1e-9  # largest row violation of a point accepted as feasible
+
+
+@dataclass(frozen=True, eq=False)
+class Candidate:
+    """One tested active set (LDP row indices, sorted).
+
+    For a REGION: ``A t <= b`` (unit rows, redundant rows still present) with ``kinds`` and
+    ``index`` (LDP row, or parameter/box row number), the law ``z = law (t; 1)`` and an interior
+    point ``t0`` with margin. For LEX_REJECTED: the rows that vanish identically (``weak_add``
+    are primal, ``weak_drop`` dual), whose toggling leads to the lexicographically right set.
+    """
+
+    active: tuple[int, ...]
+    status: Status
+    A: np.ndarray | None = None
+    b: np.ndarray | None = None
+    kinds: np.ndarray | None = None
+    index: np.ndarray | None = None
+    law: np.ndarray | None = None
+    t0: np.ndarray | None = None
+    weak_add: tuple[int, ...] = ()
+    weak_drop: tuple[int, ...] = ()
+
+
+class Subproblems:
+    """The per-active-set computations for one mp-LDP, with its constant rows precomputed."""
+
+    def __init__(self, ldp: LDPForm, tol: Tolerances) -> None:
+        self.ldp = ldp
+        self.tol = tol
+        nf = ldp.nf
+        eye = np.eye(nf)
+        self.fixed_A = np.vstack([ldp.param_A, eye, -eye])
+        self.fixed_b = np.concatenate([ldp.param_b, np.ones(2 * nf)])
+        self.fixed_kinds = np.concatenate([np.full(ldp.param_b.size, PARAM), np.full(2 * nf, BOX)])
+        self.fixed_index = np.concatenate([np.arange(ldp.param_b.size), np.arange(2 * nf)])
+        self.eye_nf = eye
+        self.eye_nz = np.eye(ldp.nz)
+        self.zero_nz = np.zeros(ldp.nz)
+        self.qp_lower = np.full(ldp.m, -INF)
+        self.qp_sense = np.zeros(ldp.m, dtype=np.int32)
+        self.scale = max(1.0, float(np.abs(ldp.E).max(initial=0.0)))
+        self.reference = ReferenceQP(self.eye_nz, ldp.M)
+        # Statistics: feasibility/facet problems solved, and DAQP failures that fell back to an
+        # LP (feasibility) or to the reference QP solver (active set at a parameter).
+        self.n_ldp = 0
+        self.n_fallback = 0
+        self.n_qp_fallback = 0
+
+    # -- the region of one active set -------------------------------------------------------
+
+    def evaluate(self, active: tuple[int, ...], hint: np.ndarray) -> Candidate:
+        """Test ``active``: LICQ, lexicographic optimality, full-dimensionality (one LDP).
+
+        ``hint`` is a parameter near which the region is expected; the interior point returned
+        is the point of the region shrunk by ``lowdim`` closest to it.
+        """
+        ldp, tol = self.ldp, self.tol
+        k = len(active)
+        if k > ldp.nz:
+            return Candidate(active, Status.LICQ_BROKEN)
+        act = np.asarray(active, dtype=np.intp)
+        chol = np.zeros((0, 0))
+        if k:
+            MMA = ldp.MM[np.ix_(act, act)]
+            # Cholesky pivots can stay large on a numerically singular M_A M_A', so test the
+            # smallest singular value of M_A (unit rows) itself.
+            if np.linalg.eigvalsh(MMA)[0] < tol.licq**2:
+                return Candidate(active, Status.LICQ_BROKEN)
+            chol = np.linalg.cholesky(MMA)
+            T = scipy.linalg.cho_solve((chol, True), ldp.E[act])
+            R = ldp.MM[:, act] @ T - ldp.E  # primal residual M_i u - E_i, zero on A
+        else:
+            T = np.zeros((0, ldp.E.shape[1]))
+            R = -ldp.E
+        inactive = np.ones(ldp.m, dtype=bool)
+        inactive[act] = False
+        rows = np.vstack([R[inactive], T])
+        A_raw, b_raw = rows[:, :-1], -rows[:, -1]
+        kinds_raw = np.concatenate([np.full(ldp.m - k, PRIMAL), np.full(k, DUAL)])
+        index_raw = np.concatenate([np.flatnonzero(inactive), act])
+
+        norms = np.linalg.norm(A_raw, axis=1)
+        zero_tol = tol.zero * self.scale
+        vanish = norms <= zero_tol
+        if np.any(b_raw[vanish] < -zero_tol):
+            return Candidate(active, Status.EMPTY)
+        keep = ~vanish
+        A = np.vstack([A_raw[keep] / norms[keep, None], self.fixed_A])
+        b = np.concatenate([b_raw[keep] / norms[keep], self.fixed_b])
+        # Cheap rejection before the LDP: a row that no point of the box satisfies with margin.
+        if np.any(np.abs(A).sum(axis=1) < tol.lowdim - b):
+            return Candidate(active, Status.EMPTY)
+        t0 = self._feasible_point(A, b - tol.lowdim, hint)
+        if t0 is None:
+            return Candidate(active, Status.EMPTY)
+
+        weak = np.flatnonzero(vanish & (np.abs(b_raw) <= zero_tol))
+        if weak.size:
+            wrong = [
+                i
+                for i in weak
+                if not _lex_positive(self._eps_coefficients(kinds_raw[i], index_raw[i], act, chol))
+            ]
+            if wrong:
+                return Candidate(
+                    active,
+                    Status.LEX_REJECTED,
+                    weak_add=tuple(int(index_raw[i]) for i in wrong if kinds_raw[i] == PRIMAL),
+                    weak_drop=tuple(int(index_raw[i]) for i in wrong if kinds_raw[i] == DUAL),
+                )
+        law = ldp.LM[:, act] @ T + ldp.K0
+        return Candidate(
+            active,
+            Status.REGION,
+            A=A,
+            b=b,
+            kinds=np.concatenate([kinds_raw[keep], self.fixed_kinds]),
+            index=np.concatenate([index_raw[keep], self.fixed_index]),
+            law=law,
+            t0=t0,
+        )
+
+    def _eps_coefficients(
+        self, kind: int, index: int, act: np.ndarray, chol: np.ndarray
+    ) -> dict[int, float]:
+        """Coefficients of ``eps^(j+1)`` in the slack of a vanishing row (LDP row j -> coef)."""
+        if kind == PRIMAL:
+            # slack_i = E_i - MM_iA (MM_AA)^-1 E_A, perturbed in E_i and E_A
+            y = scipy.linalg.cho_solve((chol, True), self.ldp.MM[act, index])
+            coef = {int(j): -float(v) for j, v in zip(act, y, strict=True)}
+            coef[int(index)] = 1.0
+            return coef
+        # lambda_j = -[(MM_AA)^-1 E_A]_j
+        pos = int(np.flatnonzero(act == index)[0])
+        e = np.zeros(act.size)
+        e[pos] = 1.0
+        row = scipy.linalg.cho_solve((chol, True), e)
+        return {int(j): -float(v) for j, v in zip(act, row, strict=True)}
+
+    def _feasible_point(
+        self, A: np.ndarray, b: np.ndarray, target: np.ndarray
+    ) -> np.ndarray | None:
+        """The point of ``{A t <= b}`` closest to ``target``, or None if it is empty (one LDP)."""
+        return self._closest(target, A, b, np.full(b.size, -INF))
+
+    def _closest(
+        self, target: np.ndarray, A: np.ndarray, upper: np.ndarray, lower: np.ndarray
+    ) -> np.ndarray | None:
+        """A point of ``{lower <= A t <= upper}`` (the closest to ``target``), None if empty.
+
+        DAQP's answer is checked, not trusted: on nearly empty, badly conditioned sets it can
+        report optimality at a point that violates a row by O(1), or cycle. Then the set is
+        decided by an LP instead (counted in ``n_fallback``).
+        """
+        self.n_ldp += 1
+        x, _, flag, _ = daqp.solve(
+            self.eye_nf,
+            -target,
+            A,
+            upper,
+            lower,
+            np.zeros(upper.size, dtype=np.int32),
+            primal_tol=self.tol.daqp,
+        )
+        if flag == _DAQP_INFEASIBLE:
+            return None
+        if flag in _DAQP_OK:
+            x = np.asarray(x)
+            if _violation(A, upper, lower, x) <= self.tol.feasible:
+                return x
+        self.n_fallback += 1
+        return self._lp_point(A, upper, lower)
+
+    def _lp_point(self, A: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray | None:
+        """A point of ``{lower <= A t <= upper}`` from the LP ``min s  s.t.  violation <= s``
+        (HiGHS dual simplex), or None if its least violation exceeds ``feasible``."""
+        has_lower = lower > -INF
+        has_upper = upper < INF
+        rows = np.vstack([A[has_upper], -A[has_lower]])
+        rhs = np.concatenate([upper[has_upper], -lower[has_lower]])
+        res = scipy.optimize.linprog(
+            np.r_[np.zeros(A.shape[1]), 1.0],
+            A_ub=np.hstack([rows, -np.ones((rows.shape[0], 1))]),
+            b_ub=rhs,
+            bounds=[(-1.0, 1.0)] * A.shape[1] + [(0.0, None)],
+            method="highs-ds",
+            options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
+        )
+        if res.status != 0:
+            raise RuntimeError(f"HiGHS failed on a feasibility LP: {res.message}")
+        x = np.asarray(res.x[:-1])
+        return x if _violation(A, upper, lower, x) <= self.tol.feasible else None
+
+    # -- minimal representation and facet witnesses ----------------------------------------
+
+    def facets(self, cand: Candidate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Minimal H-representation of a REGION candidate and a witness beyond each facet.
+
+        Returns the facet row indices (into ``cand.A``), per facet a point in the box just beyond
+        it (NaN for box facets), and a central interior point. Rows that cannot bind anywhere in
+        the box are dropped without an LDP; every other row gets one feasibility LDP "is there a
+        point of the region without this row that violates it by ``facet``?", tested in order
+        and removed as soon as found redundant (so duplicated rows keep exactly one copy).
+        """
+        tol = self.tol
+        A, b, kinds = cand.A, cand.b, cand.kinds
+        is_box = kinds == BOX
+        can_bind = is_box | (np.abs(A).sum(axis=1) > b)
+        t0 = self._center(cand.t0, A, b)
+        upper = np.where(can_bind, b, INF)
+        lower = np.full(b.size, -INF)
+        facet_rows: list[int] = []
+        witnesses: list[np.ndarray] = []
+        nan = np.full(A.shape[1], np.nan)
+        for r in np.flatnonzero(can_bind):
+            upper[r], lower[r] = INF, b[r] + tol.facet
+            x = self._closest(t0, A, upper, lower)
+            lower[r] = -INF
+            if x is not None:
+                upper[r] = b[r]
+                facet_rows.append(int(r))
+                if is_box[r]:
+                    witnesses.append(nan)
+                else:
+                    witnesses.append(np.clip(x + tol.witness * A[r], -1.0, 1.0))
+        rows = np.asarray(facet_rows, dtype=np.intp)
+        wit = np.array(witnesses) if witnesses else np.zeros((0, A.shape[1]))
+        return rows, wit, t0
+
+    def _center(self, t: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Move ``t`` towards the middle of the region by chord midpoints along the axes.
+
+        A central point makes the facet witnesses (closest points beyond each facet) fall in
+        the middle of their facets rather than on ridges.
+        """
+        t = t.copy()
+        for _ in range(2):
+            for j in range(t.size):
+                col = A[:, j]
+                slack = b - A @ t
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    steps = slack / np.abs(col)
+                up = np.min(steps[col > 0], initial=INF)
+                down = np.min(steps[col < 0], initial=INF)
+                t[j] += 0.5 * (up - down)
+        return t
+
+    # -- the QP at one parameter -------------------------------------------------------------
+
+    def active_set_at(self, t: np.ndarray) -> tuple[int, ...] | None:
+        """The optimal active set (positive multipliers) of the LDP at ``t``, None if infeasible.
+
+        A DAQP failure is not read as infeasibility (that could hide a hole): the QP is solved
+        again by :class:`~tiltgen.mpqp.ReferenceQP` (counted in ``n_qp_fallback``).
+        """
+        if not self.ldp.params_ok(t, 1e-9):
+            return None
+        if self.ldp.m == 0:
+            return ()
+        rhs = self.ldp.rhs(t)
+        _, _, flag, info = daqp.solve(
+            self.eye_nz, self.zero_nz, self.ldp.M, rhs, self.qp_lower, self.qp_sense
+        )
+        if flag == _DAQP_INFEASIBLE:
+            return None
+        if flag in _DAQP_OK:
+            return tuple(int(i) for i in np.flatnonzero(np.asarray(info["lam"]) > 0))
+        self.n_qp_fallback += 1
+        sol = self.reference.solve(self.zero_nz, rhs)
+        if sol is None:
+            return None
+        if not sol.exact:
+            raise RuntimeError("neither DAQP nor the reference solver solved an LDP exactly")
+        return sol.active
+
+
+def _violation(A: np.ndarray, upper: np.ndarray, lower: np.ndarray, x: np.ndarray) -> float:
+    """Largest violation of ``lower <= A x <= upper`` at ``x``."""
+    Ax = A @ x
+    return float(max(np.max(Ax - upper, initial=0.0), np.max(lower - Ax, initial=0.0)))
+
+
+def _lex_positive(coef: dict[int, float], tol: float = 1e-9) -> bool:
+    """Whether ``sum_j coef[j] eps^(j+1)`` is positive for all small enough ``eps > 0``."""
+    for j in sorted(coef):
+        if abs(coef[j]) > tol:
+            return coef[j] > 0
+    return True
