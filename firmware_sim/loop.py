@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -74,6 +75,7 @@ class TrackingController:
 
     ``law(x_a, t)`` returns u_tilde. The integral states follow the Euler rule of eq. (6):
     x_a(k) carries the integrals up to k - 1, then they advance by T times the current error.
+    ``law_seconds`` records the wall time of every law call.
     """
 
     def __init__(
@@ -83,10 +85,14 @@ class TrackingController:
         self.law = law
         self.period = period
         self.integral = np.zeros(len(TRACKED))
+        self.law_seconds: list[float] = []
 
     def __call__(self, t: float, x_s: np.ndarray) -> np.ndarray:
         x_sr, u_r = self.reference(t)
         error = x_s - x_sr
         x_a = np.concatenate((error, self.integral))
         self.integral = self.integral + self.period * error[list(TRACKED)]
-        return u_r + self.law(x_a, t)
+        start = time.perf_counter()
+        u_tilde = self.law(x_a, t)
+        self.law_seconds.append(time.perf_counter() - start)
+        return u_r + u_tilde

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_sim.demo import fly, online_mpc
+from firmware_sim.experiments import fly, online_mpc
 from firmware_sim.online_mpc import Status
 from tiltgen.error_model import NA
 from tiltgen.mpqp import solve_qp

@@ -122,7 +122,7 @@ def demo(
     config_path: Path | None, preset: str, cases: str, controllers: str, duration: float | None
 ) -> None:
     """Fly the MPC on the nonlinear tiltrotor along the reference and print the paper's tables."""
-    from firmware_sim.demo import CASES, CONTROLLERS, fly, format_report
+    from firmware_sim.experiments import CASES, CONTROLLERS, fly, format_report
     from tiltgen.pipeline import design
 
     names = [c.strip() for c in controllers.split(",")]

@@ -74,7 +74,8 @@ class TiltrotorModel:
     """Compiled CasADi Functions of eq. (1); all accept numpy arrays.
 
     ``M(q)``, ``C(q, dq)``, ``G(q)``, ``B(q)`` are at the nominal mass; ``M_p(q, p)``,
-    ``C_p(q, dq, p)`` and ``G_p(q, p)`` take the parameter vector. ``f(x_s, u, p)`` is the state
+    ``C_p(q, dq, p)`` and ``G_p(q, p)`` take the parameter vector; ``load_position(q)`` is the
+    load's centre of mass in the inertial frame. ``f(x_s, u, p)`` is the state
     derivative, ``energy(x_s, p)`` the mechanical energy K + P, ``lagrangian(q, dq, p)`` K - P.
     """
 
@@ -89,6 +90,7 @@ class TiltrotorModel:
     f: ca.Function
     energy: ca.Function
     lagrangian: ca.Function
+    load_position: ca.Function
     Psi: np.ndarray
 
 
@@ -196,5 +198,6 @@ def build_model(params: VehicleParams) -> TiltrotorModel:
         f=ca.Function("f", [x_s, u, p], [ca.vertcat(dq, q_ddot)], ["x_s", "u", "p"], ["dx_s"]),
         energy=ca.Function("energy", [x_s, p], [K + P], ["x_s", "p"], ["E"]),
         lagrangian=ca.Function("lagrangian", [q, dq, p], [K - P], ["q", "dq", "p"], ["L"]),
+        load_position=ca.Function("load_position", [q], [bodies[3][1]], ["q"], ["r"]),
         Psi=Psi,
     )

@@ -15,7 +15,7 @@ import numpy as np
 
 from firmware_sim.loop import TrackingController, Trajectory, simulate
 from firmware_sim.metrics import FlightMetrics, flight_metrics
-from firmware_sim.online_mpc import OnlineMPC, Status
+from firmware_sim.online_mpc import OnlineMPC
 from firmware_sim.plant import build_plant
 from tiltgen.error_model import ltv_model
 from tiltgen.model import NQ, Q_NAMES, U_NAMES
@@ -40,13 +40,20 @@ CONTROLLERS: dict[str, Callable[[Design], OnlineMPC]] = {
 
 @dataclass(frozen=True)
 class Run:
-    """One flight: controller, case, trajectory, metrics, per-step status counts, wall time."""
+    """One flight and its per-step controller log.
+
+    ``status[k]`` is the controller's status at step k (0 or a region index >= 0 when it found a
+    solution, negative otherwise: see ``firmware_sim.online_mpc.Status``), ``region[k]`` the
+    explicit MPC's region (-1 for the online MPC), ``law_seconds[k]`` the wall time of the call.
+    """
 
     controller: str
     case: str
     trajectory: Trajectory
     metrics: FlightMetrics
-    status_counts: dict[str, int]
+    status: np.ndarray
+    region: np.ndarray
+    law_seconds: np.ndarray
     wall_seconds: float
 
     @property
@@ -66,8 +73,18 @@ def fly(design: Design, controller: str, case: str, duration: float | None = Non
     trajectory = simulate(plant, tracking, x0, seconds, CASES[case], config.simulation.disturbances)
     wall = time.perf_counter() - start
     x_sr, _ = design.reference(trajectory.t)
-    counts = {s.name: law.status.count(s) for s in Status if s in law.status}
-    return Run(controller, case, trajectory, flight_metrics(trajectory, x_sr), counts, wall)
+    status = np.array(law.status, dtype=int)
+    region = np.array(getattr(law, "region", [-1] * len(status)), dtype=int)
+    return Run(
+        controller,
+        case,
+        trajectory,
+        flight_metrics(trajectory, x_sr),
+        status,
+        region,
+        np.array(tracking.law_seconds),
+        wall,
+    )
 
 
 def format_report(runs: list[Run]) -> str:
@@ -83,9 +100,7 @@ def format_report(runs: list[Run]) -> str:
         "max position error (m)": lambda r: r.metrics.max_position_error,
         "position error, last 5 s (m)": lambda r: r.metrics.final_position_error,
         "max load angle abs(gamma) (rad)": lambda r: r.metrics.max_load_angle,
-        "steps without a QP solution": lambda r: sum(
-            n for s, n in r.status_counts.items() if s != Status.SOLVED.name
-        ),
+        "steps without a solution": lambda r: int(np.sum(r.status < 0)),
         "wall time (s)": lambda r: r.wall_seconds,
     }
     return "\n\n".join(
