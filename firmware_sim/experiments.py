@@ -18,7 +18,7 @@ from firmware_sim.metrics import FlightMetrics, flight_metrics
 from firmware_sim.online_mpc import OnlineMPC
 from firmware_sim.plant import build_plant
 from tiltgen.error_model import ltv_model
-from tiltgen.model import NQ, Q_NAMES, U_NAMES
+from tiltgen.model import NQ
 from tiltgen.pipeline import Design
 
 CASES = {"nominal": 1.0, "heavy": 1.3, "light": 0.7}
@@ -84,29 +84,4 @@ def fly(design: Design, controller: str, case: str, duration: float | None = Non
         region,
         np.array(tracking.law_seconds),
         wall,
-    )
-
-
-def format_report(runs: list[Run]) -> str:
-    """Markdown tables: MSE per output, total variation per input, and a flight summary."""
-
-    def table(title: str, names: tuple[str, ...], value: Callable[[Run, str], float]) -> str:
-        head = f"| {title} | " + " | ".join(r.label for r in runs) + " |"
-        rule = "|---|" + "---|" * len(runs)
-        rows = [f"| {n} | " + " | ".join(f"{value(r, n):.4g}" for r in runs) + " |" for n in names]
-        return "\n".join([head, rule, *rows])
-
-    summary = {
-        "max position error (m)": lambda r: r.metrics.max_position_error,
-        "position error, last 5 s (m)": lambda r: r.metrics.final_position_error,
-        "max load angle abs(gamma) (rad)": lambda r: r.metrics.max_load_angle,
-        "steps without a solution": lambda r: int(np.sum(r.status < 0)),
-        "wall time (s)": lambda r: r.wall_seconds,
-    }
-    return "\n\n".join(
-        [
-            table("MSE", Q_NAMES, lambda r, n: r.metrics.mse[n]),
-            table("total variation", U_NAMES, lambda r, n: r.metrics.total_variation[n]),
-            table("flight", tuple(summary), lambda r, n: summary[n](r)),
-        ]
     )

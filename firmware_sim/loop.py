@@ -24,11 +24,13 @@ class Controller(Protocol):
 
 @dataclass(frozen=True)
 class Trajectory:
-    """A simulated flight: ``x[k]`` at ``t[k]``; ``u[k]`` (saturated) held over [t[k], t[k+1])."""
+    """A simulated flight: ``x[k]`` at ``t[k]``; ``u[k]`` (saturated) held over [t[k], t[k+1]);
+    ``u_cmd[k]`` is what the controller commanded before the actuators saturated it."""
 
     t: np.ndarray  # (n + 1,)
     x: np.ndarray  # (n + 1, 20)
     u: np.ndarray  # (n, 4)
+    u_cmd: np.ndarray  # (n, 4)
 
     @property
     def diverged(self) -> bool:
@@ -60,14 +62,16 @@ def simulate(
     t = np.arange(n + 1) * plant.period
     x = np.full((n + 1, x0.size), np.nan)
     u = np.full((n, plant.u_min.size), np.nan)
+    u_cmd = u.copy()
     x[0] = x0
     for k in range(n):
-        u[k] = plant.saturate(np.asarray(controller(t[k], x[k]), dtype=float))
+        u_cmd[k] = controller(t[k], x[k])
+        u[k] = plant.saturate(u_cmd[k])
         p = p_nominal(mass_scale, disturbance_force(disturbances, t[k]))
         x[k + 1] = plant.step(x[k], u[k], p)
         if not np.all(np.isfinite(x[k + 1])):
             break
-    return Trajectory(t=t, x=x, u=u)
+    return Trajectory(t=t, x=x, u=u, u_cmd=u_cmd)
 
 
 class TrackingController:

@@ -17,7 +17,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-from firmware_sim.experiments import Run
+from firmware_sim.experiments import CASES, Run
 from tiltgen.artifacts import atomic_open
 from tiltgen.model import NQ, Q_NAMES, U_NAMES
 from tiltgen.pipeline import Design
@@ -71,8 +71,10 @@ def case_color(case: str, index: int) -> str:
 def flight_series(design: Design, run: Run, index: int) -> Series:
     """The plotted data of ``run``, the ``index``-th flight of its figure."""
     q = run.trajectory.x[:, :NQ]
+    scale = CASES.get(run.case)
+    label = run.case if scale is None else f"{run.case} (mass x{scale:g})"
     color = case_color(run.case, index)
-    return Series(run.case, color, run.trajectory.t, q, run.trajectory.u, load_positions(design, q))
+    return Series(label, color, run.trajectory.t, q, run.trajectory.u, load_positions(design, q))
 
 
 def reference_series(design: Design, t: np.ndarray) -> Series:
@@ -82,11 +84,6 @@ def reference_series(design: Design, t: np.ndarray) -> Series:
     return Series(
         "reference", REFERENCE_STYLE["color"], t, q_r, u_r[:-1], load_positions(design, q_r)
     )
-
-
-def step_plot(ax: Axes, t: np.ndarray, u: np.ndarray, **style: object) -> None:
-    """Draw ``u[k]`` held over [t[k], t[k+1]) as a zero-order hold."""
-    ax.stairs(u, t, baseline=None, **style)
 
 
 def time_grid(
@@ -130,13 +127,13 @@ def draw_configuration(offset: int) -> Callable[[Axes, Series, int, dict], None]
 
 
 def draw_input(ax: Axes, s: Series, j: int, style: dict) -> None:
-    """A ``time_grid`` drawer of input column ``j`` as a zero-order hold."""
-    step_plot(ax, s.t, s.u[:, j], **style)
+    """A ``time_grid`` drawer of input column ``j``: ``u[k]`` held over [t[k], t[k+1])."""
+    ax.stairs(s.u[:, j], s.t, baseline=None, **style)
 
 
 def trajectory_figure(controller: str, flights: Sequence[Series], reference: Series) -> Figure:
     """Figure 3: UAV (solid) and load (dotted) paths in 3-D against the reference (dashed)."""
-    fig = Figure(figsize=(9, 7), dpi=DPI, layout="constrained")
+    fig = Figure(figsize=(9, 8), dpi=DPI, layout="constrained")
     ax = fig.add_subplot(projection="3d")
     for s in flights:
         ax.plot(*s.q[:, :3].T, color=s.color, linewidth=1.0, label=f"UAV, {s.label}")
@@ -147,7 +144,9 @@ def trajectory_figure(controller: str, flights: Sequence[Series], reference: Ser
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
     ax.set_title(f"{controller}: UAV and load trajectories")
-    fig.legend(loc="outside right center")
+    # Zoomed out a little so the z label stays inside the figure; one legend column per case.
+    ax.set_box_aspect(None, zoom=0.92)
+    fig.legend(loc="outside lower center", ncols=len(flights) + 1)
     return fig
 
 

@@ -47,7 +47,7 @@ def test_config_prints_hash_of_preset():
 def test_demo_flies_a_short_nominal_case():
     result = run("demo", "--case", "nominal", "--duration", "3")
     assert result.exit_code == 0, result.output
-    assert "| MSE | mpc/nominal |" in result.output
+    assert "| output | mpc nominal |" in result.output
     mse_x = float(re.search(r"^\| x \| (\S+) \|", result.output, re.M).group(1))
     assert mse_x < 0.01
     assert run("demo", "--duration", "-1").exit_code == 2

@@ -101,28 +101,30 @@ def equilibrium(
     click.echo(f"residual ||f||_inf = {eq.residual:.2e}")
 
 
-@main.command()
-@config_options
-@click.option(
-    "--case",
-    "cases",
-    type=click.Choice(["nominal", "heavy", "light", "all"]),
-    default="all",
-    show_default=True,
-)
-@click.option(
-    "--controller",
-    "controllers",
-    default="mpc",
-    show_default=True,
-    help="Comma-separated: mpc (online, nominal model), mpc-ltv (online, LTV model).",
-)
-@click.option("--duration", type=float, help="Seconds of flight (default: from the configuration).")
-def demo(
-    config_path: Path | None, preset: str, cases: str, controllers: str, duration: float | None
-) -> None:
-    """Fly the MPC on the nonlinear tiltrotor along the reference and print the paper's tables."""
-    from firmware_sim.experiments import CASES, CONTROLLERS, fly, format_report
+def flight_options(fn: Callable) -> Callable:
+    """--case, --controller and --duration of the closed-loop commands."""
+    fn = click.option(
+        "--duration", type=float, help="Seconds of flight (default: from the configuration)."
+    )(fn)
+    fn = click.option(
+        "--controller",
+        "controllers",
+        default="mpc",
+        show_default=True,
+        help="Comma-separated: mpc (online, nominal model), mpc-ltv (online, LTV model).",
+    )(fn)
+    return click.option(
+        "--case",
+        "cases",
+        type=click.Choice(["nominal", "heavy", "light", "all"]),
+        default="all",
+        show_default=True,
+    )(fn)
+
+
+def _fly_all(config: Config, cases: str, controllers: str, duration: float | None) -> tuple:
+    """Design, then fly every (controller, case); returns (design, runs)."""
+    from firmware_sim.experiments import CASES, CONTROLLERS, fly
     from tiltgen.pipeline import design
 
     names = [c.strip() for c in controllers.split(",")]
@@ -131,7 +133,6 @@ def demo(
         raise click.BadParameter(f"unknown controller {unknown[0]!r}", param_hint="--controller")
     if duration is not None and not (np.isfinite(duration) and duration > 0):
         raise click.BadParameter("must be a positive number of seconds", param_hint="--duration")
-    config = load_config(config_path, preset)
     selected = tuple(CASES) if cases == "all" else (cases,)
     seconds = config.simulation.duration if duration is None else duration
     click.echo(f"tiltgen {__version__}: configuration {config.name} ({config.hash})")
@@ -140,8 +141,39 @@ def demo(
         f"{len(config.simulation.disturbances)} disturbances; cases: {', '.join(selected)}\n"
     )
     d = design(config)
-    runs = [fly(d, c, case, duration) for c in names for case in selected]
-    click.echo(format_report(runs))
+    return d, [fly(d, c, case, duration) for c in names for case in selected]
+
+
+@main.command()
+@config_options
+@flight_options
+def demo(
+    config_path: Path | None, preset: str, cases: str, controllers: str, duration: float | None
+) -> None:
+    """Fly the MPC on the nonlinear tiltrotor along the reference and print the paper's tables."""
+    from firmware_sim.report import metrics_document, results_markdown
+
+    d, runs = _fly_all(load_config(config_path, preset), cases, controllers, duration)
+    click.echo(results_markdown(metrics_document(runs, d)))
+
+
+@main.command()
+@config_options
+@flight_options
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+def sim(
+    config_path: Path | None,
+    preset: str,
+    cases: str,
+    controllers: str,
+    duration: float | None,
+    out: Path,
+) -> None:
+    """Software-in-the-loop flights: OUT/metrics.json, OUT/report.md and the figures."""
+    from firmware_sim.report import write_results
+
+    d, runs = _fly_all(load_config(config_path, preset), cases, controllers, duration)
+    click.echo(str(write_results(runs, d, out)))
 
 
 def _design_mpqp(config: Config) -> MPQP:
