@@ -12,11 +12,13 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +94,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per PPOPT run")
     parser.add_argument("--problems", nargs="*", default=list(PROBLEMS), choices=list(PROBLEMS))
     parser.add_argument("--verify-samples", type=int, default=5000)
+    parser.add_argument(
+        "--mpqp-file",
+        action="append",
+        default=[p for p in os.environ.get("TILTGEN_BENCH_MPQP", "").split(os.pathsep) if p],
+        help="also an mp-QP file (repeatable; default: $TILTGEN_BENCH_MPQP, ':'-separated)",
+    )
     parser.add_argument("--ppopt-child", nargs=2, metavar=("MPQP", "ALGO"), help=argparse.SUPPRESS)
     # Run from ``python -m bench`` (argv None), the command line belongs to the runner.
     args = parser.parse_args([] if argv is None and __name__ != "__main__" else argv)
@@ -104,8 +112,9 @@ def main(argv: list[str] | None = None) -> None:
     print(head)
     print("-" * len(head))
     with tempfile.TemporaryDirectory() as tmp:
-        for name in args.problems:
-            p = PROBLEMS[name]()
+        files = {Path(f).stem: partial(load_mpqp, f) for f in args.mpqp_file}
+        for name, make in [(n, PROBLEMS[n]) for n in args.problems] + list(files.items()):
+            p = make()
             path = Path(tmp) / f"{name}.npz"
             save_mpqp(p, path)
             t0 = time.perf_counter()

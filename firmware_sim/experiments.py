@@ -1,8 +1,10 @@
 """Closed-loop runs of the paper's section 6: the nonlinear tiltrotor flies the reference circle
 under the configured disturbance schedule, for each mass case and each controller.
 
-Controllers: ``mpc`` (online MPC on the nominal model: exactly the QP the explicit solver
-partitions) and ``mpc-ltv`` (online MPC re-linearised along the reference, Andrade et al. 2016).
+Controllers: ``empc`` (the generated C, binary search tree), ``empc-seq`` (the generated C,
+the paper's sequential search), ``mpc`` (online MPC on the nominal model: exactly the QP the
+explicit solver partitions) and ``mpc-ltv`` (online MPC re-linearised along the reference,
+Andrade et al. 2016).
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_sim.build import CController
+from firmware_sim.explicit_mpc import ExplicitMPC
 from firmware_sim.loop import TrackingController, Trajectory, simulate
 from firmware_sim.metrics import FlightMetrics, flight_metrics
 from firmware_sim.online_mpc import OnlineMPC
@@ -32,10 +36,20 @@ def online_mpc(design: Design, variant: str) -> OnlineMPC:
     return OnlineMPC(design.condensed, design.terminal, mpc, design.error_model.B_z, ltv)
 
 
-CONTROLLERS: dict[str, Callable[[Design], OnlineMPC]] = {
-    "mpc": lambda d: online_mpc(d, "mpc"),
-    "mpc-ltv": lambda d: online_mpc(d, "mpc-ltv"),
+CONTROLLERS: dict[str, Callable[[Design, CController | None], OnlineMPC | ExplicitMPC]] = {
+    "empc": lambda d, fw: ExplicitMPC(_needs(fw)),
+    "empc-seq": lambda d, fw: ExplicitMPC(_needs(fw), sequential=True),
+    "mpc": lambda d, fw: online_mpc(d, "mpc"),
+    "mpc-ltv": lambda d, fw: online_mpc(d, "mpc-ltv"),
 }
+EXPLICIT = ("empc", "empc-seq")
+"""The controllers that need compiled firmware."""
+
+
+def _needs(firmware: CController | None) -> CController:
+    if firmware is None:
+        raise ValueError("the explicit MPC needs compiled firmware (build_firmware)")
+    return firmware
 
 
 @dataclass(frozen=True)
@@ -44,7 +58,9 @@ class Run:
 
     ``status[k]`` is the controller's status at step k (0 or a region index >= 0 when it found a
     solution, negative otherwise: see ``firmware_sim.online_mpc.Status``), ``region[k]`` the
-    explicit MPC's region (-1 for the online MPC), ``law_seconds[k]`` the wall time of the call.
+    explicit MPC's region (-1 for the online MPC), ``law_seconds[k]`` the wall time of the call,
+    ``deviation[k]`` the explicit MPC's distance to the online nominal MPC at the same state
+    (NaN where not checked).
     """
 
     controller: str
@@ -55,17 +71,29 @@ class Run:
     region: np.ndarray
     law_seconds: np.ndarray
     wall_seconds: float
+    deviation: np.ndarray
 
     @property
     def label(self) -> str:
         return f"{self.controller}/{self.case}"
 
 
-def fly(design: Design, controller: str, case: str, duration: float | None = None) -> Run:
-    """Fly ``controller`` in ``case`` for ``duration`` s (default: the configured duration)."""
+def fly(
+    design: Design,
+    controller: str,
+    case: str,
+    duration: float | None = None,
+    firmware: CController | None = None,
+    check_exactness: bool = False,
+) -> Run:
+    """Fly ``controller`` in ``case`` for ``duration`` s (default: the configured duration);
+    the explicit controllers call ``firmware``, and with ``check_exactness`` they are refereed
+    at every step by the online nominal MPC."""
     config = design.config
     plant = build_plant(design.model, config.mpc.period, config.simulation.substeps)
-    law = CONTROLLERS[controller](design)
+    law = CONTROLLERS[controller](design, firmware)
+    if check_exactness and isinstance(law, ExplicitMPC):
+        law.referee = online_mpc(design, "mpc")
     tracking = TrackingController(design.reference, law, config.mpc.period)
     x0 = np.concatenate((config.simulation.q0, np.zeros(NQ)))
     seconds = config.simulation.duration if duration is None else duration
@@ -84,4 +112,5 @@ def fly(design: Design, controller: str, case: str, duration: float | None = Non
         region,
         np.array(tracking.law_seconds),
         wall,
+        np.array(getattr(law, "deviation", None) or [np.nan] * len(status)),
     )

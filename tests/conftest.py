@@ -9,8 +9,10 @@ import pytest
 from tiltgen.config import Config, load_config
 from tiltgen.equilibrium import Equilibrium, solve_equilibrium
 from tiltgen.model import TiltrotorModel, build_model
+from tiltgen.partition import Partition
 from tiltgen.pipeline import Design
 from tiltgen.pipeline import design as build_design
+from tiltgen.solver import solve
 
 
 @pytest.fixture(scope="session")
@@ -37,3 +39,9 @@ def hover(model: TiltrotorModel) -> Equilibrium:
 @pytest.fixture(scope="session")
 def design(config: Config) -> Design:
     return build_design(config)
+
+
+@pytest.fixture(scope="session")
+def partition(design: Design) -> Partition:
+    """The explicit solution of the default configuration's mp-QP (about 20 s)."""
+    return solve(design.mpqp(), progress=False)

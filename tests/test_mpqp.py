@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import daqp
 import numpy as np
 import pytest
+import scipy.optimize
 
-from tiltgen import examples
-from tiltgen.mpqp import MPQP, MPQPError, load_mpqp, save_mpqp, solve_qp
+from tiltgen import examples, mpqp
+from tiltgen.mpqp import MPQP, MPQPError, ReferenceQP, load_mpqp, save_mpqp, solve_qp
 
 
 def _fields(**changes):
@@ -87,3 +89,44 @@ def test_solve_qp_hand_1d():
 
 def test_solve_qp_infeasible():
     assert solve_qp(examples.infeasible_everywhere(), np.array([0.0])) is None
+
+
+def test_solve_qp_daqp_cycling_falls_back():
+    """DAQP cycles (exitflag -2) at this parameter of the 3-mass chain, where the QP is
+    infeasible: solve_qp answers None instead of raising."""
+    p = examples.oscillating_masses(3, 3)
+    theta = np.random.default_rng(0).uniform(p.theta_lb, p.theta_ub, size=(1667, p.nth))[1666]
+    h = p.w + p.S @ theta
+    lower, sense = np.full(p.nc, -1e30), np.zeros(p.nc, dtype=np.int32)
+    flag = daqp.solve(np.array(p.H), p.F @ theta, np.array(p.G), h, lower, sense)[2]
+    assert flag == -2
+    assert solve_qp(p, theta) is None
+    # infeasible indeed: the least achievable largest violation of G z <= h is positive
+    lp = scipy.optimize.linprog(
+        np.r_[np.zeros(p.nz), 1.0],
+        A_ub=np.hstack([p.G, -np.ones((p.nc, 1))]),
+        b_ub=h,
+        bounds=(None, None),
+    )
+    assert lp.status == 0 and lp.fun > 1e-4
+
+
+def test_solve_qp_daqp_failure_uses_reference(monkeypatch):
+    """A DAQP failure on a feasible QP gives the reference solver's exact solution."""
+    p = examples.oscillating_masses(2, 4)
+    thetas = np.random.default_rng(1).uniform(p.theta_lb, p.theta_ub, size=(20, p.nth))
+    expected = [solve_qp(p, theta) for theta in thetas]
+    monkeypatch.setattr(mpqp.daqp, "solve", lambda *a, **k: (None, None, -2, {}))
+    for theta, want in zip(thetas, expected, strict=True):
+        got = solve_qp(p, theta)
+        assert (got is None) == (want is None)
+        if want is not None:
+            np.testing.assert_allclose(got[0], want[0], atol=1e-9)
+            assert got[1] == want[1]
+
+
+def test_reference_qp_matches_hand_1d():
+    sol = ReferenceQP(np.eye(1), np.array([[1.0], [-1.0]])).solve(np.array([-1.7]), np.ones(2))
+    assert sol is not None and sol.exact and sol.active == (0,)
+    np.testing.assert_allclose(sol.z, [1.0], atol=1e-12)
+    np.testing.assert_allclose(sol.lam, [0.7, 0.0], atol=1e-12)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import daqp
 import numpy as np
 import pytest
 import scipy.optimize
@@ -11,7 +12,7 @@ import scipy.optimize
 from tiltgen import examples
 from tiltgen.mpqp import MPQP, MPQPError, solve_qp
 from tiltgen.partition import Partition, save_partition, verify
-from tiltgen.solver import solve
+from tiltgen.solver import solve, subproblems
 
 
 def _by_active(part: Partition) -> dict[tuple[int, ...], int]:
@@ -198,6 +199,65 @@ def test_parameter_only_constraint():
     assert part.n_regions == 2
     assert part.locate(np.array([1.5])) == -1
     assert verify(part, p, samples=500).passed
+
+
+class _FaultyDAQP:
+    """DAQP with the failures met on the tiltrotor's mp-QP, injected deterministically: every
+    ``period``-th call cycles (exitflag -2) and the one half a period later reports optimality at a
+    point off by 0.5 (what DAQP did on nearly empty, badly conditioned regions)."""
+
+    def __init__(self, period: int) -> None:
+        self.period = period
+        self.calls = 0
+
+    def solve(self, *args, **kwargs):
+        self.calls += 1
+        x, fval, flag, info = daqp.solve(*args, **kwargs)
+        if self.calls % self.period == 0:
+            return x, fval, -2, info
+        if self.calls % self.period == self.period // 2 and flag == 1:
+            return np.asarray(x) + 0.5, fval, 1, info
+        return x, fval, flag, info
+
+
+def _assert_well_formed(part: Partition) -> None:
+    """Every region has enough rows to be bounded, its interior point strictly inside and lies
+    in the box (an LP per coordinate and direction)."""
+    nth = part.theta_lb.size
+    for i in range(part.n_regions):
+        A, b = part.region(i)
+        assert A.shape[0] >= nth + 1, (i, A.shape)
+        assert np.all(A @ part.interior_points[i] < b), i
+        for j in range(nth):
+            for sign in (1.0, -1.0):
+                res = scipy.optimize.linprog(
+                    -sign * np.eye(nth)[j], A_ub=A, b_ub=b, bounds=(None, None)
+                )
+                assert res.status == 0, (i, j, res.message)
+                assert part.theta_lb[j] - 1e-9 <= res.x[j] <= part.theta_ub[j] + 1e-9
+
+
+def test_near_parameter_rows():
+    """Parameter-only rows and rows with a tiny z part, all rows unit norm (the tiltrotor's
+    structure): regions well formed, partition verified."""
+    p = examples.near_parameter_rows()
+    part = solve(p, progress=False)
+    _assert_well_formed(part)
+    report = verify(part, p, samples=3000)
+    assert report.passed and report.max_abs_error < 1e-9, report
+
+
+def test_daqp_failures_fall_back(monkeypatch):
+    """Regression (tiltrotor: regions without rows, overlaps everywhere): DAQP answers that are
+    wrong or failed are detected and re-solved, never read as "redundant" or "infeasible"."""
+    p = examples.near_parameter_rows()
+    reference = solve(p, progress=False)
+    monkeypatch.setattr(subproblems, "daqp", _FaultyDAQP(period=7))
+    part = solve(p, progress=False)
+    assert part.meta["ldp_fallbacks"] > 0 and part.meta["qp_fallbacks"] > 0
+    _assert_well_formed(part)
+    assert verify(part, p, samples=3000).passed
+    assert set(_by_active(part)) == set(_by_active(reference))
 
 
 def _assert_no_full_dimensional_overlap(part: Partition) -> None:

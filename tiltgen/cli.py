@@ -17,6 +17,7 @@ import click
 import numpy as np
 
 from tiltgen import __version__
+from tiltgen.codegen import CodegenError
 from tiltgen.config import PRESETS, Config, ConfigError, load_config
 from tiltgen.equilibrium import EquilibriumError, solve_equilibrium
 from tiltgen.error_model import StabilizabilityError
@@ -30,6 +31,7 @@ INPUT_ERRORS: tuple[type[Exception], ...] = (
     StabilizabilityError,
     TerminalCostError,
     MPQPError,
+    CodegenError,
 )
 """Exceptions that mean bad input: one line on stderr and exit code 2."""
 
@@ -102,7 +104,7 @@ def equilibrium(
 
 
 def flight_options(fn: Callable) -> Callable:
-    """--case, --controller and --duration of the closed-loop commands."""
+    """--case, --controller, --partition and --duration of the closed-loop commands."""
     fn = click.option(
         "--duration", type=float, help="Seconds of flight (default: from the configuration)."
     )(fn)
@@ -111,7 +113,14 @@ def flight_options(fn: Callable) -> Callable:
         "controllers",
         default="mpc",
         show_default=True,
-        help="Comma-separated: mpc (online, nominal model), mpc-ltv (online, LTV model).",
+        help="Comma-separated: empc (generated C, search tree), empc-seq (generated C, "
+        "sequential search), mpc (online, nominal model), mpc-ltv (online, LTV model).",
+    )(fn)
+    fn = click.option(
+        "--partition",
+        "partition_dir",
+        type=click.Path(file_okay=False, exists=True, path_type=Path),
+        help="A synth output for the explicit controllers (default: synthesise it now).",
     )(fn)
     return click.option(
         "--case",
@@ -122,10 +131,21 @@ def flight_options(fn: Callable) -> Callable:
     )(fn)
 
 
-def _fly_all(config: Config, cases: str, controllers: str, duration: float | None) -> tuple:
-    """Design, then fly every (controller, case); returns (design, runs)."""
-    from firmware_sim.experiments import CASES, CONTROLLERS, fly
+def _fly_all(
+    config: Config,
+    cases: str,
+    controllers: str,
+    duration: float | None,
+    partition_dir: Path | None,
+    work_dir: Path,
+) -> tuple:
+    """Design, build the firmware if an explicit controller is asked for, then fly every
+    (controller, case); returns (design, runs)."""
+    from firmware_sim.experiments import CASES, CONTROLLERS, EXPLICIT, fly
+    from firmware_sim.explicit_mpc import build_firmware
+    from tiltgen.partition import load_partition
     from tiltgen.pipeline import design
+    from tiltgen.solver import solve
 
     names = [c.strip() for c in controllers.split(",")]
     unknown = [c for c in names if c not in CONTROLLERS]
@@ -136,25 +156,56 @@ def _fly_all(config: Config, cases: str, controllers: str, duration: float | Non
     selected = tuple(CASES) if cases == "all" else (cases,)
     seconds = config.simulation.duration if duration is None else duration
     click.echo(f"tiltgen {__version__}: configuration {config.name} ({config.hash})")
+    d = design(config)
+    firmware = None
+    if any(c in EXPLICIT for c in names):
+        if partition_dir is not None:
+            partition = load_partition(partition_dir)
+            if partition.meta.get("config_hash") != config.hash:
+                raise MPQPError(f"{partition_dir}: partition was made for another configuration")
+        else:
+            partition = solve(d.mpqp())
+            click.echo(f"synth: {partition.n_regions} regions in {_seconds(partition):.1f} s")
+        firmware = build_firmware(d, partition, work_dir / "firmware")
+        click.echo(f"emit-c + cffi build: {work_dir / 'firmware'}")
     click.echo(
         f"{seconds:g} s along the circle from q0 = {list(config.simulation.q0)} with "
         f"{len(config.simulation.disturbances)} disturbances; cases: {', '.join(selected)}\n"
     )
-    d = design(config)
-    return d, [fly(d, c, case, duration) for c in names for case in selected]
+    runs = [fly(d, c, case, duration, firmware) for c in names for case in selected]
+    return d, runs
+
+
+def _seconds(partition: Any) -> float:
+    return float(partition.meta.get("seconds_total", float("nan")))
 
 
 @main.command()
 @config_options
 @flight_options
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("out/demo"),
+    show_default=True,
+    help="Where the results, figures and firmware build go.",
+)
 def demo(
-    config_path: Path | None, preset: str, cases: str, controllers: str, duration: float | None
+    config_path: Path | None,
+    preset: str,
+    cases: str,
+    controllers: str,
+    partition_dir: Path | None,
+    duration: float | None,
+    out: Path,
 ) -> None:
-    """Fly the MPC on the nonlinear tiltrotor along the reference and print the paper's tables."""
-    from firmware_sim.report import metrics_document, results_markdown
+    """The whole chain: design, synth, emit-c, build, fly the cases, print the paper's tables."""
+    from firmware_sim.report import metrics_document, results_markdown, write_results
 
-    d, runs = _fly_all(load_config(config_path, preset), cases, controllers, duration)
+    config = load_config(config_path, preset)
+    d, runs = _fly_all(config, cases, controllers, duration, partition_dir, out)
     click.echo(results_markdown(metrics_document(runs, d)))
+    click.echo(f"results: {write_results(runs, d, out)}")
 
 
 @main.command()
@@ -166,13 +217,15 @@ def sim(
     preset: str,
     cases: str,
     controllers: str,
+    partition_dir: Path | None,
     duration: float | None,
     out: Path,
 ) -> None:
     """Software-in-the-loop flights: OUT/metrics.json, OUT/report.md and the figures."""
     from firmware_sim.report import write_results
 
-    d, runs = _fly_all(load_config(config_path, preset), cases, controllers, duration)
+    config = load_config(config_path, preset)
+    d, runs = _fly_all(config, cases, controllers, duration, partition_dir, out)
     click.echo(str(write_results(runs, d, out)))
 
 
@@ -238,3 +291,46 @@ def verify_cmd(directory: Path, samples: int, seed: int, tol: float) -> None:
         click.echo(f"{name:>28}: {value}")
     if not report.passed:
         raise SystemExit(1)
+
+
+@main.command("emit-c")
+@click.argument("directory", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("--real", type=click.Choice(["float", "double"]), default="float", show_default=True)
+@click.option("--prefix", default="empc", show_default=True, help="C identifier prefix.")
+@click.option(
+    "--search", type=click.Choice(["bst", "sequential", "both"]), default="both", show_default=True
+)
+def emit_c_cmd(directory: Path, out: Path, real: str, prefix: str, search: str) -> None:
+    """Emit a partition (a synth output) as C: <prefix>.h, <prefix>.c, <prefix>_data.c."""
+    from tiltgen.codegen import emit_c
+    from tiltgen.partition import load_partition
+
+    partition = load_partition(directory)
+    mpqp_file = directory / MPQP_FILE
+    meta = load_mpqp(mpqp_file).meta if mpqp_file.exists() else {}
+    bounds = None
+    if "u_tilde_min" in meta:
+        bounds = (np.array(meta["u_tilde_min"]), np.array(meta["u_tilde_max"]))
+    report = emit_c(
+        partition,
+        out,
+        real=real,
+        prefix=prefix,
+        search=search,
+        nu=meta.get("nu"),
+        u_bounds=bounds,
+        config_hash=meta.get("config_hash"),
+    )
+    for path in report.files:
+        click.echo(str(path))
+    click.echo(
+        f"{report.n_regions} regions, {report.n_laws} unique laws, {report.n_rows} rows; tables "
+        f"{report.table_bytes} bytes ({real}) against {report.paper_bytes} bytes in the paper's "
+        f"layout ({report.paper_bytes / report.table_bytes:.0f}x)"
+    )
+    if report.tree_depth_max is not None:
+        click.echo(
+            f"search tree: depth max {report.tree_depth_max}, mean {report.tree_depth_mean:.1f}, "
+            f"{report.tree_leaves} leaves, built in {report.tree_build_seconds:.1f} s"
+        )

@@ -59,6 +59,9 @@ class CondensedMPC:
                 "theta_names": list(XA_NAMES),
                 "z_names": [f"{n}[{j}]" for j in range(self.qp.H.shape[0] // NU) for n in U_NAMES],
                 "constraints_before_reduction": len(self.qp.W),
+                "nu": NU,
+                "u_tilde_min": self.bounds.u_tilde_min.tolist(),
+                "u_tilde_max": self.bounds.u_tilde_max.tolist(),
                 **(meta or {}),
             },
         )

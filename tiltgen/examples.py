@@ -23,6 +23,7 @@ __all__ = [
     "infeasible_everywhere",
     "lower_dimensional",
     "mpc_mpqp",
+    "near_parameter_rows",
     "oscillating_masses",
     "primal_degenerate",
     "random_system",
@@ -285,4 +286,34 @@ def infeasible_everywhere() -> MPQP:
         theta_lb=[-1.0],
         theta_ub=[1.0],
         meta={"name": "infeasible_everywhere"},
+    )
+
+
+def near_parameter_rows(seed: int = 1) -> MPQP:
+    """:func:`random_system` (3 states, N = 4) with the row structure of the tiltrotor's mp-QP:
+    two constraints on the parameters only (``G_i = 0``), three pairs of constraints whose ``z``
+    part is tiny (``|G_i|`` = 5e-5, 3e-4, 3e-3: almost parameter constraints) and every row of
+    ``[G S]`` scaled to unit norm. The near-parameter rows make thin, badly conditioned regions.
+    """
+    base = random_system(3, 1, 4, seed=seed)
+    rng = np.random.default_rng(seed)
+    G, S, w = [base.G, np.zeros((2, base.nz))], [base.S], [base.w, [2.5, 2.0]]
+    S.append(np.array([[-1.0, -0.5, 0.0], [0.0, 0.3, -1.0]]))
+    for size in (5e-5, 3e-4, 3e-3):
+        g = rng.standard_normal(base.nz)
+        g *= size / np.linalg.norm(g)
+        G.append(np.vstack([g, -g]))
+        S.append(np.array([[0.0, -1.0, 0.2], [0.0, 1.0, -0.2]]))
+        w.append([2.0, 2.2])
+    G, S, w = np.vstack(G), np.vstack(S), np.concatenate(w)
+    norms = np.linalg.norm(np.hstack([G, S]), axis=1)
+    return MPQP(
+        H=base.H,
+        F=base.F,
+        G=G / norms[:, None],
+        w=w / norms,
+        S=S / norms[:, None],
+        theta_lb=base.theta_lb,
+        theta_ub=base.theta_ub,
+        meta={"name": f"near_parameter_rows_s{seed}"},
     )

@@ -212,8 +212,10 @@ def solve_qp(
     if sol is None:
         return None
     if not sol.exact:
-        raise RuntimeError(f"DAQP failed on the QP at theta (exitflag {exitflag}) and the "
-                           "reference solver could not certify a solution")
+        raise RuntimeError(
+            f"DAQP failed on the QP at theta (exitflag {exitflag}) and the "
+            "reference solver could not certify a solution"
+        )
     return sol.z, sol.active
 
 

@@ -193,15 +193,25 @@ class VerifyReport:
 
 
 def verify(
-    partition: Partition, mpqp: MPQP, samples: int = 10000, seed: int = 0, tol: float = 1e-6
+    partition: Partition,
+    mpqp: MPQP,
+    samples: int = 10000,
+    seed: int = 0,
+    tol: float = 1e-6,
+    locate_tol: float = 1e-9,
 ) -> VerifyReport:
     """Referee ``partition`` on ``samples`` uniform random parameters in the box.
 
     Each QP is solved by :class:`~tiltgen.mpqp.ReferenceQP` (Clarabel's interior point, not DAQP,
-    which synthesis uses, polished to the exact active-set solution).
-    Counts holes (QP feasible, no region), points in two regions whose laws differ by more than
-    ``tol``, and infeasible points claimed by a region; ``passed`` if all are zero and the law
-    error is at most ``tol * max(1, |z|_inf)``.
+    which synthesis uses, polished to the exact active-set solution). A sample belongs to the
+    regions containing it within ``locate_tol`` (round-off: neighbours share their facets); if
+    there are none, to those within ``tol`` (slivers left by dropped lower-dimensional regions),
+    and if there are none either it is a hole. A wider ``locate_tol`` would be wrong: beside a
+    facet the neighbour's law differs by ``|K_i - K_j|`` times the distance, which is far above
+    ``tol`` for steep laws. Counts holes (QP feasible, no region), points in two regions whose
+    laws differ by more than ``tol``, and infeasible points inside a region; ``passed`` if all
+    are zero and the law error of every region a point belongs to is at most
+    ``tol * max(1, |z|_inf)``.
     """
     if partition.theta_lb.shape != mpqp.theta_lb.shape or partition.K.shape[1:] != (
         mpqp.nz,
@@ -210,7 +220,16 @@ def verify(
         raise MPQPError("partition and mp-QP have different sizes")
     rng = np.random.default_rng(seed)
     thetas = rng.uniform(mpqp.theta_lb, mpqp.theta_ub, size=(samples, mpqp.nth))
-    inside = contains_matrix(partition.A, partition.b, partition.row_offsets, thetas, tol)
+    offsets = partition.row_offsets
+    inside = contains_matrix(partition.A, partition.b, offsets, thetas, locate_tol)
+    outside = np.flatnonzero(~inside.any(axis=0))
+    near = dict(
+        zip(
+            outside.tolist(),
+            contains_matrix(partition.A, partition.b, offsets, thetas[outside], tol).T,
+            strict=True,
+        )
+    )
     referee = ReferenceQP(mpqp.H, mpqp.G)
     max_err, holes, overlaps, claimed, unpolished, feasible, passed_err = 0.0, 0, 0, 0, 0, 0, True
     for j in range(samples):
@@ -224,12 +243,14 @@ def verify(
         feasible += 1
         unpolished += int(not ref.exact)
         if regions.size == 0:
+            regions = np.flatnonzero(near[j])
+        if regions.size == 0:
             holes += 1
             continue
         laws = partition.K[regions] @ theta + partition.c[regions]
         if np.max(np.abs(laws - laws[0])) > tol * max(1.0, float(np.max(np.abs(laws[0])))):
             overlaps += 1
-        err = float(np.max(np.abs(laws[0] - z_ref)))
+        err = float(np.max(np.abs(laws - z_ref)))
         max_err = max(max_err, err)
         passed_err &= err <= tol * max(1.0, float(np.max(np.abs(z_ref))))
     passed = passed_err and holes == 0 and overlaps == 0 and claimed == 0

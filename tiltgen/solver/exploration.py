@@ -31,8 +31,6 @@ from tiltgen.partition import Partition, contains_matrix
 from tiltgen.solver.ldp import LDPForm, to_ldp
 from tiltgen.solver.subproblems import DUAL, INF, PRIMAL, Candidate, Status, Subproblems, Tolerances
 
-_LOCATE_TOL = 1e-9  # in the normalised box
-
 
 @dataclass(frozen=True)
 class SolverSettings:
@@ -76,6 +74,9 @@ class _Explorer:
         self.probes: list[_Probe] = []
         self.status_counts = {s.value: 0 for s in Status}
         self.bar = bar
+        # Regions thinner than ``lowdim`` are dropped, which leaves slivers of that width between
+        # regions: a point this close to a region counts as covered.
+        self.cover_tol = 2.0 * settings.tolerances.lowdim
 
     def push(self, active: tuple[int, ...], hint: np.ndarray) -> bool:
         """Queue ``active`` unless it was queued before; whether it is new."""
@@ -153,26 +154,46 @@ class _Explorer:
         if points.shape[0] == 0:
             return np.zeros(0, dtype=np.intp)
         A, b, offsets = self.stacked()
-        inside = contains_matrix(A, b, offsets, points, _LOCATE_TOL)
+        inside = contains_matrix(A, b, offsets, points, self.cover_tol)
         return np.where(inside.any(axis=0), inside.argmax(axis=0), -1)
+
+    def locate(self, point: np.ndarray, active: tuple[int, ...]) -> int:
+        """A region containing ``point`` among those of ``active`` (the QP's active set at the
+        point) and of the sets differing from it by one constraint, or -1 if none does.
+
+        Witnesses and samples nearly always lie there, which saves scanning every region.
+        """
+        members = set(active)
+        for i in (-1, *range(self.ldp.m)):
+            if i < 0:
+                near = active
+            elif i in members:
+                near = tuple(x for x in active if x != i)
+            else:
+                near = tuple(sorted((*active, i)))
+            j = self.by_active.get(near, -1)
+            if j >= 0 and np.all(self.regions[j].A @ point <= self.regions[j].b + self.cover_tol):
+                return j
+        return -1
 
     def resolve_probes(self) -> list[_Probe]:
         """Match witnesses to the regions containing them; return the uncovered feasible ones."""
         open_probes = []
         for probe in self.probes:
-            if probe.found_in >= 0:
-                continue
-            j = self.by_active.get(probe.active, -1)
-            if j >= 0 and np.all(
-                self.regions[j].A @ probe.point <= self.regions[j].b + _LOCATE_TOL
-            ):
-                probe.found_in = j
-            else:
-                open_probes.append(probe)
+            if probe.found_in < 0:
+                probe.found_in = self.locate(probe.point, probe.active)
+                if probe.found_in < 0:
+                    open_probes.append(probe)
         points = np.array([p.point for p in open_probes]).reshape(-1, self.ldp.nf)
         for probe, j in zip(open_probes, self.first_region(points), strict=True):
             probe.found_in = int(j)
         return [p for p in open_probes if p.found_in < 0]
+
+    def uncovered(self, points: np.ndarray, actives: list[tuple[int, ...]]) -> np.ndarray:
+        """The points (rows, with the QP's active set at each) that no region contains."""
+        near = np.array([self.locate(t, a) >= 0 for t, a in zip(points, actives, strict=True)])
+        rest = points[~near] if near.size else points
+        return rest[self.first_region(rest) < 0]
 
     def repair(self, probes: list[_Probe], points: np.ndarray, rng: np.random.Generator) -> bool:
         """Seed exploration around uncovered points: QPs at nearby points, all +-1 sets of the
@@ -219,13 +240,15 @@ def solve(
         ex.run()
         t_explore = time.perf_counter() - t_start
         samples = rng.uniform(-1.0, 1.0, size=(settings.coverage_samples, ldp.nf))
-        samples = samples[[ex.sub.active_set_at(t) is not None for t in samples]]
+        actives = [ex.sub.active_set_at(t) for t in samples]
+        samples = samples[[a is not None for a in actives]]
+        actives = [a for a in actives if a is not None]
         rounds = 0
         while True:
             # Witnesses and samples outside every region seed the QP's active set there; when
             # that finds nothing new, repair rounds search around them more widely.
             open_probes = ex.resolve_probes()
-            open_samples = samples[ex.first_region(samples) < 0]
+            open_samples = ex.uncovered(samples, actives)
             new = False
             for t in [p.point for p in open_probes] + list(open_samples):
                 new |= ex.seed_point(t)

@@ -58,6 +58,10 @@ class Tolerances:
     licq: float = 1e-6  # smallest singular value of M_A (unit rows) for LICQ
     daqp: float = 1e-11  # DAQP primal tolerance in the feasibility problems
     feasible: float = 1e-9  # largest row violation of a point accepted as feasible
+    # DAQP's singularity tolerance. Its default (3.7e-11) takes a working set of rows at an angle
+    # below ~1e-5 (rows that differ only through a tiny z part, as the tiltrotor's do) for
+    # dependent, and then declares sets infeasible that contain points far beyond a row.
+    daqp_sing: float = 1e-14
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,6 +101,7 @@ class Subproblems:
         self.eye_nf = eye
         self.eye_nz = np.eye(ldp.nz)
         self.zero_nz = np.zeros(ldp.nz)
+        self._senses: dict[int, np.ndarray] = {}
         self.qp_lower = np.full(ldp.m, -INF)
         self.qp_sense = np.zeros(ldp.m, dtype=np.int32)
         self.scale = max(1.0, float(np.abs(ldp.E).max(initial=0.0)))
@@ -220,8 +225,9 @@ class Subproblems:
             A,
             upper,
             lower,
-            np.zeros(upper.size, dtype=np.int32),
+            self._sense(upper.size),
             primal_tol=self.tol.daqp,
+            sing_tol=self.tol.daqp_sing,
         )
         if flag == _DAQP_INFEASIBLE:
             return None
@@ -232,9 +238,21 @@ class Subproblems:
         self.n_fallback += 1
         return self._lp_point(A, upper, lower)
 
+    def _sense(self, m: int) -> np.ndarray:
+        """DAQP's constraint types for ``m`` plain inequalities (cached, never written)."""
+        sense = self._senses.get(m)
+        if sense is None:
+            sense = self._senses[m] = np.zeros(m, dtype=np.int32)
+        return sense
+
     def _lp_point(self, A: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray | None:
         """A point of ``{lower <= A t <= upper}`` from the LP ``min s  s.t.  violation <= s``
-        (HiGHS dual simplex), or None if its least violation exceeds ``feasible``."""
+        (HiGHS dual simplex), or None if its least violation exceeds ``feasible``.
+
+        ``t`` is bounded by twice the box: the sets here are the box (or the box without one
+        of its rows, which by convexity meets the half space beyond that row near the box if at
+        all), and bounded variables keep HiGHS clear of the failures it has on free ones.
+        """
         has_lower = lower > -INF
         has_upper = upper < INF
         rows = np.vstack([A[has_upper], -A[has_lower]])
@@ -243,7 +261,7 @@ class Subproblems:
             np.r_[np.zeros(A.shape[1]), 1.0],
             A_ub=np.hstack([rows, -np.ones((rows.shape[0], 1))]),
             b_ub=rhs,
-            bounds=[(-1.0, 1.0)] * A.shape[1] + [(0.0, None)],
+            bounds=[(-2.0, 2.0)] * A.shape[1] + [(0.0, None)],
             method="highs-ds",
             options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
         )
@@ -320,7 +338,13 @@ class Subproblems:
             return ()
         rhs = self.ldp.rhs(t)
         _, _, flag, info = daqp.solve(
-            self.eye_nz, self.zero_nz, self.ldp.M, rhs, self.qp_lower, self.qp_sense
+            self.eye_nz,
+            self.zero_nz,
+            self.ldp.M,
+            rhs,
+            self.qp_lower,
+            self.qp_sense,
+            sing_tol=self.tol.daqp_sing,
         )
         if flag == _DAQP_INFEASIBLE:
             return None

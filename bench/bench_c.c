@@ -1,0 +1,93 @@
+/*
+ * Timing harness for firmware emitted with prefix "empc". Usage:
+ *   bench_c STATES MODE [REPS]   STATES: raw float64 file of n x EMPC_NX states; MODE: bst | seq
+ * Times every evaluation with clock_gettime(CLOCK_MONOTONIC), REPS times per state (default 3),
+ * keeps each state's fastest (so that an interrupt or a preemption on a shared machine does not
+ * pass for the code's worst case), subtracts the median cost of an empty timing pair, and prints
+ * "n median p99 max overhead checksum" over states in nanoseconds. With -fopenmp the sequential
+ * search uses OMP_NUM_THREADS threads.
+ */
+#define _POSIX_C_SOURCE 199309L
+#include "empc.h"
+
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+static double now_ns(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
+}
+
+static int cmp_double(const void *a, const void *b)
+{
+    const double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+int main(int argc, char **argv)
+{
+    FILE *fh;
+    long n, i, rep, reps;
+    double *raw, *dt, overhead, checksum = 0;
+    empc_real *states;
+    int (*fn)(const empc_real *, empc_real *) = empc_evaluate;
+    if (argc != 3 && argc != 4) {
+        fprintf(stderr, "usage: %s STATES bst|seq [REPS]\n", argv[0]);
+        return 2;
+    }
+    reps = argc == 4 ? atol(argv[3]) : 3;
+    reps = reps < 1 ? 1 : reps;
+#if EMPC_HAS_SEQUENTIAL
+    if (strcmp(argv[2], "seq") == 0) {
+        fn = empc_evaluate_sequential;
+    }
+#endif
+    fh = fopen(argv[1], "rb");
+    if (fh == NULL) {
+        perror(argv[1]);
+        return 2;
+    }
+    fseek(fh, 0, SEEK_END);
+    n = ftell(fh) / (long)(sizeof(double) * EMPC_NX);
+    fseek(fh, 0, SEEK_SET);
+    raw = malloc(sizeof(double) * EMPC_NX * (size_t)n);
+    states = malloc(sizeof(empc_real) * EMPC_NX * (size_t)n);
+    dt = malloc(sizeof(double) * (size_t)n);
+    if (raw == NULL || states == NULL || dt == NULL
+        || fread(raw, sizeof(double) * EMPC_NX, (size_t)n, fh) != (size_t)n) {
+        fprintf(stderr, "cannot read %ld states\n", n);
+        return 2;
+    }
+    fclose(fh);
+    for (i = 0; i < n * EMPC_NX; ++i) {
+        states[i] = (empc_real)raw[i];
+    }
+    for (i = 0; i < n; ++i) {
+        const double t0 = now_ns();
+        dt[i] = now_ns() - t0;
+    }
+    qsort(dt, (size_t)n, sizeof(double), cmp_double);
+    overhead = dt[n / 2];
+    for (i = 0; i < n; ++i) {
+        dt[i] = 1e300;
+        for (rep = 0; rep < reps; ++rep) {
+            empc_real u[EMPC_NU];
+            const double t0 = now_ns();
+            const int status = fn(states + i * EMPC_NX, u);
+            const double t = now_ns() - t0 - overhead;
+            dt[i] = t < dt[i] ? t : dt[i];
+            checksum += (double)u[0] + status;
+        }
+    }
+    qsort(dt, (size_t)n, sizeof(double), cmp_double);
+    printf("%ld %.1f %.1f %.1f %.1f %.17g\n", n, dt[n / 2], dt[(long)(0.99 * (double)(n - 1))],
+           dt[n - 1], overhead, checksum);
+    free(raw);
+    free(states);
+    free(dt);
+    return 0;
+}

@@ -1,0 +1,224 @@
+"""Compile the C firmware emitted by :func:`tiltgen.codegen.emit_c` into a Python extension
+(cffi, API mode) so the simulator and the tests call the very code that goes to flight.
+
+Builds are cached by content: the module name carries a hash of the sources, the flags and the
+interpreter, so a second :func:`build_extension` on unchanged sources just imports the module.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.machinery
+import importlib.util
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+
+import cffi
+import numpy as np
+
+__all__ = [
+    "CController",
+    "FirmwareInfo",
+    "build_extension",
+    "compile_executable",
+    "default_build_dir",
+    "read_header",
+    "section_sizes",
+]
+
+BASE_CFLAGS = ("-std=c99", "-O2")
+SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-omit-frame-pointer")
+
+
+def default_build_dir() -> Path:
+    """``$TILTGEN_BUILD_DIR`` if set, else ``build/firmware_sim`` in the source tree."""
+    env = os.environ.get("TILTGEN_BUILD_DIR")
+    return Path(env) if env else Path(__file__).resolve().parent.parent / "build" / "firmware_sim"
+
+
+@dataclass(frozen=True)
+class FirmwareInfo:
+    """What the generated header declares: sizes, scalar type and the searches present."""
+
+    prefix: str
+    nx: int
+    nu: int
+    real: str
+    has_bst: bool
+    has_sequential: bool
+
+
+def read_header(c_dir: str | Path, prefix: str = "empc") -> FirmwareInfo:
+    """Parse ``<prefix>.h`` (as emitted) for its dimensions, real type and searches."""
+    text = (Path(c_dir) / f"{prefix}.h").read_text()
+    P = prefix.upper()
+
+    def macro(name: str) -> int:
+        match = re.search(rf"^#define {P}_{name} (\d+)", text, re.MULTILINE)
+        if match is None:
+            raise ValueError(f"{prefix}.h: no {P}_{name} (not emitted by tiltgen?)")
+        return int(match.group(1))
+
+    real = re.search(rf"^typedef (float|double) {prefix}_real;", text, re.MULTILINE)
+    if real is None:
+        raise ValueError(f"{prefix}.h: no {prefix}_real typedef")
+    return FirmwareInfo(
+        prefix=prefix,
+        nx=macro("NX"),
+        nu=macro("NU"),
+        real=real.group(1),
+        has_bst=bool(macro("HAS_BST")),
+        has_sequential=bool(macro("HAS_SEQUENTIAL")),
+    )
+
+
+def build_extension(
+    c_dir: str | Path,
+    prefix: str = "empc",
+    *,
+    openmp: bool = False,
+    extra_cflags: tuple[str, ...] = (),
+    sanitize: bool = False,
+    build_dir: str | Path | None = None,
+) -> ModuleType:
+    """Compile ``<prefix>.c`` and ``<prefix>_data.c`` of ``c_dir`` into an extension module
+    (cached under ``build_dir``, default :func:`default_build_dir`) and import it.
+
+    ``sanitize`` adds ``-fsanitize=address,undefined``; such a module only loads into a Python
+    started with the ASan runtime preloaded (``LD_PRELOAD=$(gcc -print-file-name=libasan.so)``).
+    The module's ``lib`` has the two evaluate functions and the header's size macros.
+    """
+    c_dir = Path(c_dir).resolve()
+    info = read_header(c_dir, prefix)
+    sources = [c_dir / f"{prefix}.c", c_dir / f"{prefix}_data.c"]
+    cflags = [*BASE_CFLAGS, *(("-fopenmp",) if openmp else ()), *extra_cflags]
+    cflags += list(SANITIZE_FLAGS) if sanitize else []
+    ldflags = [f for f in cflags if f.startswith(("-fopenmp", "-fsanitize"))]
+    digest = hashlib.sha256()
+    for path in [c_dir / f"{prefix}.h", *sources]:
+        digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    digest.update(repr((cflags, sys.version, cffi.__version__)).encode())
+    name = f"_{prefix}_{digest.hexdigest()[:16]}"
+    out = Path(build_dir) if build_dir is not None else default_build_dir()
+    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
+    target = out / f"{name}{suffix}"
+    if not target.exists():
+        ffi = cffi.FFI()
+        ffi.cdef(_cdef(info))
+        ffi.set_source(
+            name,
+            f'#include "{prefix}.h"',
+            sources=[str(s) for s in sources],
+            include_dirs=[str(c_dir)],
+            extra_compile_args=cflags,
+            extra_link_args=ldflags,
+            libraries=["m"],
+        )
+        out.mkdir(parents=True, exist_ok=True)
+        # Compile in a private directory and rename: concurrent builds never see half a module.
+        with tempfile.TemporaryDirectory(dir=out) as work:
+            built = Path(ffi.compile(tmpdir=work, verbose=False))
+            shutil.move(str(built), target.with_suffix(".tmp"))
+            os.replace(target.with_suffix(".tmp"), target)
+    spec = importlib.util.spec_from_file_location(name, target)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _cdef(info: FirmwareInfo) -> str:
+    """The declarations cffi needs from ``<prefix>.h`` (pointers instead of sized arrays)."""
+    p, P = info.prefix, info.prefix.upper()
+    lines = [
+        f"typedef {info.real} {p}_real;",
+        f"#define {P}_NX {info.nx}",
+        f"#define {P}_NU {info.nu}",
+        f"#define {P}_OUTSIDE -1",
+        f"#define {P}_NONFINITE -2",
+        f"int {p}_evaluate(const {p}_real *x, {p}_real *u);",
+    ]
+    if info.has_sequential:
+        lines.append(f"int {p}_evaluate_sequential(const {p}_real *x, {p}_real *u);")
+    return "\n".join(lines)
+
+
+class CController:
+    """The compiled firmware called from Python with numpy arrays.
+
+    ``evaluate(x)`` is the fast path (``<prefix>_evaluate``), ``evaluate_sequential(x)`` the
+    paper's Algorithm 1; both return ``(status, u)`` with the header's status convention
+    (region index >= 0, -1 outside, -2 non-finite input) and ``u`` as float64.
+    """
+
+    def __init__(self, module: ModuleType, info: FirmwareInfo):
+        self.info = info
+        self._ffi, self._lib = module.ffi, module.lib
+        self._dtype = np.float32 if info.real == "float" else np.float64
+        self._ctype = f"{info.prefix}_real[]"
+        self._fast = getattr(self._lib, f"{info.prefix}_evaluate")
+        self._sequential = getattr(self._lib, f"{info.prefix}_evaluate_sequential", None)
+
+    @classmethod
+    def build(cls, c_dir: str | Path, prefix: str = "empc", **kwargs: object) -> CController:
+        """:func:`build_extension` then wrap it."""
+        return cls(build_extension(c_dir, prefix, **kwargs), read_header(c_dir, prefix))
+
+    def evaluate(self, x: np.ndarray) -> tuple[int, np.ndarray]:
+        """Status and first move of the fast path at parameter ``x``."""
+        return self._call(self._fast, x)
+
+    def evaluate_sequential(self, x: np.ndarray) -> tuple[int, np.ndarray]:
+        """Status and first move of the sequential search at parameter ``x``."""
+        if self._sequential is None:
+            raise RuntimeError("the firmware was emitted without the sequential search")
+        return self._call(self._sequential, x)
+
+    def evaluate_many(
+        self, X: np.ndarray, sequential: bool = False
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Statuses (n,) and moves (n, nu) for the parameters ``X`` (n, nx)."""
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        fn = self.evaluate_sequential if sequential else self.evaluate
+        out = [fn(x) for x in X]
+        return np.array([s for s, _ in out], dtype=np.int64), np.array([u for _, u in out])
+
+    def _call(self, fn: object, x: np.ndarray) -> tuple[int, np.ndarray]:
+        x = np.ascontiguousarray(x, dtype=self._dtype).reshape(-1)
+        if x.shape != (self.info.nx,):
+            raise ValueError(f"x must have {self.info.nx} entries, got {x.size}")
+        u = np.zeros(self.info.nu, dtype=self._dtype)
+        status = fn(
+            self._ffi.from_buffer(self._ctype, x),
+            self._ffi.from_buffer(self._ctype, u, require_writable=True),
+        )
+        return int(status), u.astype(np.float64)
+
+
+def compile_executable(
+    sources: list[str | Path],
+    include_dir: str | Path,
+    out: str | Path,
+    *,
+    cc: str = "gcc",
+    cflags: tuple[str, ...] = ("-std=c99", "-O2"),
+) -> Path:
+    """Compile a standalone C program (a test or timing driver plus the emitted firmware) with
+    ``cc``; raises :class:`subprocess.CalledProcessError` with the compiler's output."""
+    out = Path(out)
+    cmd = [cc, *cflags, f"-I{include_dir}", *map(str, sources), "-lm", "-o", str(out)]
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    return out
+
+
+def section_sizes(obj: str | Path, size_tool: str = "arm-none-eabi-size") -> dict[str, int]:
+    """Section sizes in bytes of an object file, from ``<size_tool> -A`` (System V format)."""
+    out = subprocess.run([size_tool, "-A", str(obj)], check=True, capture_output=True, text=True)
+    fields = (line.split() for line in out.stdout.splitlines())
+    return {f[0]: int(f[1]) for f in fields if len(f) == 3 and f[0].startswith(".")}

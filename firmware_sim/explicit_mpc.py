@@ -1,0 +1,64 @@
+"""The explicit MPC in the loop: the generated C, compiled with cffi, called once per period.
+
+``u_tilde(k)`` is the first move of eq. (17) from ``<prefix>_evaluate`` (binary search tree) or
+``<prefix>_evaluate_sequential`` (the paper's Algorithm 1). The C status is logged per step:
+a region index >= 0, or -1 (x_a outside the partition: the nearest region's law, clamped to the
+input-error bounds) or -2 (non-finite x_a: u_tilde = 0), as documented in the generated header.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from firmware_sim.build import CController
+from firmware_sim.online_mpc import OnlineMPC, Status
+from tiltgen.codegen import emit_c
+from tiltgen.partition import Partition
+from tiltgen.pipeline import Design
+
+
+@dataclass
+class ExplicitMPC:
+    """u_tilde(x_a, t) from the compiled firmware; ``sequential`` selects Algorithm 1.
+
+    With a ``referee`` (the online nominal MPC), every step inside the partition also solves the
+    QP at the same x_a and logs ``deviation`` = max |u_tilde_explicit - u_tilde_online| (NaN
+    outside the partition or where the QP has no solution): the exactness check in the loop.
+    """
+
+    firmware: CController
+    sequential: bool = False
+    referee: OnlineMPC | None = None
+    status: list[int] = field(default_factory=list)
+    region: list[int] = field(default_factory=list)
+    deviation: list[float] = field(default_factory=list)
+
+    def __call__(self, x_a: np.ndarray, t: float) -> np.ndarray:
+        search = self.firmware.evaluate_sequential if self.sequential else self.firmware.evaluate
+        status, u_tilde = search(x_a)
+        self.status.append(status)
+        self.region.append(status if status >= 0 else -1)
+        if self.referee is not None:
+            u_online = self.referee(x_a, t)
+            solved = status >= 0 and self.referee.status[-1] == Status.SOLVED
+            self.deviation.append(float(np.abs(u_tilde - u_online).max()) if solved else np.nan)
+        return u_tilde
+
+
+def build_firmware(
+    design: Design, partition: Partition, out_dir: str | Path, real: str = "double"
+) -> CController:
+    """Emit the C for ``partition`` into ``out_dir`` (both searches) and compile it."""
+    bounds = design.condensed.bounds
+    emit_c(
+        partition,
+        out_dir,
+        real=real,
+        search="both",
+        u_bounds=(bounds.u_tilde_min, bounds.u_tilde_max),
+        config_hash=design.config.hash,
+    )
+    return CController.build(out_dir)

@@ -1,0 +1,301 @@
+"""The emitted C firmware: same laws as the Python partition, documented statuses, strict
+compilers (host, OpenMP, Cortex-M7), sanitizers, determinism and atomic output.
+
+Tests needing a tool that is absent are skipped, unless CI=true, where they fail.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_search_tree import single_law_partition
+
+import tiltgen.codegen as codegen
+from firmware_sim.build import CController, build_extension, compile_executable, section_sizes
+from tiltgen import examples
+from tiltgen.codegen import CodegenError, emit_c
+from tiltgen.partition import Partition
+from tiltgen.search_tree import build_tree
+from tiltgen.solver import solve
+
+SAMPLES = 10_000
+NU = 2
+DOUBLE_TOL = 1e-9  # relative to max(1, |u|)
+# Float tables and arithmetic: a law is good to a few ulp of |K| |x| + |c| (about 20 here).
+FLOAT_TOL = 2e-5
+# Points at least this deep inside their region (or this far outside every region) must get
+# that region (or OUTSIDE) in float too: well beyond the float containment tolerance.
+FLOAT_MARGIN = 1e-3
+FLOAT_CHECK_EPS = 2e-5  # the float containment tolerance emitted for this partition
+STRICT = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2")
+ARM = ("-mcpu=cortex-m7", "-mfpu=fpv5-d16", "-mfloat-abi=hard")
+DRIVER = Path(__file__).parent / "c" / "fuzz_driver.c"
+
+
+def require(tool: str) -> str:
+    if shutil.which(tool) is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{tool} is not installed (required when CI=true)")
+        pytest.skip(f"{tool} is not installed (set CI=true to make this a failure)")
+    return tool
+
+
+@pytest.fixture(scope="module")
+def partition() -> Partition:
+    return solve(examples.random_system(4, 2, 3, seed=2, unstable=True))
+
+
+@pytest.fixture(scope="module")
+def tree(partition: Partition):
+    return build_tree(partition, nu=NU)
+
+
+@pytest.fixture(scope="module")
+def emitted(partition: Partition, tree, tmp_path_factory) -> dict[str, Path]:
+    """One emission per real type, both searches, input bounds +-1 (the problem's)."""
+    out = {}
+    for real in ("float", "double"):
+        out[real] = tmp_path_factory.mktemp(real)
+        emit_c(partition, out[real], real=real, nu=NU, u_bounds=([-1, -1], [1, 1]), tree=tree)
+    return out
+
+
+@pytest.fixture(scope="module")
+def samples(partition: Partition) -> dict[str, np.ndarray]:
+    """Random box points and each point's largest violation of every region's rows."""
+    rng = np.random.default_rng(7)
+    thetas = rng.uniform(partition.theta_lb, partition.theta_ub, size=(SAMPLES, 4))
+    viol = thetas @ partition.A.T - partition.b
+    return {"theta": thetas, "worst": np.maximum.reduceat(viol, partition.row_offsets[:-1], 1)}
+
+
+@pytest.mark.parametrize("real", ["double", "float"])
+@pytest.mark.parametrize("sequential", [False, True])
+def test_c_matches_partition(partition, emitted, samples, real: str, sequential: bool) -> None:
+    ctrl = CController.build(emitted[real])
+    thetas, worst = samples["theta"], samples["worst"]
+    status, u = ctrl.evaluate_many(thetas, sequential=sequential)
+    # laws[j, i] = first move of region i at thetas[j]
+    laws = np.einsum("rij,nj->nri", partition.K[:, :NU], thetas) + partition.c[None, :, :NU]
+    nearest = np.argmin(worst, axis=1)
+    depth = -worst[np.arange(SAMPLES), nearest]  # > 0: inside region `nearest`
+    margin, tol = (1e-7, DOUBLE_TOL) if real == "double" else (FLOAT_MARGIN, FLOAT_TOL)
+    inside, outside = depth > margin, depth < -margin
+    assert inside.sum() > SAMPLES // 2 and outside.sum() > 0
+    scale = np.maximum(1.0, np.abs(laws[np.arange(SAMPLES), nearest]).max(axis=1))
+    # Deep inside: that region's law (and for the sequential search that region's index).
+    err = np.abs(u - laws[np.arange(SAMPLES), nearest]).max(axis=1) / scale
+    assert np.all(status[inside] >= 0)
+    assert np.max(err[inside]) <= tol
+    if sequential:
+        np.testing.assert_array_equal(status[inside], nearest[inside])
+    # Every hit: u is the law of a region containing the point within the tolerance (twice
+    # the firmware's, for the float tree's rounding on the way down).
+    hit = status >= 0
+    eps = 1e-8 if real == "double" else 2 * FLOAT_CHECK_EPS
+    err_all = np.abs(u[:, None, :] - laws).max(axis=2) / scale[:, None]
+    assert np.all(np.min(np.where(worst <= eps, err_all, np.inf), axis=1)[hit] <= tol)
+    # Clearly outside (box points where the QP is infeasible): OUTSIDE, clamped fallback.
+    assert np.all(status[outside] == -1)
+    assert np.all(np.abs(u[outside]) <= 1.0)
+
+
+@pytest.mark.parametrize("real", ["double", "float"])
+def test_outside_box_and_nonfinite_statuses(partition: Partition, emitted, real: str) -> None:
+    ctrl = CController.build(emitted[real])
+    centre = 0.5 * (partition.theta_lb + partition.theta_ub)
+    for evaluate in (ctrl.evaluate, ctrl.evaluate_sequential):
+        far = centre.copy()
+        far[1] = 1e30
+        status, u = evaluate(far)
+        assert status == -1 and np.all(np.isfinite(u)) and np.all(np.abs(u) <= 1.0)
+        for bad in (np.nan, np.inf, -np.inf):
+            x = centre.copy()
+            x[2] = bad
+            assert evaluate(x) == (-2, pytest.approx(np.zeros(NU)))
+        status, _ = evaluate(np.zeros(4) * -1.0)  # -0.0 is an ordinary point
+        assert status >= 0
+
+
+def test_openmp_sequential_is_deterministic(emitted, samples, monkeypatch) -> None:
+    # Three threads on this machine's two cores: uneven chunks; libgomp reads this on load.
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    serial = CController.build(emitted["double"])
+    parallel = CController.build(emitted["double"], openmp=True)
+    X = samples["theta"][:3000]
+    s1, u1 = serial.evaluate_many(X, sequential=True)
+    s2, u2 = parallel.evaluate_many(X, sequential=True)
+    np.testing.assert_array_equal(s1, s2)
+    np.testing.assert_array_equal(u1, u2)
+
+
+def test_reemission_is_byte_identical(partition: Partition, tree, emitted, tmp_path) -> None:
+    emit_c(partition, tmp_path, real="float", nu=NU, u_bounds=([-1, -1], [1, 1]), tree=tree)
+    for name in ("empc.h", "empc.c", "empc_data.c"):
+        assert (tmp_path / name).read_bytes() == (emitted["float"] / name).read_bytes()
+    text = (tmp_path / "empc.h").read_text()
+    assert f"tiltgen {codegen.tiltgen.__version__}" in text
+    assert f"configuration hash: {partition.meta['mpqp_hash']}" in text
+
+
+def test_failed_emission_leaves_no_output(partition: Partition, tree, tmp_path, monkeypatch):
+    calls = []
+
+    def failing_fsync(fd: int) -> None:
+        calls.append(fd)
+        if len(calls) == 2:
+            raise OSError("disk full")
+
+    monkeypatch.setattr(codegen.os, "fsync", failing_fsync)
+    with pytest.raises(OSError, match="disk full"):
+        emit_c(partition, tmp_path / "out", nu=NU, tree=tree)
+    assert list((tmp_path / "out").iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"real": "half"}, "real must be"),
+        ({"search": "kd"}, "search must be"),
+        ({"prefix": "9lives"}, "prefix must be a C identifier"),
+        ({"prefix": "a-b"}, "prefix must be a C identifier"),
+        ({"nu": 7}, "nu must be"),
+        ({"u_bounds": ([0.0], [1.0])}, "u bounds must have"),
+    ],
+)
+def test_bad_input(partition: Partition, tmp_path, kwargs, message: str) -> None:
+    with pytest.raises(CodegenError, match=message):
+        emit_c(partition, tmp_path, **kwargs)
+    assert not any(tmp_path.iterdir())
+
+
+def test_empty_and_nan_partitions(partition: Partition, tmp_path) -> None:
+    empty = Partition(
+        **{
+            name: getattr(partition, name)[:0]
+            for name in ("K", "c", "interior_points", "active_sets", "adjacency", "A", "b")
+        },
+        theta_lb=partition.theta_lb,
+        theta_ub=partition.theta_ub,
+        row_offsets=[0],
+        active_set_offsets=[0],
+        adjacency_offsets=[0],
+    )
+    with pytest.raises(CodegenError, match="no regions"):
+        emit_c(empty, tmp_path)
+    K = np.array(partition.K)
+    K[3, 0, 0] = np.nan
+    fields = {name: getattr(partition, name) for name in codegen.Partition.__dataclass_fields__}
+    with pytest.raises(CodegenError, match="NaN"):
+        emit_c(Partition(**{**fields, "K": K}), tmp_path)
+
+
+@pytest.mark.parametrize("cc", ["gcc", "clang"])
+@pytest.mark.parametrize("openmp", [False, True])
+@pytest.mark.parametrize("real", ["float", "double"])
+def test_strict_compile(emitted, tmp_path, cc: str, openmp: bool, real: str) -> None:
+    require(cc)
+    flags = [*STRICT, *(["-fopenmp"] if openmp else [])]
+    for src in ("empc.c", "empc_data.c"):
+        subprocess.run(
+            [cc, *flags, "-c", str(emitted[real] / src), "-o", str(tmp_path / f"{src}.o")],
+            check=True,
+        )
+
+
+@pytest.mark.parametrize("real", ["float", "double"])
+def test_cortex_m7_compile(emitted, tmp_path, real: str) -> None:
+    cc = require("arm-none-eabi-gcc")
+    objects = []
+    for src in ("empc.c", "empc_data.c"):
+        objects.append(str(tmp_path / f"{src}.o"))
+        subprocess.run(
+            [cc, *STRICT, *ARM, "-c", str(emitted[real] / src), "-o", objects[-1]], check=True
+        )
+    size = require("arm-none-eabi-size")
+    code, data = (section_sizes(obj, size) for obj in objects)
+    print(
+        f"\nCortex-M7 {real}: empc.c .text {code['.text']} B, "
+        f"empc_data.c .rodata {data['.rodata']} B"
+    )
+    # The tables are in flash; nothing is in RAM.
+    assert code[".text"] > 0 and data[".rodata"] > 0
+    assert data.get(".data", 0) == data.get(".bss", 0) == code.get(".data", 0) == 0
+
+
+def test_single_law_firmware(tmp_path) -> None:
+    emit_c(single_law_partition(), tmp_path, real="double")
+    for src in ("empc.c", "empc_data.c"):
+        cmd = [require("gcc"), *STRICT, "-c", str(tmp_path / src), "-o", "/dev/null"]
+        subprocess.run(cmd, check=True)
+    ctrl = CController.build(tmp_path)
+    assert ctrl.evaluate(np.array([0.25])) == (0, pytest.approx([-0.25]))
+    assert ctrl.evaluate_sequential(np.array([0.25])) == (0, pytest.approx([-0.25]))
+
+
+@pytest.mark.parametrize("real", ["float", "double"])
+def test_sanitized_hostile_inputs(emitted, tmp_path, real: str) -> None:
+    cc = require("gcc")
+    flags = (*STRICT[:-1], "-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all")
+    try:
+        exe = compile_executable(
+            [DRIVER, emitted[real] / "empc.c", emitted[real] / "empc_data.c"],
+            emitted[real],
+            tmp_path / "fuzz",
+            cc=cc,
+            cflags=flags,
+        )
+    except subprocess.CalledProcessError as exc:
+        pytest.fail(f"sanitized build failed:\n{exc.stderr}")
+    run = subprocess.run([str(exe), "100000"], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0 and run.stderr == "", run.stderr
+    assert "failures 0" in run.stdout
+
+
+@pytest.mark.parametrize("search", ["bst", "sequential"])
+def test_single_search_firmware(partition, tree, emitted, samples, tmp_path, search: str) -> None:
+    report = emit_c(partition, tmp_path, real="double", nu=NU, search=search, tree=tree)
+    for src in ("empc.c", "empc_data.c"):
+        cmd = [require("gcc"), *STRICT, "-c", str(tmp_path / src), "-o", "/dev/null"]
+        subprocess.run(cmd, check=True)
+    ctrl = CController.build(tmp_path)
+    inside = -samples["worst"].min(axis=1) > 1e-7
+    X = samples["theta"][inside][:500]
+    status, u = ctrl.evaluate_many(X)
+    assert np.all(status >= 0)
+    np.testing.assert_allclose(u, CController.build(emitted["double"]).evaluate_many(X)[1])
+    both = emit_c(partition, tmp_path / "both", real="double", nu=NU, tree=tree)
+    assert report.table_bytes < both.table_bytes
+    if search == "sequential":
+        np.testing.assert_array_equal(u, ctrl.evaluate_many(X, sequential=True)[1])
+        assert report.tree_depth_max is None
+    else:
+        with pytest.raises(RuntimeError, match="without the sequential"):
+            ctrl.evaluate_sequential(X[0])
+
+
+def test_extension_build_is_cached(emitted, tmp_path) -> None:
+    first = build_extension(emitted["double"], build_dir=tmp_path)
+    built = sorted(tmp_path.glob("*.so"))
+    again = build_extension(emitted["double"], build_dir=tmp_path)
+    assert sorted(tmp_path.glob("*.so")) == built and len(built) == 1
+    assert again.__file__ == first.__file__
+
+
+@pytest.mark.parametrize("real", ["float", "double"])
+def test_numbers_round_trip(emitted, tree, real: str) -> None:
+    text = (emitted[real] / "empc_data.c").read_text()
+    block = text.split("laws[EMPC_N_LAWS]")[1].split("};\n")[0].split("= {", 1)[1]
+    literals = re.findall(r"-?\d[\d.e+-]*f?", block)
+    values = np.array([float(v.rstrip("f")) for v in literals])
+    expected = tree.tables.laws.ravel()
+    if real == "float":
+        expected = expected.astype(np.float32)
+        values = values.astype(np.float32)
+    np.testing.assert_array_equal(values, expected)

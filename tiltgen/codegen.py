@@ -1,0 +1,362 @@
+"""Plain C99 firmware for an explicit MPC partition, rendered from the Jinja templates in
+``templates/``.
+
+:func:`emit_c` writes ``<prefix>.h`` (contract, dimensions, types), ``<prefix>.c`` (the binary
+search tree of Tøndel, Johansen & Bemporad 2003 and the sequential search of the paper's
+Algorithm 1) and ``<prefix>_data.c`` (static const tables). The tables are the
+:class:`~tiltgen.search_tree.CompactPartition` (distinct laws once, box rows dropped); every C
+construct lives in the templates, Python only supplies numbers. Output is byte-identical for
+the same inputs and written atomically (all files or none).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import jinja2
+import numpy as np
+
+import tiltgen
+from tiltgen.artifacts import hash_arrays
+from tiltgen.partition import Partition
+from tiltgen.search_tree import (
+    CompactPartition,
+    SearchTree,
+    build_tree,
+    compact_partition,
+    default_nu,
+)
+
+__all__ = ["CodegenError", "EmitReport", "emit_c", "paper_table_bytes"]
+
+TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
+REALS = {"float": 4, "double": 8}
+SEARCHES = ("bst", "sequential", "both")
+#: Containment tolerance in double, as in the paper.
+EPS_DOUBLE = 1e-8
+# Float: a dot product of nth + 1 terms is good to about (nth + 1) ulp of its largest partial
+# sum, bounded by the box and the offsets; 4x that keeps points in the region they are in.
+_FLOAT_ULP = 2.0**-24
+_FLOAT_SAFETY = 4.0
+_UINTS = ((0xFF, "uint8_t", 1), (0xFFFF, "uint16_t", 2), (0xFFFFFFFF, "uint32_t", 4))
+_IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
+_PER_LINE = 16  # integers per line in the tables
+
+
+class CodegenError(ValueError):
+    """Bad input to :func:`emit_c`; the message is one line, fit for a command-line error."""
+
+
+@dataclass(frozen=True)
+class EmitReport:
+    """What :func:`emit_c` wrote and how large it is.
+
+    ``table_bytes`` counts every table in ``<prefix>_data.c`` at its emitted type;
+    ``paper_bytes`` is the paper's layout for the same partition (:func:`paper_table_bytes`).
+    Tree fields are None when no tree was emitted.
+    """
+
+    files: tuple[Path, ...]
+    prefix: str
+    real: str
+    search: str
+    nu: int
+    config_hash: str
+    eps: float
+    n_regions: int
+    n_laws: int
+    n_rows: int
+    table_bytes: int
+    paper_bytes: int
+    tree_depth_max: int | None
+    tree_depth_mean: float | None
+    tree_leaves: int | None
+    tree_build_seconds: float | None
+
+
+def paper_table_bytes(partition: Partition, nu: int) -> int:
+    """Bytes of the paper's layout: per region a dense ``m_max x (nth+1)`` slice of
+    ``[A_R b_R]`` (``m_max`` the most rows of any region) and ``nu x (nth+1)`` of ``[K c]``,
+    in double."""
+    nth = partition.theta_lb.shape[0]
+    m_max = int(np.max(np.diff(partition.row_offsets)))
+    return partition.n_regions * (m_max + nu) * (nth + 1) * 8
+
+
+def emit_c(
+    partition: Partition,
+    out_dir: str | Path,
+    *,
+    real: str = "float",
+    prefix: str = "empc",
+    search: str = "both",
+    nu: int | None = None,
+    u_bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    config_hash: str | None = None,
+    tree: SearchTree | None = None,
+) -> EmitReport:
+    """Write ``<prefix>.h``, ``<prefix>.c`` and ``<prefix>_data.c`` for ``partition`` into
+    ``out_dir`` (all three or none).
+
+    ``search``: ``"bst"`` emits the tree as ``<prefix>_evaluate``, ``"sequential"`` only the
+    sequential search (``<prefix>_evaluate`` then calls it), ``"both"`` both. ``nu`` outputs are
+    the first entries of ``z`` (default :func:`~tiltgen.search_tree.default_nu`). ``u_bounds``
+    (lower, upper; default ``meta["u_tilde_min"/"u_tilde_max"]`` if present) clamp the fallback
+    law returned outside the partition. ``tree`` reuses a tree built by
+    :func:`~tiltgen.search_tree.build_tree` for the same partition and ``nu``. Raises
+    :class:`CodegenError` on bad input.
+    """
+    if real not in REALS:
+        raise CodegenError(f"real must be one of {', '.join(REALS)}, got {real!r}")
+    if search not in SEARCHES:
+        raise CodegenError(f"search must be one of {', '.join(SEARCHES)}, got {search!r}")
+    if not _IDENTIFIER.match(prefix):
+        raise CodegenError(f"prefix must be a C identifier, got {prefix!r}")
+    if partition.n_regions == 0:
+        raise CodegenError("the partition has no regions")
+    for name in ("K", "c", "A", "b", "theta_lb", "theta_ub"):
+        if not np.all(np.isfinite(getattr(partition, name))):
+            raise CodegenError(f"partition.{name} has NaN or infinite entries")
+    try:
+        nu = default_nu(partition, nu)
+    except ValueError as exc:
+        raise CodegenError(str(exc)) from None
+    bounds = _u_bounds(partition, nu, u_bounds)
+    has_bst = search != "sequential"
+    if has_bst:
+        tree = build_tree(partition, nu=nu) if tree is None else tree
+        if tree.tables.nu != nu or tree.tables.n_regions != partition.n_regions:
+            raise CodegenError("the given tree was built for another partition or nu")
+        tables = tree.tables
+    else:
+        tree, tables = None, compact_partition(partition, nu)
+    if config_hash is None:
+        config_hash = str(
+            partition.meta.get("config_hash")
+            or partition.meta.get("mpqp_hash")
+            or hash_arrays(partition.K, partition.c, partition.A, partition.b)
+        )
+    eps = _eps(tables, real)
+    context, table_bytes = _context(tables, tree, search != "bst", bounds, real, eps)
+    context.update(
+        prefix=prefix,
+        PREFIX=prefix.upper(),
+        real=real,
+        version=tiltgen.__version__,
+        config_hash=config_hash,
+        has_bst=has_bst,
+        has_sequential=search != "bst",
+        has_u_bounds=bounds is not None,
+    )
+    texts = {
+        f"{prefix}.h": _render("empc.h.j2", context),
+        f"{prefix}.c": _render("empc.c.j2", context),
+        f"{prefix}_data.c": _render("empc_data.c.j2", context),
+    }
+    files = _write_all(Path(out_dir), texts)
+    return EmitReport(
+        files=files,
+        prefix=prefix,
+        real=real,
+        search=search,
+        nu=nu,
+        config_hash=config_hash,
+        eps=eps,
+        n_regions=tables.n_regions,
+        n_laws=tables.n_laws,
+        n_rows=tables.rows.shape[0],
+        table_bytes=table_bytes,
+        paper_bytes=paper_table_bytes(partition, nu),
+        tree_depth_max=tree.depth_max if tree else None,
+        tree_depth_mean=tree.depth_mean if tree else None,
+        tree_leaves=tree.n_leaves if tree else None,
+        tree_build_seconds=tree.build_seconds if tree else None,
+    )
+
+
+def _u_bounds(
+    partition: Partition, nu: int, u_bounds: tuple[np.ndarray, np.ndarray] | None
+) -> tuple[np.ndarray, np.ndarray] | None:
+    if u_bounds is None:
+        if "u_tilde_min" not in partition.meta or "u_tilde_max" not in partition.meta:
+            return None
+        u_bounds = (partition.meta["u_tilde_min"], partition.meta["u_tilde_max"])
+    lo, hi = (np.asarray(v, dtype=np.float64).reshape(-1) for v in u_bounds)
+    if lo.shape != (nu,) or hi.shape != (nu,):
+        raise CodegenError(f"u bounds must have {nu} entries each, got {lo.size} and {hi.size}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+        raise CodegenError("u bounds must be finite with lower <= upper")
+    return lo, hi
+
+
+def _eps(tables: CompactPartition, real: str) -> float:
+    """The containment tolerance: the paper's 1e-8 in double; in float, the round-off of a row
+    ``A_r x - b_r`` over the box (see ``_FLOAT_SAFETY``) rounded up to one significant digit."""
+    if real == "double":
+        return EPS_DOUBLE
+    theta_abs = np.maximum(np.abs(tables.theta_lb), np.abs(tables.theta_ub))
+    scale = max(1.0, float(np.max(np.abs(tables.rows[:, :-1]) @ theta_abs, initial=0.0)))
+    scale = max(scale, float(np.max(np.abs(tables.rows[:, -1]), initial=0.0)))
+    raw = _FLOAT_SAFETY * _FLOAT_ULP * (tables.nth + 1) * scale
+    exponent = np.floor(np.log10(raw))
+    return float(np.ceil(raw / 10.0**exponent) * 10.0**exponent)
+
+
+def _uint(max_value: int) -> tuple[str, int]:
+    """The smallest fixed-width unsigned C type holding ``max_value`` and its size."""
+    for limit, ctype, size in _UINTS:
+        if max_value <= limit:
+            return ctype, size
+    raise CodegenError(f"index {max_value} does not fit in 32 bits")
+
+
+def _context(
+    tables: CompactPartition,
+    tree: SearchTree | None,
+    sequential: bool,
+    bounds: tuple[np.ndarray, np.ndarray] | None,
+    real: str,
+    eps: float,
+) -> tuple[dict[str, object], int]:
+    """Template variables (numbers already formatted) and the bytes of all tables emitted."""
+    num = _float_literal if real == "float" else _double_literal
+    nbytes = 0
+    types: dict[str, str] = {}
+
+    def reals(values: np.ndarray) -> list[str]:
+        """One formatted line per row of a 2-D table (a 1-D one is a single line)."""
+        nonlocal nbytes
+        values = _nonempty(np.atleast_2d(values))
+        nbytes += REALS[real] * values.size
+        return [", ".join(num(v) for v in row) for row in values]
+
+    def ints(kind: str, values: np.ndarray, bound: int) -> list[str]:
+        nonlocal nbytes
+        ctype, width = _uint(bound)
+        types[kind] = ctype
+        values = np.asarray(values, dtype=np.int64).ravel()
+        nbytes += width * max(1, values.size)
+        return _int_lines(values)
+
+    # Region rows, splits and checks are stored as [a | -b]: one affine helper serves all.
+    negate_last = np.append(np.ones(tables.nth), -1.0)
+    ctx: dict[str, object] = {
+        "nx": tables.nth,
+        "nu": tables.nu,
+        "n_regions": tables.n_regions,
+        "n_laws": tables.n_laws,
+        "types": types,
+        "theta_lb": reals(tables.theta_lb)[0],
+        "theta_ub": reals(tables.theta_ub)[0],
+        "laws": [reals(law) for law in tables.laws],
+        "eps": num(eps),
+        "eps_doc": _eps_doc(real, eps),
+    }
+    if bounds is not None:
+        ctx["u_lb"], ctx["u_ub"] = reals(bounds[0])[0], reals(bounds[1])[0]
+    if sequential:
+        rows = tables.rows * negate_last
+        ctx.update(
+            n_rows=rows.shape[0],
+            rows=reals(rows),
+            row_offsets=ints("row", tables.row_offsets, rows.shape[0]),
+            region_law=ints("law", tables.region_law, tables.n_laws),
+        )
+    if tree is not None:
+        hyperplanes = tree.hyperplanes * negate_last
+        children = _nonempty(tree.node_children.astype(np.int64))
+        n_nodes = tree.n_internal + tree.n_leaves
+        types["node"], width = _uint(n_nodes)
+        nbytes += width * children.size
+        ctx.update(
+            n_hyperplanes=hyperplanes.shape[0],
+            n_internal=tree.n_internal,
+            n_leaves=tree.n_leaves,
+            n_outer_rows=tree.outer_rows.shape[0],
+            n_leaf_checks=tree.leaf_checks.size,
+            depth_max=tree.depth_max,
+            hyperplanes=reals(hyperplanes),
+            node_hyperplane=ints("hyperplane", tree.node_hyperplane, hyperplanes.shape[0]),
+            node_hyperplane_len=max(1, tree.n_internal),
+            node_children=[", ".join(str(v) for v in pair) for pair in children],
+            leaf_law=ints("law", tree.leaf_law, tables.n_laws),
+            outer_rows=reals(tree.outer_rows * negate_last),
+            leaf_check_offsets=ints("check", tree.leaf_check_offsets, tree.leaf_checks.size),
+            leaf_checks=ints("outer", tree.leaf_checks, tree.outer_rows.shape[0]),
+            leaf_checks_len=max(1, tree.leaf_checks.size),
+        )
+    types.setdefault("law", _uint(tables.n_laws)[0])
+    return ctx, nbytes
+
+
+def _nonempty(a: np.ndarray) -> np.ndarray:
+    """``a``, or one zero row if it has none (C99 has no empty arrays)."""
+    return a if a.shape[0] else np.zeros((1, *a.shape[1:]), dtype=a.dtype)
+
+
+def _int_lines(values: np.ndarray) -> list[str]:
+    values = values if values.size else np.zeros(1, dtype=np.int64)
+    return [
+        ", ".join(str(int(v)) for v in values[i : i + _PER_LINE]) + ","
+        for i in range(0, values.size, _PER_LINE)
+    ]
+
+
+def _double_literal(v: float) -> str:
+    """Shortest decimal that reads back as the same double (Python's repr)."""
+    text = repr(float(v))
+    return text if any(ch in text for ch in ".e") else text + ".0"
+
+
+def _float_literal(v: float) -> str:
+    """Nine significant digits of the nearest float (enough to read back exactly), 'f'."""
+    text = f"{float(np.float32(v)):.9g}"
+    return (text if any(ch in text for ch in ".e") else text + ".0") + "f"
+
+
+def _eps_doc(real: str, eps: float) -> str:
+    if real == "double":
+        return "Double: 1e-8, as in the paper."
+    return (
+        "Float: 4 (nth + 1) 2^-24 max_r(|A_r| |x|_box + |b_r|), rounded up to one digit: the "
+        f"round-off of one row over the box, four times over (here {eps:g})."
+    )
+
+
+def _render(name: str, context: dict[str, object]) -> str:
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(TEMPLATES),
+        undefined=jinja2.StrictUndefined,
+        keep_trailing_newline=True,
+        autoescape=False,
+    )
+    return env.get_template(name).render(**context)
+
+
+def _write_all(out_dir: Path, texts: dict[str, str]) -> tuple[Path, ...]:
+    """Write every file to a temporary beside its target (flushed to disk) and rename them only
+    once all are complete: a failure while writing leaves the previous output, or none."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    temps: list[str] = []
+    try:
+        for name, text in texts.items():
+            fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.", suffix=".tmp")
+            temps.append(tmp)
+            os.chmod(tmp, 0o644)  # mkstemp's 0600 would make the sources private
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(text.encode("ascii"))
+                fh.flush()
+                os.fsync(fh.fileno())
+        for tmp, name in zip(temps, texts, strict=True):
+            os.replace(tmp, out_dir / name)
+    except BaseException:
+        for tmp in temps:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        raise
+    return tuple(out_dir / name for name in texts)

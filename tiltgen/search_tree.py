@@ -1,0 +1,600 @@
+"""Point location in an explicit MPC partition: compact tables and a binary search tree.
+
+The tree is the one of Tøndel, Johansen & Bemporad, "Evaluation of piecewise affine control via
+binary search tree", Automatica 39 (2003): every internal node holds a hyperplane ``h'theta = d``
+(a region facet), the leaves hold an affine law. Unlike a tree over regions, it separates *laws*:
+two regions with the same first move need never be told apart, which is where the tree gets most
+of its depth back. Leaves keep the regions of their law that meet the leaf's cell and, to tell
+the firmware whether ``theta`` really lies in one of them, those regions' facets on the outer
+boundary of the partition (equivalent inside the cell, and far fewer rows; see
+:class:`SearchTree`).
+
+Complexity reduction that keeps the law exact inside the partition (:func:`compact_partition`):
+
+* only the first ``nu`` entries of ``z`` (the move applied) are kept, and laws equal on those
+  entries up to ``law_tol`` (round-off of the solver) are stored once;
+* box rows are dropped from the regions: the firmware checks the box first, once, so a region's
+  box facets are implied.
+
+Saturated laws are *not* merged by clipping (Kvasnica & Fikar 2010): the merged law is exact
+only where every clipped region lies beyond the bound of the law that replaces it, a certificate
+per pair of regions that multi-input laws (which saturate one input while the others stay
+affine) rarely pass. A saturated constant is instead simply one more shared law, stored once.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import daqp
+import numpy as np
+import scipy.optimize
+import scipy.spatial
+
+from tiltgen.partition import Partition
+
+__all__ = ["CompactPartition", "SearchTree", "build_tree", "compact_partition", "default_nu"]
+
+#: Laws whose first moves differ by at most this (relative to the largest move over the box)
+#: anywhere in the box are one law: the solver's round-off between active sets, not a difference.
+LAW_RTOL = 1e-10
+# Hyperplanes are deduplicated after rounding to this many decimals (rows are unit norm).
+_HYPERPLANE_DECIMALS = 9
+# A region goes to a side of a split only if it reaches this far (relative to the box) beyond
+# the hyperplane: thinner slivers lie within the firmware's containment tolerance anyway.
+_SIDE_RTOL = 1e-9
+# Two rows closer than this (unit normals, offsets over the box scale) are the same facet.
+_MATCH_TOL = 1e-6
+_RAYS = 16  # sample directions per region for the split heuristic (in +- pairs)
+_MAX_CANDIDATES = 256  # hyperplanes scored per node (a seeded subset beyond that)
+_LOOKAHEAD = 3  # best estimated splits applied exactly at each node
+_DAQP_OK = (1, 2)
+_DAQP_PRIMAL_TOL = 1e-11
+
+
+def default_nu(partition: Partition, nu: int | None = None) -> int:
+    """The number of leading entries of ``z`` the firmware applies: ``nu`` if given, else
+    ``partition.meta["nu"]`` if present, else all of ``z``."""
+    nz = partition.K.shape[1]
+    nu = int(partition.meta.get("nu", nz)) if nu is None else int(nu)
+    if not 1 <= nu <= nz:
+        raise ValueError(f"nu must be in 1..{nz}, got {nu}")
+    return nu
+
+
+@dataclass(frozen=True, eq=False)
+class CompactPartition:
+    """The partition as the firmware stores it.
+
+    ``laws[k] = [K_k | c_k]`` (``nu x (nth+1)``) are the distinct first-move laws,
+    ``region_law[i]`` the law of region ``i`` (its representative is the lowest-index region with
+    that law). Region ``i`` is ``rows[r, :nth] @ theta <= rows[r, nth]`` for ``r`` in
+    ``row_offsets[i]:row_offsets[i+1]`` intersected with the box ``theta_lb <= theta <= theta_ub``
+    (box rows removed). ``law_error`` bounds ``|u_stored - u_region|_inf`` over the box.
+    """
+
+    nu: int
+    theta_lb: np.ndarray
+    theta_ub: np.ndarray
+    laws: np.ndarray
+    region_law: np.ndarray
+    rows: np.ndarray
+    row_offsets: np.ndarray
+    law_error: float
+
+    @property
+    def nth(self) -> int:
+        return self.theta_lb.shape[0]
+
+    @property
+    def n_regions(self) -> int:
+        return self.region_law.shape[0]
+
+    @property
+    def n_laws(self) -> int:
+        return self.laws.shape[0]
+
+
+def compact_partition(
+    partition: Partition, nu: int | None = None, law_rtol: float = LAW_RTOL
+) -> CompactPartition:
+    """Deduplicate the first-move laws and drop the box rows of ``partition`` (see module doc)."""
+    nu = default_nu(partition, nu)
+    nr, nth = partition.n_regions, partition.theta_lb.shape[0]
+    if nr == 0:
+        raise ValueError("the partition has no regions")
+    laws = np.concatenate([partition.K[:, :nu, :], partition.c[:, :nu, None]], axis=2)
+    theta_abs = np.maximum(np.abs(partition.theta_lb), np.abs(partition.theta_ub))
+    weights = np.append(theta_abs, 1.0)  # |K theta + c| <= sum |K_j| |theta_j|max + |c|
+    u_scale = max(1.0, float(np.max(np.abs(laws) @ weights)))
+    tol = law_rtol * u_scale
+    # Candidate groups by coarse rounding, then an exact bound within each group: a rounding
+    # boundary can split equal laws (less compression) but never merge different ones.
+    keys = np.round(laws.reshape(nr, -1) / (1e3 * tol)).astype(np.int64)
+    _, group = np.unique(keys, axis=0, return_inverse=True)
+    region_law = np.full(nr, -1, dtype=np.int64)
+    reps: list[int] = []
+    err = 0.0
+    group_reps: dict[int, list[int]] = {}
+    for i in range(nr):
+        for k in group_reps.setdefault(int(group[i]), []):
+            gap = float(np.max(np.abs(laws[i] - laws[reps[k]]) @ weights))
+            if gap <= tol:
+                region_law[i] = k
+                err = max(err, gap)
+                break
+        else:
+            region_law[i] = len(reps)
+            group_reps[int(group[i])].append(len(reps))
+            reps.append(i)
+    keep = ~_box_rows(partition)
+    counts = np.bincount(_region_of_row(partition)[keep], minlength=nr)
+    rows = np.hstack([partition.A, partition.b[:, None]])[keep]
+    return CompactPartition(
+        nu=nu,
+        theta_lb=partition.theta_lb,
+        theta_ub=partition.theta_ub,
+        laws=laws[reps],
+        region_law=region_law,
+        rows=rows.reshape(-1, nth + 1),
+        row_offsets=np.concatenate([[0], np.cumsum(counts)]),
+        law_error=err,
+    )
+
+
+def _box_rows(partition: Partition) -> np.ndarray:
+    """Which rows of ``partition.A theta <= b`` are a face of the box ``theta_lb, theta_ub``."""
+    A, b = partition.A, partition.b
+    nth = A.shape[1]
+    scale = max(1.0, float(np.max(np.abs(np.r_[partition.theta_lb, partition.theta_ub]))))
+    j = np.argmax(np.abs(A), axis=1)
+    sign = np.sign(A[np.arange(len(b)), j])
+    unit = np.abs(np.abs(A[np.arange(len(b)), j]) - 1.0) <= 1e-12
+    if nth > 1:
+        off = np.abs(A).sum(axis=1) - np.abs(A[np.arange(len(b)), j]) <= 1e-12
+        unit &= off
+    face = np.where(sign > 0, partition.theta_ub[j], -partition.theta_lb[j])
+    return unit & (np.abs(b - face) <= 1e-12 * scale)
+
+
+def _region_of_row(partition: Partition) -> np.ndarray:
+    """The region each row of ``partition.A`` belongs to."""
+    return np.repeat(np.arange(partition.n_regions), np.diff(partition.row_offsets))
+
+
+@dataclass(frozen=True, eq=False)
+class SearchTree:
+    """A binary search tree over the laws of a :class:`CompactPartition`, stored breadth-first.
+
+    Internal node ``n`` (``0 <= n < n_internal``) tests ``hyperplanes[node_hyperplane[n]] =
+    [h | d]``: ``h @ theta <= d`` continues at ``node_children[n, 0]``, otherwise at
+    ``node_children[n, 1]``. A child ``k < n_internal`` is an internal node, ``k >= n_internal``
+    is leaf ``k - n_internal`` (with no internal node the tree is leaf 0). Leaf ``l`` applies law
+    ``leaf_law[l]``; its candidate regions, all with that law and meeting the leaf's cell, are
+    ``leaf_regions[leaf_offsets[l]:leaf_offsets[l+1]]`` (a cell that meets no region keeps the
+    region nearest to it, so the firmware always has a law to fall back on).
+
+    Whether ``theta`` (in the box) lies in a candidate needs only the candidates' facets on the
+    partition's outer boundary: inside the cell every region met has the leaf's law, the union
+    of all regions is the convex feasible set, and in the cell it is cut out by those facets.
+    They are ``outer_rows[leaf_checks[leaf_check_offsets[l]:leaf_check_offsets[l+1]]]`` as
+    ``[a | b]`` (``a @ theta <= b``; row 0 is never satisfied and marks a cell outside the
+    partition). This is the firmware's test: the tree needs no region rows.
+
+    The depth of a leaf is the number of hyperplanes evaluated to reach it; ``depth_mean`` is
+    the unweighted mean over leaves. ``unresolved_leaves`` counts leaves whose cell still met
+    several laws when no facet was left to split on (overlapping regions with different laws; 0
+    for a valid partition).
+    """
+
+    tables: CompactPartition
+    hyperplanes: np.ndarray
+    node_hyperplane: np.ndarray
+    node_children: np.ndarray
+    leaf_law: np.ndarray
+    leaf_offsets: np.ndarray
+    leaf_regions: np.ndarray
+    outer_rows: np.ndarray
+    leaf_check_offsets: np.ndarray
+    leaf_checks: np.ndarray
+    leaf_depth: np.ndarray
+    build_seconds: float
+    lp_solves: int
+    unresolved_leaves: int
+
+    @property
+    def n_internal(self) -> int:
+        return self.node_hyperplane.shape[0]
+
+    @property
+    def n_leaves(self) -> int:
+        return self.leaf_law.shape[0]
+
+    @property
+    def depth_max(self) -> int:
+        return int(self.leaf_depth.max())
+
+    @property
+    def depth_mean(self) -> float:
+        return float(self.leaf_depth.mean())
+
+    def leaf(self, theta: np.ndarray) -> int:
+        """The leaf ``theta`` reaches (the firmware's descent, in double)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        k = 0
+        while k < self.n_internal:
+            hd = self.hyperplanes[self.node_hyperplane[k]]
+            k = int(self.node_children[k, int(hd[:-1] @ theta > hd[-1])])
+        return k - self.n_internal if self.n_internal else 0
+
+    def contains(self, theta: np.ndarray, eps: float = 1e-8) -> bool:
+        """Whether ``theta`` passes its leaf's check, i.e. lies in the partition (within
+        ``eps``; ``theta`` in the box)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        leaf = self.leaf(theta)
+        rows = self.outer_rows[
+            self.leaf_checks[self.leaf_check_offsets[leaf] : self.leaf_check_offsets[leaf + 1]]
+        ]
+        return bool(np.all(rows[:, :-1] @ theta - rows[:, -1] <= eps))
+
+    def law(self, theta: np.ndarray) -> np.ndarray:
+        """The first move the tree's leaf applies at ``theta`` (valid inside the partition)."""
+        kc = self.tables.laws[self.leaf_law[self.leaf(theta)]]
+        return kc[:, :-1] @ np.asarray(theta, dtype=np.float64) + kc[:, -1]
+
+
+def build_tree(
+    partition: Partition, *, nu: int | None = None, seed: int = 0, law_rtol: float = LAW_RTOL
+) -> SearchTree:
+    """Build the search tree of Tøndel, Johansen & Bemporad (2003) over the distinct laws.
+
+    Candidate splits are the regions' facets (box facets excluded, as the root cell is the box),
+    normalised with a sign convention and deduplicated. At each node the split minimising the
+    larger number of laws on either side (then their sum, then the regions cut) is chosen,
+    scored on sample points of the regions (interior points and points along rays from them)
+    for speed. The chosen split is then applied exactly: a region goes to a side if it has a
+    sample point there, or an LP (DAQP, HiGHS as fallback) finds one in the region, the cell and
+    that side; a region whose facet the split is lies on one side only by construction.
+    """
+    start = time.perf_counter()
+    tables = compact_partition(partition, nu, law_rtol)
+    builder = _Builder(partition, tables, np.random.default_rng(seed))
+    tree = builder.run()
+    return SearchTree(tables=tables, **tree, build_seconds=time.perf_counter() - start)
+
+
+@dataclass
+class _Node:
+    regions: np.ndarray
+    cell_hp: list[int]  # hyperplane index per cell row (signed side in cell_side)
+    cell_side: list[int]  # +1: h theta <= d, -1: h theta >= d
+    depth: int
+    hyperplane: int = -1
+    children: tuple[int, int] = (-1, -1)
+
+
+class _Builder:
+    """State of one tree construction (hyperplane catalogue, sample points, LP counter)."""
+
+    def __init__(self, partition: Partition, tables: CompactPartition, rng: np.random.Generator):
+        self.p = partition
+        self.tables = tables
+        self.rng = rng
+        nth = partition.theta_lb.shape[0]
+        scale = max(1.0, float(np.max(np.abs(np.r_[partition.theta_lb, partition.theta_ub]))))
+        self.side_tol = _SIDE_RTOL * scale
+        self.lp_solves = 0
+        rows = np.hstack([partition.A, partition.b[:, None]])
+        region_of_row = _region_of_row(partition)
+        keep = ~_box_rows(partition)
+        # Sign-canonical form: the first clearly non-zero coefficient of h is positive.
+        first = np.argmax(np.abs(rows[:, :nth]) > 1e-9, axis=1)
+        sign = np.sign(rows[np.arange(len(rows)), first])
+        canon = rows * sign[:, None]
+        key = np.round(canon / np.append(np.ones(nth), scale), _HYPERPLANE_DECIMALS)
+        _, first_row, inverse = np.unique(key[keep], axis=0, return_index=True, return_inverse=True)
+        self.hyperplanes = canon[keep][first_row]
+        self.row_region = region_of_row[keep]
+        self.row_hp = inverse.ravel()
+        self.row_sign = sign[keep].astype(np.int64)
+        self.samples = [self._ray_points(i) for i in range(partition.n_regions)]
+        self.outer_rows, self.row_outer = _boundary_rows(partition, keep)
+
+    def _ray_points(self, i: int) -> np.ndarray:
+        """The interior point of region ``i`` and points 9/10 of the way to its boundary along
+        seeded random directions (in +- pairs)."""
+        A, b = self.p.region(i)
+        p0 = self.p.interior_points[i]
+        nth = p0.shape[0]
+        half = self.rng.standard_normal((_RAYS // 2, nth))
+        D = np.vstack([half, -half])
+        D /= np.linalg.norm(D, axis=1, keepdims=True)
+        AD = A @ D.T
+        slack = (b - A @ p0)[:, None]
+        with np.errstate(divide="ignore"):
+            t = np.where(AD > 1e-12, slack / np.where(AD > 1e-12, AD, 1.0), np.inf).min(axis=0)
+        t = np.where(np.isfinite(t), t, 0.0)
+        return np.vstack([p0, p0 + 0.9 * t[:, None] * D])
+
+    def _cell(self, node: _Node) -> tuple[np.ndarray, np.ndarray]:
+        """The cell of ``node`` as ``A theta <= b`` (its path's hyperplanes, box excluded)."""
+        nth = self.p.theta_lb.shape[0]
+        if not node.cell_hp:
+            return np.zeros((0, nth)), np.zeros(0)
+        hd = self.hyperplanes[node.cell_hp] * np.asarray(node.cell_side)[:, None]
+        return hd[:, :-1], hd[:, -1]
+
+    def run(self) -> dict[str, object]:
+        nodes = [_Node(np.arange(self.p.n_regions), [], [], 0)]
+        queue = deque([0])
+        unresolved = 0
+        while queue:
+            k = queue.popleft()
+            node = nodes[k]
+            laws = np.unique(self.tables.region_law[node.regions])
+            if laws.size <= 1:
+                continue
+            candidates = self._choose(node)
+            if not candidates:
+                unresolved += 1
+                continue
+            # The estimate picks a few; the exact splits decide among them.
+            L = self._law_indicator(node.regions)
+            tried = []
+            for j in candidates:
+                parts = self._split(node, j)
+                sides = [np.isin(node.regions, part)[None, :] for part in parts]
+                tried.append((tuple(_split_scores(*sides, L, np.array([j]))[0]), parts))
+            (*_, j), parts = min(tried, key=lambda t: t[0])
+            j = int(j)
+            node.hyperplane = j
+            node.children = (len(nodes), len(nodes) + 1)
+            for side, regions in zip((1, -1), parts, strict=True):
+                nodes.append(
+                    _Node(regions, [*node.cell_hp, j], [*node.cell_side, side], node.depth + 1)
+                )
+                queue.append(len(nodes) - 1)
+        return self._flatten(nodes, unresolved)
+
+    def _flatten(self, nodes: list[_Node], unresolved: int) -> dict[str, object]:
+        """Number internal nodes and leaves breadth-first (creation order is breadth-first)."""
+        internal = [k for k, n in enumerate(nodes) if n.hyperplane >= 0]
+        leaves = [k for k, n in enumerate(nodes) if n.hyperplane < 0]
+        index = np.zeros(len(nodes), dtype=np.int64)
+        index[internal] = np.arange(len(internal))
+        index[leaves] = len(internal) + np.arange(len(leaves))
+        used, hp_index = np.unique(
+            np.array([nodes[k].hyperplane for k in internal], dtype=np.int64), return_inverse=True
+        )
+        children = np.array([index[list(nodes[k].children)] for k in internal], dtype=np.int64)
+        leaf_regions, leaf_law, leaf_checks = [], [], []
+        mine = np.zeros(self.p.n_regions, dtype=bool)
+        for k in leaves:
+            regions = nodes[k].regions
+            if regions.size == 0:
+                # Nothing to find here: the always-violated row 0, the nearest region's law.
+                regions = np.array([self._nearest_region(nodes[k])])
+                leaf_checks.append(np.zeros(1, dtype=np.int64))
+            else:
+                mine[:] = False
+                mine[regions] = True
+                checks = self.row_outer[mine[self.row_region]]
+                leaf_checks.append(np.unique(checks[checks > 0]))
+            law = self.tables.region_law[regions]
+            # An unresolved leaf keeps its lowest law and the regions with it.
+            regions = regions[law == law.min()]
+            leaf_regions.append(np.sort(regions))
+            leaf_law.append(int(law.min()))
+        return {
+            "hyperplanes": self.hyperplanes[used].reshape(-1, self.hyperplanes.shape[1]),
+            "node_hyperplane": np.asarray(hp_index, dtype=np.int64).reshape(-1),
+            "node_children": children.reshape(-1, 2),
+            "leaf_law": np.array(leaf_law, dtype=np.int64),
+            "leaf_offsets": np.concatenate([[0], np.cumsum([r.size for r in leaf_regions])]),
+            "leaf_regions": np.concatenate(leaf_regions).astype(np.int64),
+            "outer_rows": self.outer_rows,
+            "leaf_check_offsets": np.concatenate([[0], np.cumsum([c.size for c in leaf_checks])]),
+            "leaf_checks": np.concatenate(leaf_checks).astype(np.int64),
+            "leaf_depth": np.array([nodes[k].depth for k in leaves], dtype=np.int64),
+            "lp_solves": self.lp_solves,
+            "unresolved_leaves": unresolved,
+        }
+
+    def _nearest_region(self, node: _Node) -> int:
+        """The region with the smallest largest violation at a point of ``node``'s cell."""
+        A, b = self._cell(node)
+        centre = 0.5 * (self.p.theta_lb + self.p.theta_ub)
+        point = self._point(A, b, centre, box=True)
+        point = centre if point is None else point
+        viol = self.p.A @ point - self.p.b
+        worst = np.full(self.p.n_regions, -np.inf)
+        np.maximum.at(worst, _region_of_row(self.p), viol)
+        return int(np.argmin(worst))
+
+    def _points_in_cell(self, node: _Node) -> tuple[np.ndarray, np.ndarray]:
+        """Sample points of ``node``'s regions inside its cell, and their owners' positions."""
+        A, b = self._cell(node)
+        pts, owner = [], []
+        for pos, r in enumerate(node.regions):
+            P = self.samples[r]
+            P = P[np.all(P @ A.T <= b + self.side_tol, axis=1)] if A.shape[0] else P
+            pts.append(P)
+            owner.append(np.full(P.shape[0], pos))
+        return np.vstack(pts), np.concatenate(owner)
+
+    def _facet_signs(self, regions: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+        """(candidates, regions): +1 if the candidate is a facet with the region below it
+        (``h theta <= d`` on the region), -1 if above, 0 if it is no facet of the region."""
+        pos_c = np.full(self.hyperplanes.shape[0], -1)
+        pos_c[candidates] = np.arange(candidates.size)
+        pos_r = np.full(self.p.n_regions, -1)
+        pos_r[regions] = np.arange(regions.size)
+        sel = (pos_r[self.row_region] >= 0) & (pos_c[self.row_hp] >= 0)
+        F = np.zeros((candidates.size, regions.size), dtype=np.int64)
+        F[pos_c[self.row_hp[sel]], pos_r[self.row_region[sel]]] = self.row_sign[sel]
+        return F
+
+    def _choose(self, node: _Node) -> list[int]:
+        """The best few hyperplanes to split ``node`` on by the estimate, best first (none if
+        no facet is left to split on)."""
+        mine = np.isin(self.row_region, node.regions)
+        candidates = np.setdiff1d(np.unique(self.row_hp[mine]), node.cell_hp)
+        if candidates.size == 0:
+            return []
+        pts, owner = self._points_in_cell(node)
+        L = self._law_indicator(node.regions)
+        subset = candidates
+        if candidates.size > _MAX_CANDIDATES:
+            subset = np.sort(self.rng.choice(candidates, _MAX_CANDIDATES, replace=False))
+        scores = self._score(node, subset, pts, owner, L)
+        if scores[0, 0] and subset.size < candidates.size:
+            scores = self._score(node, candidates, pts, owner, L)
+        return [int(j) for j in scores[:_LOOKAHEAD, -1]]
+
+    def _law_indicator(self, regions: np.ndarray) -> np.ndarray:
+        """(regions, distinct laws among them): 1 where the region has the law."""
+        _, law_pos = np.unique(self.tables.region_law[regions], return_inverse=True)
+        L = np.zeros((regions.size, law_pos.max() + 1 if regions.size else 0))
+        L[np.arange(regions.size), law_pos] = 1.0
+        return L
+
+    def _score(
+        self,
+        node: _Node,
+        candidates: np.ndarray,
+        pts: np.ndarray,
+        owner: np.ndarray,
+        L: np.ndarray,
+    ) -> np.ndarray:
+        """Rows (not separating, larger law count, law sum, regions cut, hyperplane) for
+        ``candidates`` estimated on the sample points, sorted best first."""
+        order = np.argsort(owner, kind="stable")
+        starts = np.searchsorted(owner[order], np.arange(node.regions.size))
+        # A region without a point in the cell counts on both sides (reduceat cannot say).
+        empty = np.diff(np.append(starts, owner.size)) == 0
+        starts = np.minimum(starts, owner.size - 1)
+        pts = pts[order]
+        scores = []
+        for lo in range(0, candidates.size, 64):
+            chunk = candidates[lo : lo + 64]
+            hd = self.hyperplanes[chunk]
+            s = pts @ hd[:, :-1].T - hd[:, -1]
+            plus = np.logical_or.reduceat(s > self.side_tol, starts, axis=0).T
+            minus = np.logical_or.reduceat(s < -self.side_tol, starts, axis=0).T
+            plus[:, empty] = minus[:, empty] = True
+            F = self._facet_signs(node.regions, chunk)
+            plus = (plus & (F != 1)) | (F == -1)
+            minus = (minus & (F != -1)) | (F == 1)
+            scores.append(_split_scores(minus, plus, L, chunk))
+        scores = np.vstack(scores)
+        return scores[np.lexsort(scores.T[::-1])]
+
+    def _split(self, node: _Node, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """The regions of ``node`` below (``h theta <= d``) and above hyperplane ``j``, exactly.
+
+        A region goes to a side if it has a point there with a margin of ``side_tol`` to every
+        row of the region, the cell and the side: intersections thinner than that (touching
+        faces, slivers) carry no volume and would only keep laws apart forever.
+        """
+        h, d = self.hyperplanes[j, :-1], self.hyperplanes[j, -1]
+        A_cell, b_cell = self._cell(node)
+        m = self.side_tol
+        F = self._facet_signs(node.regions, np.array([j]))[0]
+        below, above = [], []
+        for pos, r in enumerate(node.regions):
+            P = self.samples[r]
+            P = P[np.all(P @ A_cell.T <= b_cell - m, axis=1)]
+            s = P @ h - d
+            A_r, b_r = self.p.region(r)
+            for side, out in ((1, below), (-1, above)):
+                if F[pos] == -side:
+                    continue  # the region's own facet: it lies on the other side
+                if np.any(side * s < -m):
+                    out.append(r)
+                    continue
+                # Tightened by twice the margin so that the checked answer keeps one.
+                A = np.vstack([A_r, A_cell, side * h])
+                b = np.concatenate([b_r, b_cell, [side * d]]) - 2.0 * m
+                point = self._point(A, b, self.p.interior_points[r])
+                if point is not None:
+                    self.samples[r] = np.vstack([self.samples[r], point])
+                    out.append(r)
+        return np.array(below, dtype=np.int64), np.array(above, dtype=np.int64)
+
+    def _point(
+        self, A: np.ndarray, b: np.ndarray, target: np.ndarray, box: bool = False
+    ) -> np.ndarray | None:
+        """A point of ``{A theta <= b}`` (and of the box if ``box``), the closest to ``target``
+        by DAQP; its answer is checked, and decided by a HiGHS LP when it fails the check."""
+        self.lp_solves += 1
+        nth = target.shape[0]
+        lb, ub = self.p.theta_lb, self.p.theta_ub
+        upper = np.concatenate([ub, b]) if box else b
+        lower = np.concatenate([lb, np.full(b.size, -1e30)]) if box else np.full(b.size, -1e30)
+        x, _, flag, _ = daqp.solve(
+            np.eye(nth),
+            -target,
+            A,
+            upper,
+            lower,
+            np.zeros(upper.size, dtype=np.int32),
+            primal_tol=_DAQP_PRIMAL_TOL,
+        )
+        tol = self.side_tol
+        if flag in _DAQP_OK:
+            x = np.asarray(x)
+            if np.all(A @ x <= b + tol) and (not box or np.all((x >= lb - tol) & (x <= ub + tol))):
+                return x
+        elif flag == -1:
+            return None
+        res = scipy.optimize.linprog(
+            np.r_[np.zeros(nth), -1.0],
+            A_ub=np.hstack([A, np.ones((A.shape[0], 1))]),
+            b_ub=b,
+            bounds=[(lo, hi) for lo, hi in zip(lb, ub, strict=True)] + [(None, 1.0)],
+            method="highs",
+        )
+        if res.status == 0 and -res.fun >= -tol:
+            return np.asarray(res.x[:-1])
+        return None
+
+
+def _split_scores(
+    minus: np.ndarray, plus: np.ndarray, L: np.ndarray, hyperplanes: np.ndarray
+) -> np.ndarray:
+    """Per candidate (rows of the boolean ``minus``/``plus``, candidates x regions): whether it
+    fails to separate laws, the larger law count of its two sides, their sum, the regions it cuts
+    and its index: Tøndel et al.'s criterion, then tie-breaks, as an integer row."""
+    n_minus = np.count_nonzero(minus.astype(np.float64) @ L, axis=1)
+    n_plus = np.count_nonzero(plus.astype(np.float64) @ L, axis=1)
+    worst = np.maximum(n_minus, n_plus)
+    cut = np.count_nonzero(minus & plus, axis=1)
+    return np.column_stack([worst >= L.shape[1], worst, n_minus + n_plus, cut, hyperplanes]).astype(
+        np.int64
+    )
+
+
+def _boundary_rows(partition: Partition, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct facets of the partition's outer boundary, and per kept row its index there.
+
+    The union of the regions is the feasible parameter set, which is convex: a hyperplane that
+    carries a facet of it has the whole set on one side, so no region can have that facet facing
+    the other way, while an inner facet is the reverse of its neighbour's. A (non-box) row is
+    therefore outer if and only if no region has its reverse (nearest-neighbour match within
+    ``_MATCH_TOL``). Returns ``outer`` = ``[a | b]`` rows, ``outer[0] = [0 | -1]`` being never
+    satisfied, and ``row_outer`` (per kept row: its index in ``outer``, 0 for inner rows).
+    """
+    nth = partition.theta_lb.shape[0]
+    scale = max(1.0, float(np.max(np.abs(np.r_[partition.theta_lb, partition.theta_ub]))))
+    unit = np.append(np.ones(nth), scale)
+    rows = np.hstack([partition.A, partition.b[:, None]])[keep] / unit
+    gap, _ = scipy.spatial.cKDTree(rows).query(-rows) if len(rows) else (np.zeros(0), None)
+    outer = gap > _MATCH_TOL
+    key = np.round(rows[outer], _HYPERPLANE_DECIMALS)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    row_outer = np.zeros(len(rows), dtype=np.int64)
+    row_outer[outer] = 1 + inverse.ravel()
+    never = np.append(np.zeros(nth), -1.0)
+    return np.vstack([never, rows[outer][first] * unit]), row_outer
