@@ -2,8 +2,9 @@
 
 ``u_tilde(k)`` is the first move of eq. (17) from ``<prefix>_evaluate`` (binary search tree) or
 ``<prefix>_evaluate_sequential`` (the paper's Algorithm 1). The C status is logged per step:
-a region index >= 0, or -1 (x_a outside the partition: the nearest region's law, clamped to the
-input-error bounds) or -2 (non-finite x_a: u_tilde = 0), as documented in the generated header.
+>= 0 when x_a is inside the partition (the region index for the sequential search, the leaf index
+for the tree), -1 outside (the terminal gain K x_a clamped to the input-error bounds: the online
+MPC's fallback too) or -2 for a non-finite x_a (u_tilde = 0), as documented in the header.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ class ExplicitMPC:
         search = self.firmware.evaluate_sequential if self.sequential else self.firmware.evaluate
         status, u_tilde = search(x_a)
         self.status.append(status)
-        self.region.append(status if status >= 0 else -1)
+        self.region.append(status if status >= 0 and self.sequential else -1)
         if self.referee is not None:
             u_online = self.referee(x_a, t)
             solved = status >= 0 and self.referee.status[-1] == Status.SOLVED
@@ -49,16 +50,21 @@ class ExplicitMPC:
 
 
 def build_firmware(
-    design: Design, partition: Partition, out_dir: str | Path, real: str = "double"
+    design: Design,
+    partition: Partition,
+    out_dir: str | Path,
+    real: str = "double",
+    search: str = "both",
 ) -> CController:
-    """Emit the C for ``partition`` into ``out_dir`` (both searches) and compile it."""
+    """Emit the C for ``partition`` into ``out_dir`` and compile it."""
     bounds = design.condensed.bounds
     emit_c(
         partition,
         out_dir,
         real=real,
-        search="both",
+        search=search,
         u_bounds=(bounds.u_tilde_min, bounds.u_tilde_max),
         config_hash=design.config.hash,
+        fallback_gain=design.terminal.K,
     )
     return CController.build(out_dir)

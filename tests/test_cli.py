@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 
 from click.testing import CliRunner
@@ -45,9 +46,22 @@ def test_config_prints_hash_of_preset():
 
 
 def test_demo_flies_a_short_nominal_case():
-    result = run("demo", "--case", "nominal", "--duration", "3")
+    result = run("demo", "--case", "nominal", "--controller", "mpc", "--duration", "3")
     assert result.exit_code == 0, result.output
     assert "| output | mpc nominal |" in result.output
     mse_x = float(re.search(r"^\| x \| (\S+) \|", result.output, re.M).group(1))
     assert mse_x < 0.01
     assert run("demo", "--duration", "-1").exit_code == 2
+    assert run("demo", "--controller", "pid").exit_code == 2
+
+
+def test_sim_writes_metrics_report_and_figures(tmp_path):
+    out = tmp_path / "sim"
+    result = run(
+        "sim", "--case", "heavy", "--controller", "mpc", "--duration", "2", "--out", str(out)
+    )
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["runs"]) == {"mpc"} and set(metrics["runs"]["mpc"]) == {"heavy"}
+    assert "**Table 3.**" in (out / "report.md").read_text()
+    assert len(list((out / "figures").glob("*.png"))) == 4

@@ -8,7 +8,7 @@ import pytest
 from tiltgen import examples
 from tiltgen.mpqp import MPQP
 from tiltgen.partition import Partition, contains_matrix
-from tiltgen.search_tree import build_tree, compact_partition
+from tiltgen.search_tree import TreeTooLargeError, build_tree, compact_partition
 from tiltgen.solver import solve
 
 SAMPLES = 10_000
@@ -122,3 +122,11 @@ def test_leaf_check_tells_inside_from_outside(partition: Partition, tree) -> Non
     assert np.count_nonzero(depth < -1e-7) > 0
     # Only outer facets are checked: far fewer rows than the regions have.
     assert tree.outer_rows.shape[0] < tree.tables.rows.shape[0] // 10
+
+
+def test_work_budget_stops_the_construction(partition: Partition, tree) -> None:
+    assert tree.region_visits >= partition.n_regions
+    with pytest.raises(TreeTooLargeError, match="region visits"):
+        build_tree(partition, nu=2, max_region_visits=tree.region_visits - 1)
+    again = build_tree(partition, nu=2, max_region_visits=tree.region_visits)
+    np.testing.assert_array_equal(again.node_children, tree.node_children)

@@ -111,7 +111,7 @@ def flight_options(fn: Callable) -> Callable:
     fn = click.option(
         "--controller",
         "controllers",
-        default="mpc",
+        default="empc-seq,mpc",
         show_default=True,
         help="Comma-separated: empc (generated C, search tree), empc-seq (generated C, "
         "sequential search), mpc (online, nominal model), mpc-ltv (online, LTV model).",
@@ -166,7 +166,9 @@ def _fly_all(
         else:
             partition = solve(d.mpqp())
             click.echo(f"synth: {partition.n_regions} regions in {_seconds(partition):.1f} s")
-        firmware = build_firmware(d, partition, work_dir / "firmware")
+        # The search tree is built only when its controller flies (it is the slow part).
+        search = "both" if "empc" in names else "sequential"
+        firmware = build_firmware(d, partition, work_dir / "firmware", search=search)
         click.echo(f"emit-c + cffi build: {work_dir / 'firmware'}")
     click.echo(
         f"{seconds:g} s along the circle from q0 = {list(config.simulation.q0)} with "
@@ -321,6 +323,7 @@ def emit_c_cmd(directory: Path, out: Path, real: str, prefix: str, search: str) 
         nu=meta.get("nu"),
         u_bounds=bounds,
         config_hash=meta.get("config_hash"),
+        fallback_gain=np.array(meta["terminal_gain"]) if "terminal_gain" in meta else None,
     )
     for path in report.files:
         click.echo(str(path))

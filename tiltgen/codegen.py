@@ -99,6 +99,7 @@ def emit_c(
     u_bounds: tuple[np.ndarray, np.ndarray] | None = None,
     config_hash: str | None = None,
     tree: SearchTree | None = None,
+    fallback_gain: np.ndarray | None = None,
 ) -> EmitReport:
     """Write ``<prefix>.h``, ``<prefix>.c`` and ``<prefix>_data.c`` for ``partition`` into
     ``out_dir`` (all three or none).
@@ -108,8 +109,10 @@ def emit_c(
     the first entries of ``z`` (default :func:`~tiltgen.search_tree.default_nu`). ``u_bounds``
     (lower, upper; default ``meta["u_tilde_min"/"u_tilde_max"]`` if present) clamp the fallback
     law returned outside the partition. ``tree`` reuses a tree built by
-    :func:`~tiltgen.search_tree.build_tree` for the same partition and ``nu``. Raises
-    :class:`CodegenError` on bad input.
+    :func:`~tiltgen.search_tree.build_tree` for the same partition and ``nu``.
+    ``fallback_gain`` (nu x nth), if given, replaces the nearest region's law outside the
+    partition: u = fallback_gain x, clamped to the bounds (e.g. the MPC's terminal gain, which
+    stabilises where the QP has no solution). Raises :class:`CodegenError` on bad input.
     """
     if real not in REALS:
         raise CodegenError(f"real must be one of {', '.join(REALS)}, got {real!r}")
@@ -127,6 +130,14 @@ def emit_c(
     except ValueError as exc:
         raise CodegenError(str(exc)) from None
     bounds = _u_bounds(partition, nu, u_bounds)
+    if fallback_gain is not None:
+        fallback_gain = np.asarray(fallback_gain, dtype=np.float64)
+        if fallback_gain.shape != (nu, partition.theta_lb.size):
+            raise CodegenError(
+                f"fallback gain must be {nu} x {partition.theta_lb.size}, got {fallback_gain.shape}"
+            )
+        if not np.all(np.isfinite(fallback_gain)):
+            raise CodegenError("fallback gain has NaN or infinite entries")
     has_bst = search != "sequential"
     if has_bst:
         tree = build_tree(partition, nu=nu) if tree is None else tree
@@ -152,7 +163,12 @@ def emit_c(
         has_bst=has_bst,
         has_sequential=search != "bst",
         has_u_bounds=bounds is not None,
+        has_fallback=fallback_gain is not None,
     )
+    if fallback_gain is not None:
+        num = _float_literal if real == "float" else _double_literal
+        context["fallback"] = [", ".join(num(v) for v in row) for row in fallback_gain]
+        table_bytes += REALS[real] * fallback_gain.size
     texts = {
         f"{prefix}.h": _render("empc.h.j2", context),
         f"{prefix}.c": _render("empc.c.j2", context),

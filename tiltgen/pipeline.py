@@ -29,7 +29,13 @@ class Design:
 
     def mpqp(self) -> MPQP:
         """The solver-neutral mp-QP, tagged with the configuration it came from."""
-        return self.condensed.mpqp({"config": self.config.name, "config_hash": self.config.hash})
+        return self.condensed.mpqp(
+            {
+                "config": self.config.name,
+                "config_hash": self.config.hash,
+                "terminal_gain": self.terminal.K[: self.condensed.bounds.u_tilde_min.size].tolist(),
+            }
+        )
 
 
 def design(config: Config) -> Design:

@@ -35,7 +35,14 @@ import scipy.spatial
 
 from tiltgen.partition import Partition
 
-__all__ = ["CompactPartition", "SearchTree", "build_tree", "compact_partition", "default_nu"]
+__all__ = [
+    "CompactPartition",
+    "SearchTree",
+    "TreeTooLargeError",
+    "build_tree",
+    "compact_partition",
+    "default_nu",
+]
 
 #: Laws whose first moves differ by at most this (relative to the largest move over the box)
 #: anywhere in the box are one law: the solver's round-off between active sets, not a difference.
@@ -52,6 +59,12 @@ _MAX_CANDIDATES = 256  # hyperplanes scored per node (a seeded subset beyond tha
 _LOOKAHEAD = 3  # best estimated splits applied exactly at each node
 _DAQP_OK = (1, 2)
 _DAQP_PRIMAL_TOL = 1e-11
+
+
+class TreeTooLargeError(ValueError):
+    """The tree construction exceeded its work budget (``max_region_visits`` of
+    :func:`build_tree`): the partition's facets cut too many regions for an exact tree of
+    reasonable size; the sequential search remains exact."""
 
 
 def default_nu(partition: Partition, nu: int | None = None) -> int:
@@ -186,7 +199,8 @@ class SearchTree:
     The depth of a leaf is the number of hyperplanes evaluated to reach it; ``depth_mean`` is
     the unweighted mean over leaves. ``unresolved_leaves`` counts leaves whose cell still met
     several laws when no facet was left to split on (overlapping regions with different laws; 0
-    for a valid partition).
+    for a valid partition). ``region_visits`` measures the construction's work (see
+    :func:`build_tree`).
     """
 
     tables: CompactPartition
@@ -202,6 +216,7 @@ class SearchTree:
     leaf_depth: np.ndarray
     build_seconds: float
     lp_solves: int
+    region_visits: int
     unresolved_leaves: int
 
     @property
@@ -246,7 +261,12 @@ class SearchTree:
 
 
 def build_tree(
-    partition: Partition, *, nu: int | None = None, seed: int = 0, law_rtol: float = LAW_RTOL
+    partition: Partition,
+    *,
+    nu: int | None = None,
+    seed: int = 0,
+    law_rtol: float = LAW_RTOL,
+    max_region_visits: int | None = None,
 ) -> SearchTree:
     """Build the search tree of Tøndel, Johansen & Bemporad (2003) over the distinct laws.
 
@@ -257,10 +277,16 @@ def build_tree(
     for speed. The chosen split is then applied exactly: a region goes to a side if it has a
     sample point there, or an LP (DAQP, HiGHS as fallback) finds one in the region, the cell and
     that side; a region whose facet the split is lies on one side only by construction.
+
+    The work is about proportional to the region visits: the sum, over the nodes split, of the
+    regions meeting the node's cell. When every split cuts a large share of the regions (a
+    high-dimensional partition of long, thin regions), they grow geometrically with the depth
+    and so does the tree. ``max_region_visits`` (None: no limit) bounds them: past it,
+    :class:`TreeTooLargeError` is raised instead of building on.
     """
     start = time.perf_counter()
     tables = compact_partition(partition, nu, law_rtol)
-    builder = _Builder(partition, tables, np.random.default_rng(seed))
+    builder = _Builder(partition, tables, np.random.default_rng(seed), max_region_visits)
     tree = builder.run()
     return SearchTree(tables=tables, **tree, build_seconds=time.perf_counter() - start)
 
@@ -278,8 +304,16 @@ class _Node:
 class _Builder:
     """State of one tree construction (hyperplane catalogue, sample points, LP counter)."""
 
-    def __init__(self, partition: Partition, tables: CompactPartition, rng: np.random.Generator):
+    def __init__(
+        self,
+        partition: Partition,
+        tables: CompactPartition,
+        rng: np.random.Generator,
+        max_region_visits: int | None = None,
+    ):
         self.p = partition
+        self.max_region_visits = max_region_visits
+        self.region_visits = 0
         self.tables = tables
         self.rng = rng
         nth = partition.theta_lb.shape[0]
@@ -336,6 +370,14 @@ class _Builder:
             laws = np.unique(self.tables.region_law[node.regions])
             if laws.size <= 1:
                 continue
+            self.region_visits += node.regions.size
+            if self.max_region_visits is not None and self.region_visits > self.max_region_visits:
+                raise TreeTooLargeError(
+                    f"tree construction stopped after {self.region_visits} region visits "
+                    f"(max_region_visits={self.max_region_visits}) at depth {node.depth}, "
+                    f"{len(nodes)} nodes, {self.lp_solves} LPs: splits keep cutting most "
+                    f"regions ({node.regions.size} of {self.p.n_regions} at this node)"
+                )
             candidates = self._choose(node)
             if not candidates:
                 unresolved += 1
@@ -399,6 +441,7 @@ class _Builder:
             "leaf_checks": np.concatenate(leaf_checks).astype(np.int64),
             "leaf_depth": np.array([nodes[k].depth for k in leaves], dtype=np.int64),
             "lp_solves": self.lp_solves,
+            "region_visits": self.region_visits,
             "unresolved_leaves": unresolved,
         }
 

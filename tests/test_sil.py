@@ -1,0 +1,42 @@
+"""Software in the loop: the generated C flies the nonlinear tiltrotor (paper section 6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from firmware_sim.experiments import fly
+from firmware_sim.explicit_mpc import build_firmware
+
+
+@pytest.fixture(scope="module")
+def firmware(design, partition, tmp_path_factory):
+    directory = tmp_path_factory.mktemp("firmware")
+    return build_firmware(design, partition, directory, real="double", search="sequential")
+
+
+def test_short_flight_tracks_and_equals_the_online_mpc(design, firmware):
+    run = fly(design, "empc-seq", "nominal", duration=4.0, firmware=firmware, check_exactness=True)
+    m, v = run.metrics, design.config.vehicle
+    assert not m.diverged
+    assert m.max_position_error < 0.2 and m.max_load_angle < 0.2
+    commanded = run.trajectory.u_cmd
+    assert np.all(commanded >= np.array(v.u_min) - 1e-9)
+    assert np.all(commanded <= np.array(v.u_max) + 1e-9)
+    inside = run.status >= 0
+    checked = ~np.isnan(run.deviation)
+    # The take-off error sits on the partition's boundary; most steps must be inside and checked.
+    assert inside.mean() > 0.5 and checked.sum() > 0.5 * len(checked)
+    assert np.nanmax(run.deviation) <= 1e-6
+
+
+def test_outside_the_partition_the_firmware_applies_the_terminal_gain(design, firmware):
+    b = design.condensed.bounds
+    x_a = np.zeros(24)
+    x_a[0] = 5.0  # far beyond the box: no region, no QP solution
+    status, u = firmware.evaluate_sequential(x_a)
+    assert status == -1
+    expected = np.clip(design.terminal.K @ x_a, b.u_tilde_min, b.u_tilde_max)
+    assert u == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    status, u = firmware.evaluate_sequential(np.full(24, np.nan))
+    assert status == -2 and not u.any()
