@@ -45,14 +45,17 @@ def test_config_prints_hash_of_preset():
     assert '"name": "heavy-load"' in result.output and '"mass": 0.5' in result.output
 
 
-def test_demo_flies_a_short_nominal_case():
-    result = run("demo", "--case", "nominal", "--controller", "mpc", "--duration", "3")
+def test_demo_flies_a_short_nominal_case(tmp_path):
+    out = str(tmp_path / "demo")
+    result = run(
+        "demo", "--case", "nominal", "--controller", "mpc", "--duration", "3", "--out", out
+    )
     assert result.exit_code == 0, result.output
     assert "| output | mpc nominal |" in result.output
     mse_x = float(re.search(r"^\| x \| (\S+) \|", result.output, re.M).group(1))
     assert mse_x < 0.01
-    assert run("demo", "--duration", "-1").exit_code == 2
-    assert run("demo", "--controller", "pid").exit_code == 2
+    assert run("demo", "--duration", "-1", "--out", out).exit_code == 2
+    assert run("demo", "--controller", "pid", "--out", out).exit_code == 2
 
 
 def test_sim_writes_metrics_report_and_figures(tmp_path):
