@@ -44,6 +44,22 @@ def save_npz(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[s
         np.savez(fh, **payload)
 
 
+def load_npz(
+    path: Path, names: tuple[str, ...], kind: str, error: type[Exception]
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The arrays ``names`` and the meta of an npz artifact; ``error`` (one line) if unusable."""
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            missing = [name for name in names if name not in npz]
+            if missing:
+                raise error(f"{path}: not {kind} file, missing arrays {', '.join(missing)}")
+            return {name: npz[name] for name in names}, load_meta(npz)
+    except (OSError, ValueError) as exc:
+        if isinstance(exc, error):
+            raise
+        raise error(f"{path}: cannot read {kind} file: {exc}") from None
+
+
 def load_meta(npz: Mapping[str, np.ndarray]) -> dict[str, Any]:
     """The ``meta`` JSON of an opened npz file, or {} if it has none."""
     return json.loads(str(npz["meta"])) if "meta" in npz else {}

@@ -182,6 +182,34 @@ def _seconds(partition: Any) -> float:
     return float(partition.meta.get("seconds_total", float("nan")))
 
 
+def _sim(
+    config_path: Path | None,
+    preset: str,
+    cases: str,
+    controllers: str,
+    partition_dir: Path | None,
+    duration: float | None,
+    out: Path,
+    print_tables: bool,
+) -> None:
+    from firmware_sim.report import metrics_document, results_markdown, write_results
+
+    config = load_config(config_path, preset)
+    d, runs = _fly_all(config, cases, controllers, duration, partition_dir, out)
+    if print_tables:
+        click.echo(results_markdown(metrics_document(runs, d)))
+    click.echo(f"results: {write_results(runs, d, out)}")
+
+
+@main.command()
+@config_options
+@flight_options
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+def sim(**options: Any) -> None:
+    """Software-in-the-loop flights: OUT/metrics.json, OUT/report.md and the figures."""
+    _sim(**options, print_tables=False)
+
+
 @main.command()
 @config_options
 @flight_options
@@ -192,43 +220,9 @@ def _seconds(partition: Any) -> float:
     show_default=True,
     help="Where the results, figures and firmware build go.",
 )
-def demo(
-    config_path: Path | None,
-    preset: str,
-    cases: str,
-    controllers: str,
-    partition_dir: Path | None,
-    duration: float | None,
-    out: Path,
-) -> None:
+def demo(**options: Any) -> None:
     """The whole chain: design, synth, emit-c, build, fly the cases, print the paper's tables."""
-    from firmware_sim.report import metrics_document, results_markdown, write_results
-
-    config = load_config(config_path, preset)
-    d, runs = _fly_all(config, cases, controllers, duration, partition_dir, out)
-    click.echo(results_markdown(metrics_document(runs, d)))
-    click.echo(f"results: {write_results(runs, d, out)}")
-
-
-@main.command()
-@config_options
-@flight_options
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
-def sim(
-    config_path: Path | None,
-    preset: str,
-    cases: str,
-    controllers: str,
-    partition_dir: Path | None,
-    duration: float | None,
-    out: Path,
-) -> None:
-    """Software-in-the-loop flights: OUT/metrics.json, OUT/report.md and the figures."""
-    from firmware_sim.report import write_results
-
-    config = load_config(config_path, preset)
-    d, runs = _fly_all(config, cases, controllers, duration, partition_dir, out)
-    click.echo(str(write_results(runs, d, out)))
+    _sim(**options, print_tables=True)
 
 
 def _design_mpqp(config: Config) -> MPQP:

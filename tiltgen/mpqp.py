@@ -21,7 +21,7 @@ import numpy as np
 import scipy.optimize
 import scipy.sparse as sp
 
-from tiltgen.artifacts import hash_arrays, load_meta, save_npz
+from tiltgen.artifacts import hash_arrays, load_npz, save_npz
 
 __all__ = [
     "MPQP",
@@ -167,18 +167,7 @@ def save_mpqp(mpqp: MPQP, path: str | Path) -> None:
 
 def load_mpqp(path: str | Path) -> MPQP:
     """Read an mp-QP written by :func:`save_mpqp`; raise :class:`MPQPError` if it is unusable."""
-    path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            missing = [name for name in ARRAY_FIELDS if name not in npz]
-            if missing:
-                raise MPQPError(f"{path}: not an mp-QP file, missing arrays {', '.join(missing)}")
-            arrays = {name: npz[name] for name in ARRAY_FIELDS}
-            meta = load_meta(npz)
-    except MPQPError:
-        raise
-    except (OSError, ValueError) as exc:
-        raise MPQPError(f"{path}: cannot read mp-QP file: {exc}") from None
+    arrays, meta = load_npz(Path(path), ARRAY_FIELDS, "an mp-QP", MPQPError)
     return MPQP(**arrays, meta=meta)
 
 

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from tiltgen.artifacts import load_meta, save_npz
+from tiltgen.artifacts import load_npz, save_npz
 from tiltgen.mpqp import MPQP, MPQPError, ReferenceQP
 
 __all__ = ["Partition", "VerifyReport", "load_partition", "save_partition", "verify"]
@@ -159,17 +159,7 @@ def load_partition(directory: str | Path) -> Partition:
     path = Path(directory)
     if path.is_dir():
         path = path / PARTITION_FILE
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            missing = [name for name in _ARRAYS if name not in npz]
-            if missing:
-                raise MPQPError(f"{path}: not a partition file, missing {', '.join(missing)}")
-            arrays = {name: npz[name] for name in _ARRAYS}
-            meta = load_meta(npz)
-    except MPQPError:
-        raise
-    except (OSError, ValueError) as exc:
-        raise MPQPError(f"{path}: cannot read partition: {exc}") from None
+    arrays, meta = load_npz(path, _ARRAYS, "a partition", MPQPError)
     return Partition(**arrays, meta=meta)
 
 
