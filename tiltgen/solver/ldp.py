@@ -72,11 +72,6 @@ class LDPForm:
         out[..., self.free] += t * self.scale[self.free]
         return out
 
-    def to_t(self, theta: np.ndarray) -> np.ndarray:
-        """Normalised free parameters of ``theta`` (points as rows or one vector)."""
-        theta = np.asarray(theta, dtype=np.float64)
-        return (theta[..., self.free] - self.center[self.free]) / self.scale[self.free]
-
     def halfspaces_to_theta(self, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rows ``A t <= b`` as unit-norm rows in ``theta`` (zero columns for fixed ones)."""
         s = self.scale[self.free]
