@@ -14,13 +14,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 from test_search_tree import single_law_partition
 
 import tiltgen.codegen as codegen
 from firmware_sim.build import CController, build_extension, compile_executable, section_sizes
 from tiltgen import examples
+from tiltgen.cli import main
 from tiltgen.codegen import CodegenError, emit_c
-from tiltgen.partition import Partition
+from tiltgen.partition import Partition, save_partition
 from tiltgen.search_tree import build_tree
 from tiltgen.solver import solve
 
@@ -299,3 +301,14 @@ def test_numbers_round_trip(emitted, tree, real: str) -> None:
         expected = expected.astype(np.float32)
         values = values.astype(np.float32)
     np.testing.assert_array_equal(values, expected)
+
+
+def test_emit_c_cli_stops_a_tree_over_budget_with_exit_2(tmp_path):
+    """A tree too large to build is a clear error, not a hang, and writes nothing."""
+    save_partition(solve(examples.double_integrator(5), progress=False), tmp_path / "synth")
+    out = tmp_path / "c"
+    args = ["emit-c", str(tmp_path / "synth"), "--out", str(out), "--search", "bst"]
+    result = CliRunner().invoke(main, [*args, "--tree-budget", "1"])
+    assert result.exit_code == 2
+    assert "no search tree within the budget" in result.output and not out.exists()
+    assert CliRunner().invoke(main, args).exit_code == 0 and (out / "empc_data.c").exists()

@@ -297,7 +297,16 @@ def verify_cmd(directory: Path, samples: int, seed: int, tol: float) -> None:
 @click.option(
     "--search", type=click.Choice(["bst", "sequential", "both"]), default="both", show_default=True
 )
-def emit_c_cmd(directory: Path, out: Path, real: str, prefix: str, search: str) -> None:
+@click.option(
+    "--tree-budget",
+    type=click.IntRange(min=1),
+    default=1_000_000,
+    show_default=True,
+    help="Work limit of the search-tree construction (region visits); past it: exit 2.",
+)
+def emit_c_cmd(
+    directory: Path, out: Path, real: str, prefix: str, search: str, tree_budget: int
+) -> None:
     """Emit a partition (a synth output) as C: <prefix>.h, <prefix>.c, <prefix>_data.c."""
     from tiltgen.codegen import emit_c
     from tiltgen.partition import load_partition
@@ -318,6 +327,7 @@ def emit_c_cmd(directory: Path, out: Path, real: str, prefix: str, search: str) 
         u_bounds=bounds,
         config_hash=meta.get("config_hash"),
         fallback_gain=np.array(meta["terminal_gain"]) if "terminal_gain" in meta else None,
+        tree_budget=tree_budget,
     )
     for path in report.files:
         click.echo(str(path))

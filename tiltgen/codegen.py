@@ -27,6 +27,7 @@ from tiltgen.partition import Partition
 from tiltgen.search_tree import (
     CompactPartition,
     SearchTree,
+    TreeTooLargeError,
     build_tree,
     compact_partition,
     default_nu,
@@ -100,6 +101,7 @@ def emit_c(
     config_hash: str | None = None,
     tree: SearchTree | None = None,
     fallback_gain: np.ndarray | None = None,
+    tree_budget: int | None = None,
 ) -> EmitReport:
     """Write ``<prefix>.h``, ``<prefix>.c`` and ``<prefix>_data.c`` for ``partition`` into
     ``out_dir`` (all three or none).
@@ -112,7 +114,9 @@ def emit_c(
     :func:`~tiltgen.search_tree.build_tree` for the same partition and ``nu``.
     ``fallback_gain`` (nu x nth), if given, replaces the nearest region's law outside the
     partition: u = fallback_gain x, clamped to the bounds (e.g. the MPC's terminal gain, which
-    stabilises where the QP has no solution). Raises :class:`CodegenError` on bad input.
+    stabilises where the QP has no solution). ``tree_budget`` bounds the tree construction
+    (``max_region_visits`` of :func:`~tiltgen.search_tree.build_tree`); past it, or on bad input,
+    :class:`CodegenError` is raised and nothing is written.
     """
     if real not in REALS:
         raise CodegenError(f"real must be one of {', '.join(REALS)}, got {real!r}")
@@ -140,7 +144,13 @@ def emit_c(
             raise CodegenError("fallback gain has NaN or infinite entries")
     has_bst = search != "sequential"
     if has_bst:
-        tree = build_tree(partition, nu=nu) if tree is None else tree
+        if tree is None:
+            try:
+                tree = build_tree(partition, nu=nu, max_region_visits=tree_budget)
+            except TreeTooLargeError as exc:
+                raise CodegenError(
+                    f"no search tree within the budget ({exc}); use search='sequential'"
+                ) from None
         if tree.tables.nu != nu or tree.tables.n_regions != partition.n_regions:
             raise CodegenError("the given tree was built for another partition or nu")
         tables = tree.tables
