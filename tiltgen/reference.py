@@ -41,10 +41,12 @@ class Reference:
 
     def __call__(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """x_sr and u_r at ``t``: shapes (20,), (4,) for a scalar t, else (n, 20), (n, 4)."""
-        t_arr = np.atleast_1d(np.asarray(t, dtype=float))
+        if np.ndim(t) == 0:  # once per control period: no mapped Function to build
+            x_sr, u_r, _ = self.function(t)
+            return np.array(x_sr).ravel(), np.array(u_r).ravel()
+        t_arr = np.asarray(t, dtype=float).ravel()
         x_sr, u_r, _ = self.function.map(t_arr.size)(t_arr[None, :])
-        x_sr, u_r = np.array(x_sr).T, np.array(u_r).T
-        return (x_sr[0], u_r[0]) if np.ndim(t) == 0 else (x_sr, u_r)
+        return np.array(x_sr).T, np.array(u_r).T
 
     def acceleration_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Extreme reference accelerations (x_r'', y_r'', z_r'') over one lap (paper section 4)."""
