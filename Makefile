@@ -24,16 +24,17 @@ test: lint
 demo: setup
 	$(VENV)/bin/tiltgen demo
 
-# Side-by-side ratios in one run; the solver bench adds the default configuration's mp-QP. (The C
-# bench times an example partition: no search tree is buildable for the tiltrotor's yet.)
+# Side-by-side ratios in one run, on the default configuration's mp-QP and partition (the C bench
+# adds 20 s closed-loop flights per mass case to the box states).
 bench: setup
-	$(VENV)/bin/tiltgen mpqp --out out/default/mpqp.npz
-	TILTGEN_BENCH_MPQP=out/default/mpqp.npz $(PY) -m bench
+	$(VENV)/bin/tiltgen synth --out out/default
+	TILTGEN_BENCH_MPQP=out/default/mpqp.npz TILTGEN_BENCH_PARTITION=out/default \
+	TILTGEN_BENCH_FLIGHT=20 $(PY) -m bench
 
 # The C for the default configuration, committed for firmware engineers (tests check it is current).
 generated: setup
 	$(VENV)/bin/tiltgen synth --out out/default
-	$(VENV)/bin/tiltgen emit-c out/default --out generated --real float --search sequential
+	$(VENV)/bin/tiltgen emit-c out/default --out generated --real double --search activeset,sequential
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -1,6 +1,7 @@
 /*
  * Timing harness for firmware emitted with prefix "empc". Usage:
- *   bench_c STATES MODE [REPS]   STATES: raw float64 file of n x EMPC_NX states; MODE: bst | seq
+ *   bench_c STATES MODE [REPS]   STATES: raw float64 file of n x EMPC_NX states;
+ *                                MODE: bst | activeset | seq (the searches emitted)
  * Times every evaluation with clock_gettime(CLOCK_MONOTONIC), REPS times per state (default 3),
  * keeps each state's fastest (so that an interrupt or a preemption on a shared machine does not
  * pass for the code's worst case), subtracts the median cost of an empty timing pair, and prints
@@ -34,18 +35,32 @@ int main(int argc, char **argv)
     long n, i, rep, reps;
     double *raw, *dt, overhead, checksum = 0;
     empc_real *states;
-    int (*fn)(const empc_real *, empc_real *) = empc_evaluate;
+    int (*fn)(const empc_real *, empc_real *) = NULL;
     if (argc != 3 && argc != 4) {
-        fprintf(stderr, "usage: %s STATES bst|seq [REPS]\n", argv[0]);
+        fprintf(stderr, "usage: %s STATES bst|activeset|seq [REPS]\n", argv[0]);
         return 2;
     }
     reps = argc == 4 ? atol(argv[3]) : 3;
     reps = reps < 1 ? 1 : reps;
+#if EMPC_HAS_BST
+    if (strcmp(argv[2], "bst") == 0) {
+        fn = empc_evaluate_tree;
+    }
+#endif
+#if EMPC_HAS_ACTIVE_SET
+    if (strcmp(argv[2], "activeset") == 0) {
+        fn = empc_evaluate_active_set;
+    }
+#endif
 #if EMPC_HAS_SEQUENTIAL
     if (strcmp(argv[2], "seq") == 0) {
         fn = empc_evaluate_sequential;
     }
 #endif
+    if (fn == NULL) {
+        fprintf(stderr, "%s: search %s was not emitted\n", argv[0], argv[2]);
+        return 2;
+    }
     fh = fopen(argv[1], "rb");
     if (fh == NULL) {
         perror(argv[1]);

@@ -1,12 +1,16 @@
-"""Emitted C firmware: evaluation time of the search tree against the paper's sequential search
-(1 thread, and OpenMP with 2 threads), table sizes against the paper's layout, Cortex-M7 sizes.
+"""Emitted C firmware: evaluation time of the fast path (search tree, active-set search) against
+the paper's sequential search (1 thread, and OpenMP with 2 threads), table sizes against the
+paper's layout, Cortex-M7 sizes.
 
 The partition is ``--partition DIR`` (or ``$TILTGEN_BENCH_PARTITION``; a directory written by
-``tiltgen synth``), by default a classic example solved on the spot. States are drawn uniformly
-from the box, plus closed-loop states from ``--states FILE.npy`` (or ``$TILTGEN_BENCH_STATES``,
-shape (n, nth)) if given. Timing is one clock_gettime pair per evaluation in a C harness
-(``bench/bench_c.c``) built with -O2; each state is evaluated three times and its fastest kept,
-so the maximum is the slowest state's cost, not the machine's worst preemption.
+``tiltgen synth``, whose ``mpqp.npz`` the active-set search needs), by default a classic example
+solved on the spot. States are drawn uniformly from the box, plus closed-loop states: from
+``--states FILE.npy`` (or ``$TILTGEN_BENCH_STATES``, shape (n, nth)), or with ``--flight S`` (or
+``$TILTGEN_BENCH_FLIGHT``) the x_a of S-second flights of the online MPC in the three mass cases
+of the default configuration. Timing is one clock_gettime pair per evaluation in a C harness
+(``bench/bench_c.c``) built with -O2 (the fast path also with -O3 -march=native); each state is
+evaluated three times and its fastest kept, so the maximum is the slowest state's cost, not the
+machine's worst preemption. All searches are timed in one run, on the same states.
 """
 
 from __future__ import annotations
@@ -22,34 +26,45 @@ import numpy as np
 
 from firmware_sim.build import compile_executable, section_sizes
 from tiltgen import examples
-from tiltgen.codegen import emit_c
+from tiltgen.codegen import EmitReport, emit_c
+from tiltgen.mpqp import MPQP, load_mpqp
 from tiltgen.partition import Partition, load_partition
-from tiltgen.search_tree import build_tree
+from tiltgen.search_tree import SearchTree, TreeTooLargeError, build_tree
 from tiltgen.solver import solve
 
 HARNESS = Path(__file__).with_name("bench_c.c")
 KIB = 1024
 # Targets for the tiltrotor partition.
-BST_WORST_NS = 1000.0
+FAST_WORST_NS = 1000.0
 SPEEDUP_MIN = 1000.0
 FLOAT_TABLE_MAX = 512 * KIB
 SHRINK_MIN = 50.0
+TREE_BUDGET = 100_000  # region visits (the example takes about 6,000)
 
 
-def default_partition() -> tuple[Partition, int]:
-    """A 4-state, 2-input random MPC (189 regions, solved in about a second) and its nu."""
+def default_problem() -> tuple[Partition, MPQP]:
+    """A 4-state, 2-input random MPC (189 regions, solved in about a second)."""
     mpqp = examples.random_system(4, 2, 3, seed=2, unstable=True)
-    return solve(mpqp), mpqp.meta["nu"]
+    return solve(mpqp), mpqp
 
 
-def draw_states(partition: Partition, n: int, states_file: str | None, seed: int) -> np.ndarray:
-    """``n`` uniform box states, followed by the closed-loop states of ``states_file``."""
+def flight_states(seconds: float) -> np.ndarray:
+    """x_a of the online nominal MPC flying each mass case of the default configuration."""
+    from firmware_sim.experiments import CASES, fly
+    from tiltgen.config import load_config
+    from tiltgen.pipeline import design
+
+    d = design(load_config(None, "default"))
+    return np.vstack([fly(d, "mpc", case, seconds).x_a for case in CASES])
+
+
+def draw_states(partition: Partition, n: int, loop: np.ndarray | None, seed: int) -> np.ndarray:
+    """``n`` uniform box states, followed by the closed-loop states ``loop``."""
     rng = np.random.default_rng(seed)
     X = rng.uniform(partition.theta_lb, partition.theta_ub, size=(n, partition.theta_lb.size))
-    if states_file:
-        loop = np.load(states_file)
+    if loop is not None:
         if loop.ndim != 2 or loop.shape[1] != X.shape[1]:
-            raise SystemExit(f"{states_file}: expected shape (n, {X.shape[1]}), got {loop.shape}")
+            raise SystemExit(f"closed-loop states: expected (n, {X.shape[1]}), got {loop.shape}")
         X = np.vstack([X, loop])
     return X
 
@@ -71,10 +86,24 @@ def arm_sizes(c_dir: Path, work: Path) -> str:
     flags = ["-std=c99", "-O2", "-mcpu=cortex-m7", "-mfpu=fpv5-d16", "-mfloat-abi=hard", "-c"]
     parts = []
     for src, section in (("empc.c", ".text"), ("empc_data.c", ".rodata")):
-        obj = work / f"arm_{src}.o"
+        obj = work / f"arm_{c_dir.name}_{src}.o"
         subprocess.run([cc, *flags, str(c_dir / src), "-o", str(obj)], check=True)
         parts.append(f"{src} {section} {section_sizes(obj).get(section, 0)} B")
     return ", ".join(parts)
+
+
+def _tree(partition: Partition, nu: int | None) -> SearchTree | None:
+    try:
+        tree = build_tree(partition, nu=nu, max_region_visits=TREE_BUDGET)
+    except TreeTooLargeError as exc:
+        print(f"tree: none within {TREE_BUDGET} region visits ({str(exc).split(':')[0]})")
+        return None
+    print(
+        f"tree: depth max {tree.depth_max}, mean {tree.depth_mean:.2f} (unweighted over "
+        f"{tree.n_leaves} leaves), {tree.n_internal} nodes, {tree.leaf_regions.size} leaf "
+        f"candidates, {tree.lp_solves} LPs, built in {tree.build_seconds:.2f} s"
+    )
+    return tree
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -82,83 +111,106 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="bench_c", description=__doc__.splitlines()[0])
     parser.add_argument("--partition", default=os.environ.get("TILTGEN_BENCH_PARTITION"))
     parser.add_argument("--states", default=os.environ.get("TILTGEN_BENCH_STATES"))
+    parser.add_argument(
+        "--flight",
+        type=float,
+        default=float(os.environ.get("TILTGEN_BENCH_FLIGHT", 0)) or None,
+        help="seconds of closed-loop flight per mass case (or $TILTGEN_BENCH_FLIGHT)",
+    )
     parser.add_argument("-n", type=int, default=100_000, help="box states to time")
-    parser.add_argument("--real", choices=("float", "double"), default="float")
+    parser.add_argument("--real", choices=("float", "double"), default="double")
     parser.add_argument("--nu", type=int, default=None)
     args = parser.parse_args([] if argv is None else argv)
 
     if args.partition:
-        partition, nu = load_partition(args.partition), args.nu
+        partition = load_partition(args.partition)
+        mpqp_file = Path(args.partition) / "mpqp.npz"
+        mpqp = load_mpqp(mpqp_file) if mpqp_file.exists() else None
     else:
-        partition, nu = default_partition()
-        nu = args.nu or nu
-    name = args.partition or partition.meta.get("name", "example")
-    tree = build_tree(partition, nu=nu)
-    print(
-        f"partition {name}: {partition.n_regions} regions, nth {partition.theta_lb.size}, "
-        f"{tree.tables.n_laws} distinct laws (nu {tree.tables.nu})"
-    )
-    print(
-        f"tree: depth max {tree.depth_max}, mean {tree.depth_mean:.2f} (unweighted over "
-        f"{tree.n_leaves} leaves), {tree.n_internal} nodes, {tree.leaf_regions.size} leaf "
-        f"candidates, {tree.lp_solves} LPs, built in {tree.build_seconds:.2f} s"
-    )
+        partition, mpqp = default_problem()
+    nu = args.nu or (mpqp.meta.get("nu") if mpqp is not None else None)
+    name = args.partition or "example random_4x2_N3_unstable"
+    print(f"partition {name}: {partition.n_regions} regions, nth {partition.theta_lb.size}")
+    tree = _tree(partition, nu)
+    fast = [s for s, ok in (("bst", tree is not None), ("activeset", mpqp is not None)) if ok]
+    if not fast:
+        raise SystemExit("no fast path: no tree within the budget and no mp-QP for the active set")
+    loop = np.load(args.states) if args.states else None
+    if args.flight:
+        loop = flight_states(args.flight)
+        print(f"closed-loop states: {len(loop)} from {args.flight:g} s flights x 3 mass cases")
+    X = draw_states(partition, args.n, loop, seed=0)
+
     with tempfile.TemporaryDirectory(prefix="tiltgen_bench_c_") as tmp:
         work = Path(tmp)
-        # The flight layout is the tree alone; "both" adds the region rows of the sequential
-        # search (the reference, and what the timing below compares against).
-        reports = {}
+        reports: dict[tuple[str, str], EmitReport] = {}
         for real in ("float", "double"):
-            for search in ("bst", "both"):
-                out = work / (real if search == "both" else f"{real}_bst")
+            for search in (*fast, ",".join([*fast, "sequential"])):
                 reports[real, search] = emit_c(
-                    partition, out, real=real, nu=nu, search=search, tree=tree
+                    partition,
+                    work / f"{real}_{search.replace(',', '_')}",
+                    real=real,
+                    nu=nu,
+                    search=search,
+                    mpqp=mpqp,
+                    tree=tree,
                 )
-        paper = reports["float", "bst"].paper_bytes
+        paper = next(iter(reports.values())).paper_bytes
         print(f"paper's layout (double, m_max rows per region): {paper / KIB:.1f} KiB")
         for (real, search), rep in reports.items():
             print(
-                f"tables {real:<6} {search:<4}: {rep.table_bytes / KIB:9.1f} KiB, "
-                f"{paper / rep.table_bytes:6.1f}x smaller than the paper's"
+                f"tables {real:<6} {search:<30}: {rep.table_bytes / KIB:9.1f} KiB, "
+                f"{paper / rep.table_bytes:8.1f}x smaller than the paper's"
             )
-        print(f"Cortex-M7 ({args.real}): {arm_sizes(work / args.real, work)}")
+        for real in ("float", "double"):
+            for search in fast:
+                c_dir = work / f"{real}_{search}"
+                print(f"Cortex-M7 {real} {search}: {arm_sizes(c_dir, work)}")
 
-        X = draw_states(partition, args.n, args.states, seed=0)
         states = work / "states.f64"
         X.astype(np.float64).tofile(states)
-        c_dir = work / args.real
+        c_dir = work / f"{args.real}_{'_'.join([*fast, 'sequential'])}"
         sources = [HARNESS, c_dir / "empc.c", c_dir / "empc_data.c"]
         serial = compile_executable(sources, c_dir, work / "bench_serial")
         omp = compile_executable(
             sources, c_dir, work / "bench_omp", cflags=("-std=c99", "-O2", "-fopenmp")
         )
-        rows = {
-            "BST": time_search(serial, states, "bst", 1),
-            "sequential, 1 thread": time_search(serial, states, "seq", 1),
-            "sequential, OpenMP 2 threads": time_search(omp, states, "seq", 2),
-        }
-    bst = rows["BST"]
+        native = compile_executable(
+            sources, c_dir, work / "bench_native", cflags=("-std=c99", "-O3", "-march=native")
+        )
+        labels = {"bst": "BST", "activeset": "active set"}
+        rows = {labels[s]: time_search(serial, states, s, 1) for s in fast}
+        for s in fast:
+            rows[f"{labels[s]}, -O3 -march=native"] = time_search(native, states, s, 1)
+        rows["sequential, 1 thread"] = time_search(serial, states, "seq", 1)
+        rows["sequential, OpenMP 2 threads"] = time_search(omp, states, "seq", 2)
+    best = rows[labels[fast[0]]]
     print(
         f"\n{X.shape[0]} states ({args.real}), ns per evaluation (fastest of 3 per state, "
         "timer overhead removed):"
     )
-    print(f"{'search':<30}{'median':>12}{'p99':>12}{'max':>12}{'median / BST':>14}")
+    print(f"{'search':<30}{'median':>12}{'p99':>12}{'max':>12}{'median / fast':>15}")
     for label, r in rows.items():
-        ratio = r["median"] / max(bst["median"], 1e-9)
-        print(f"{label:<30}{r['median']:>12.1f}{r['p99']:>12.1f}{r['max']:>12.1f}{ratio:>14.1f}")
-    print(f"(timer overhead {bst['overhead']:.1f} ns per pair)")
-
+        ratio = r["median"] / max(best["median"], 1e-9)
+        print(f"{label:<30}{r['median']:>12.1f}{r['p99']:>12.1f}{r['max']:>12.1f}{ratio:>15.1f}")
+    print(f"(timer overhead {best['overhead']:.1f} ns per pair; all -O2 unless marked)")
     seq = rows["sequential, 1 thread"]
-    table = reports["float", "bst"].table_bytes
+    print(
+        f"sequential 1 thread / {labels[fast[0]]}: median {seq['median'] / best['median']:.1f}x, "
+        f"p99 {seq['p99'] / best['p99']:.1f}x, max {seq['max'] / best['max']:.1f}x"
+    )
+
+    table = reports["float", fast[0]].table_bytes
+    which = labels[fast[0]]
     verdicts = [
-        (f"BST worst case <= {BST_WORST_NS:.0f} ns", bst["max"] <= BST_WORST_NS),
+        (f"{which} worst case <= {FAST_WORST_NS:.0f} ns", best["max"] <= FAST_WORST_NS),
         (
-            f"BST >= {SPEEDUP_MIN:.0f}x faster than the sequential median",
-            seq["median"] >= SPEEDUP_MIN * max(bst["median"], 1e-9),
+            f"{which} >= {SPEEDUP_MIN:.0f}x faster than the sequential median",
+            seq["median"] >= SPEEDUP_MIN * max(best["median"], 1e-9),
         ),
-        (f"float tree tables <= {FLOAT_TABLE_MAX // KIB} KiB", table <= FLOAT_TABLE_MAX),
+        (f"float {which} tables <= {FLOAT_TABLE_MAX // KIB} KiB", table <= FLOAT_TABLE_MAX),
         (
-            f"float tree tables >= {SHRINK_MIN:.0f}x smaller than the paper's",
+            f"float {which} tables >= {SHRINK_MIN:.0f}x smaller than the paper's",
             paper >= SHRINK_MIN * table,
         ),
     ]

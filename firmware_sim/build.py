@@ -45,14 +45,19 @@ def default_build_dir() -> Path:
 
 @dataclass(frozen=True)
 class FirmwareInfo:
-    """What the generated header declares: sizes, scalar type and the searches present."""
+    """What the generated header declares: sizes, scalar type and the searches present
+    (``searches``: a subset of ``("bst", "activeset", "sequential")``, the fast path first)."""
 
     prefix: str
     nx: int
     nu: int
     real: str
-    has_bst: bool
-    has_sequential: bool
+    searches: tuple[str, ...]
+
+
+#: Per search: the header macro saying it is present, and its function's name after the prefix.
+_SEARCH_MACROS = {"bst": "HAS_BST", "activeset": "HAS_ACTIVE_SET", "sequential": "HAS_SEQUENTIAL"}
+_FUNCTIONS = {"bst": "tree", "activeset": "active_set", "sequential": "sequential"}
 
 
 def read_header(c_dir: str | Path, prefix: str = "empc") -> FirmwareInfo:
@@ -74,8 +79,7 @@ def read_header(c_dir: str | Path, prefix: str = "empc") -> FirmwareInfo:
         nx=macro("NX"),
         nu=macro("NU"),
         real=real.group(1),
-        has_bst=bool(macro("HAS_BST")),
-        has_sequential=bool(macro("HAS_SEQUENTIAL")),
+        searches=tuple(s for s, flag in _SEARCH_MACROS.items() if macro(flag)),
     )
 
 
@@ -144,17 +148,18 @@ def _cdef(info: FirmwareInfo) -> str:
         f"#define {P}_NONFINITE -2",
         f"int {p}_evaluate(const {p}_real *x, {p}_real *u);",
     ]
-    if info.has_sequential:
-        lines.append(f"int {p}_evaluate_sequential(const {p}_real *x, {p}_real *u);")
+    for search in info.searches:
+        lines.append(f"int {p}_evaluate_{_FUNCTIONS[search]}(const {p}_real *x, {p}_real *u);")
     return "\n".join(lines)
 
 
 class CController:
     """The compiled firmware called from Python with numpy arrays.
 
-    ``evaluate(x)`` is the fast path (``<prefix>_evaluate``), ``evaluate_sequential(x)`` the
-    paper's Algorithm 1; both return ``(status, u)`` with the header's status convention
-    (region index >= 0, -1 outside, -2 non-finite input) and ``u`` as float64.
+    ``evaluate(x)`` is the fast path (``<prefix>_evaluate``), ``evaluate(x, search)`` one of the
+    searches emitted (``"bst"``, ``"activeset"``, ``"sequential"``); it returns ``(status, u)``
+    with the header's status convention (region or leaf index >= 0, -1 outside, -2 non-finite
+    input, -3 step limit) and ``u`` as float64.
     """
 
     def __init__(self, module: ModuleType, info: FirmwareInfo):
@@ -162,31 +167,28 @@ class CController:
         self._ffi, self._lib = module.ffi, module.lib
         self._dtype = np.float32 if info.real == "float" else np.float64
         self._ctype = f"{info.prefix}_real[]"
-        self._fast = getattr(self._lib, f"{info.prefix}_evaluate")
-        self._sequential = getattr(self._lib, f"{info.prefix}_evaluate_sequential", None)
+        self._functions = {None: getattr(self._lib, f"{info.prefix}_evaluate")}
+        for search in info.searches:
+            name = f"{info.prefix}_evaluate_{_FUNCTIONS[search]}"
+            self._functions[search] = getattr(self._lib, name)
 
     @classmethod
     def build(cls, c_dir: str | Path, prefix: str = "empc", **kwargs: object) -> CController:
         """:func:`build_extension` then wrap it."""
         return cls(build_extension(c_dir, prefix, **kwargs), read_header(c_dir, prefix))
 
-    def evaluate(self, x: np.ndarray) -> tuple[int, np.ndarray]:
-        """Status and first move of the fast path at parameter ``x``."""
-        return self._call(self._fast, x)
-
-    def evaluate_sequential(self, x: np.ndarray) -> tuple[int, np.ndarray]:
-        """Status and first move of the sequential search at parameter ``x``."""
-        if self._sequential is None:
-            raise RuntimeError("the firmware was emitted without the sequential search")
-        return self._call(self._sequential, x)
+    def evaluate(self, x: np.ndarray, search: str | None = None) -> tuple[int, np.ndarray]:
+        """Status and first move at parameter ``x`` (fast path, or the named search)."""
+        if search not in self._functions:
+            raise RuntimeError(f"the firmware was emitted without the {search} search")
+        return self._call(self._functions[search], x)
 
     def evaluate_many(
-        self, X: np.ndarray, sequential: bool = False
+        self, X: np.ndarray, search: str | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """Statuses (n,) and moves (n, nu) for the parameters ``X`` (n, nx)."""
         X = np.atleast_2d(np.asarray(X, dtype=np.float64))
-        fn = self.evaluate_sequential if sequential else self.evaluate
-        out = [fn(x) for x in X]
+        out = [self.evaluate(x, search) for x in X]
         return np.array([s for s, _ in out], dtype=np.int64), np.array([u for _, u in out])
 
     def _call(self, fn: object, x: np.ndarray) -> tuple[int, np.ndarray]:

@@ -1,10 +1,10 @@
 """Closed-loop runs of the paper's section 6: the nonlinear tiltrotor flies the reference circle
 under the configured disturbance schedule, for each mass case and each controller.
 
-Controllers: ``empc`` (the generated C, binary search tree), ``empc-seq`` (the generated C,
-the paper's sequential search), ``mpc`` (online MPC on the nominal model: exactly the QP the
-explicit solver partitions) and ``mpc-ltv`` (online MPC re-linearised along the reference,
-Andrade et al. 2016).
+Controllers: ``empc`` (the generated C, its fast path: the active-set search, or the search tree
+where one is emitted), ``empc-seq`` (the generated C, the paper's sequential search), ``mpc``
+(online MPC on the nominal model: exactly the QP the explicit solver partitions) and ``mpc-ltv``
+(online MPC re-linearised along the reference, Andrade et al. 2016).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def online_mpc(design: Design, variant: str) -> OnlineMPC:
 
 CONTROLLERS: dict[str, Callable[[Design, CController | None], OnlineMPC | ExplicitMPC]] = {
     "empc": lambda d, fw: ExplicitMPC(_needs(fw)),
-    "empc-seq": lambda d, fw: ExplicitMPC(_needs(fw), sequential=True),
+    "empc-seq": lambda d, fw: ExplicitMPC(_needs(fw), search="sequential"),
     "mpc": lambda d, fw: online_mpc(d, "mpc"),
     "mpc-ltv": lambda d, fw: online_mpc(d, "mpc-ltv"),
 }
@@ -58,7 +58,8 @@ class Run:
 
     ``status[k]`` is the controller's status at step k (0 or a region index >= 0 when it found a
     solution, negative otherwise: see ``firmware_sim.online_mpc.Status``), ``region[k]`` the
-    explicit MPC's region (-1 for the online MPC), ``law_seconds[k]`` the wall time of the call,
+    explicit MPC's region (-1 for the online MPC), ``x_a[k]`` the state it was given,
+    ``law_seconds[k]`` the wall time of the call,
     ``deviation[k]`` the explicit MPC's distance to the online nominal MPC at the same state
     (NaN where not checked).
     """
@@ -72,6 +73,7 @@ class Run:
     law_seconds: np.ndarray
     wall_seconds: float
     deviation: np.ndarray
+    x_a: np.ndarray
 
     @property
     def label(self) -> str:
@@ -113,4 +115,5 @@ def fly(
         np.array(tracking.law_seconds),
         wall,
         np.array(getattr(law, "deviation", None) or [np.nan] * len(status)),
+        np.array(tracking.x_a),
     )

@@ -1,10 +1,12 @@
 """The explicit MPC in the loop: the generated C, compiled with cffi, called once per period.
 
-``u_tilde(k)`` is the first move of eq. (17) from ``<prefix>_evaluate`` (binary search tree) or
-``<prefix>_evaluate_sequential`` (the paper's Algorithm 1). The C status is logged per step:
->= 0 when x_a is inside the partition (the region index for the sequential search, the leaf index
-for the tree), -1 outside (the terminal gain K x_a clamped to the input-error bounds: the online
-MPC's fallback too) or -2 for a non-finite x_a (u_tilde = 0), as documented in the header.
+``u_tilde(k)`` is the first move of eq. (17) from ``<prefix>_evaluate`` (the fast path: the
+search tree or the active-set search) or one named search, e.g. ``<prefix>_evaluate_sequential``
+(the paper's Algorithm 1). The C status is logged per step: >= 0 when x_a is inside the partition
+(the region index for the sequential and active-set searches, the leaf index for the tree), -1
+outside (the terminal gain K x_a clamped to the input-error bounds: the online MPC's fallback
+too), -2 for a non-finite x_a (u_tilde = 0) or -3 past the active-set step limit, as documented
+in the header.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from tiltgen.pipeline import Design
 
 @dataclass
 class ExplicitMPC:
-    """u_tilde(x_a, t) from the compiled firmware; ``sequential`` selects Algorithm 1.
+    """u_tilde(x_a, t) from the compiled firmware: its fast path, or the ``search`` named.
 
     With a ``referee`` (the online nominal MPC), every step inside the partition also solves the
     QP at the same x_a and logs ``deviation`` = max |u_tilde_explicit - u_tilde_online| (NaN
@@ -31,17 +33,21 @@ class ExplicitMPC:
     """
 
     firmware: CController
-    sequential: bool = False
+    search: str | None = None
     referee: OnlineMPC | None = None
     status: list[int] = field(default_factory=list)
     region: list[int] = field(default_factory=list)
     deviation: list[float] = field(default_factory=list)
 
+    @property
+    def _regions(self) -> bool:
+        """Whether a status >= 0 is a region index (not a tree leaf)."""
+        return (self.search or self.firmware.info.searches[0]) != "bst"
+
     def __call__(self, x_a: np.ndarray, t: float) -> np.ndarray:
-        search = self.firmware.evaluate_sequential if self.sequential else self.firmware.evaluate
-        status, u_tilde = search(x_a)
+        status, u_tilde = self.firmware.evaluate(x_a, self.search)
         self.status.append(status)
-        self.region.append(status if status >= 0 and self.sequential else -1)
+        self.region.append(status if status >= 0 and self._regions else -1)
         if self.referee is not None:
             u_online = self.referee(x_a, t)
             solved = status >= 0 and self.referee.status[-1] == Status.SOLVED
@@ -54,15 +60,17 @@ def build_firmware(
     partition: Partition,
     out_dir: str | Path,
     real: str = "double",
-    search: str = "both",
+    search: str = "activeset,sequential",
 ) -> CController:
-    """Emit the C for ``partition`` into ``out_dir`` and compile it."""
+    """Emit the C for ``partition`` (the explicit solution of ``design.mpqp()``) into ``out_dir``
+    and compile it."""
     bounds = design.condensed.bounds
     emit_c(
         partition,
         out_dir,
         real=real,
         search=search,
+        mpqp=design.mpqp(),
         u_bounds=(bounds.u_tilde_min, bounds.u_tilde_max),
         config_hash=design.config.hash,
         fallback_gain=design.terminal.K,

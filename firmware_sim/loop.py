@@ -79,7 +79,7 @@ class TrackingController:
 
     ``law(x_a, t)`` returns u_tilde. The integral states follow the Euler rule of eq. (6):
     x_a(k) carries the integrals up to k - 1, then they advance by T times the current error.
-    ``law_seconds`` records the wall time of every law call.
+    ``x_a`` and ``law_seconds`` record the state and the wall time of every law call.
     """
 
     def __init__(
@@ -90,12 +90,14 @@ class TrackingController:
         self.period = period
         self.integral = np.zeros(len(TRACKED))
         self.law_seconds: list[float] = []
+        self.x_a: list[np.ndarray] = []
 
     def __call__(self, t: float, x_s: np.ndarray) -> np.ndarray:
         x_sr, u_r = self.reference(t)
         error = x_s - x_sr
         x_a = np.concatenate((error, self.integral))
         self.integral = self.integral + self.period * error[list(TRACKED)]
+        self.x_a.append(x_a)
         start = time.perf_counter()
         u_tilde = self.law(x_a, t)
         self.law_seconds.append(time.perf_counter() - start)

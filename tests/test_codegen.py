@@ -22,6 +22,7 @@ from firmware_sim.build import CController, build_extension, compile_executable,
 from tiltgen import examples
 from tiltgen.cli import main
 from tiltgen.codegen import CodegenError, emit_c
+from tiltgen.mpqp import MPQP
 from tiltgen.partition import Partition, save_partition
 from tiltgen.search_tree import build_tree
 from tiltgen.solver import solve
@@ -31,6 +32,9 @@ NU = 2
 DOUBLE_TOL = 1e-9  # relative to max(1, |u|)
 # Float tables and arithmetic: a law is good to a few ulp of |K| |x| + |c| (about 20 here).
 FLOAT_TOL = 2e-5
+# The active-set search solves the active set's KKT system in float: its round-off carries the
+# condition of M_AA too.
+FLOAT_TOL_ACTIVE_SET = 1e-4
 # Points at least this deep inside their region (or this far outside every region) must get
 # that region (or OUTSIDE) in float too: well beyond the float containment tolerance.
 FLOAT_MARGIN = 1e-3
@@ -49,8 +53,13 @@ def require(tool: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def partition() -> Partition:
-    return solve(examples.random_system(4, 2, 3, seed=2, unstable=True))
+def mpqp() -> MPQP:
+    return examples.random_system(4, 2, 3, seed=2, unstable=True)
+
+
+@pytest.fixture(scope="module")
+def partition(mpqp: MPQP) -> Partition:
+    return solve(mpqp)
 
 
 @pytest.fixture(scope="module")
@@ -58,13 +67,25 @@ def tree(partition: Partition):
     return build_tree(partition, nu=NU)
 
 
+ALL = "bst,activeset,sequential"
+
+
 @pytest.fixture(scope="module")
-def emitted(partition: Partition, tree, tmp_path_factory) -> dict[str, Path]:
-    """One emission per real type, both searches, input bounds +-1 (the problem's)."""
+def emitted(partition: Partition, mpqp: MPQP, tree, tmp_path_factory) -> dict[str, Path]:
+    """One emission per real type, all three searches, input bounds +-1 (the problem's)."""
     out = {}
     for real in ("float", "double"):
         out[real] = tmp_path_factory.mktemp(real)
-        emit_c(partition, out[real], real=real, nu=NU, u_bounds=([-1, -1], [1, 1]), tree=tree)
+        emit_c(
+            partition,
+            out[real],
+            real=real,
+            nu=NU,
+            u_bounds=([-1, -1], [1, 1]),
+            tree=tree,
+            search=ALL,
+            mpqp=mpqp,
+        )
     return out
 
 
@@ -78,16 +99,18 @@ def samples(partition: Partition) -> dict[str, np.ndarray]:
 
 
 @pytest.mark.parametrize("real", ["double", "float"])
-@pytest.mark.parametrize("sequential", [False, True])
-def test_c_matches_partition(partition, emitted, samples, real: str, sequential: bool) -> None:
+@pytest.mark.parametrize("search", ["bst", "activeset", "sequential"])
+def test_c_matches_partition(partition, emitted, samples, real: str, search: str) -> None:
     ctrl = CController.build(emitted[real])
     thetas, worst = samples["theta"], samples["worst"]
-    status, u = ctrl.evaluate_many(thetas, sequential=sequential)
+    status, u = ctrl.evaluate_many(thetas, search)
     # laws[j, i] = first move of region i at thetas[j]
     laws = np.einsum("rij,nj->nri", partition.K[:, :NU], thetas) + partition.c[None, :, :NU]
     nearest = np.argmin(worst, axis=1)
     depth = -worst[np.arange(SAMPLES), nearest]  # > 0: inside region `nearest`
     margin, tol = (1e-7, DOUBLE_TOL) if real == "double" else (FLOAT_MARGIN, FLOAT_TOL)
+    if real == "float" and search == "activeset":
+        tol = FLOAT_TOL_ACTIVE_SET
     inside, outside = depth > margin, depth < -margin
     assert inside.sum() > SAMPLES // 2 and outside.sum() > 0
     scale = np.maximum(1.0, np.abs(laws[np.arange(SAMPLES), nearest]).max(axis=1))
@@ -95,7 +118,7 @@ def test_c_matches_partition(partition, emitted, samples, real: str, sequential:
     err = np.abs(u - laws[np.arange(SAMPLES), nearest]).max(axis=1) / scale
     assert np.all(status[inside] >= 0)
     assert np.max(err[inside]) <= tol
-    if sequential:
+    if search != "bst":  # region indices
         np.testing.assert_array_equal(status[inside], nearest[inside])
     # Every hit: u is the law of a region containing the point within the tolerance (twice
     # the firmware's, for the float tree's rounding on the way down).
@@ -112,7 +135,11 @@ def test_c_matches_partition(partition, emitted, samples, real: str, sequential:
 def test_outside_box_and_nonfinite_statuses(partition: Partition, emitted, real: str) -> None:
     ctrl = CController.build(emitted[real])
     centre = 0.5 * (partition.theta_lb + partition.theta_ub)
-    for evaluate in (ctrl.evaluate, ctrl.evaluate_sequential):
+    for search in (None, "bst", "activeset", "sequential"):
+
+        def evaluate(x: np.ndarray, search: str | None = search) -> tuple[int, np.ndarray]:
+            return ctrl.evaluate(x, search)
+
         far = centre.copy()
         far[1] = 1e30
         status, u = evaluate(far)
@@ -131,14 +158,17 @@ def test_openmp_sequential_is_deterministic(emitted, samples, monkeypatch) -> No
     serial = CController.build(emitted["double"])
     parallel = CController.build(emitted["double"], openmp=True)
     X = samples["theta"][:3000]
-    s1, u1 = serial.evaluate_many(X, sequential=True)
-    s2, u2 = parallel.evaluate_many(X, sequential=True)
+    s1, u1 = serial.evaluate_many(X, "sequential")
+    s2, u2 = parallel.evaluate_many(X, "sequential")
     np.testing.assert_array_equal(s1, s2)
     np.testing.assert_array_equal(u1, u2)
 
 
-def test_reemission_is_byte_identical(partition: Partition, tree, emitted, tmp_path) -> None:
-    emit_c(partition, tmp_path, real="float", nu=NU, u_bounds=([-1, -1], [1, 1]), tree=tree)
+def test_reemission_is_byte_identical(partition, mpqp, tree, emitted, tmp_path) -> None:
+    bounds = ([-1, -1], [1, 1])
+    emit_c(
+        partition, tmp_path, real="float", nu=NU, u_bounds=bounds, tree=tree, search=ALL, mpqp=mpqp
+    )
     for name in ("empc.h", "empc.c", "empc_data.c"):
         assert (tmp_path / name).read_bytes() == (emitted["float"] / name).read_bytes()
     text = (tmp_path / "empc.h").read_text()
@@ -165,6 +195,9 @@ def test_failed_emission_leaves_no_output(partition: Partition, tree, tmp_path, 
     [
         ({"real": "half"}, "real must be"),
         ({"search": "kd"}, "search must be"),
+        ({"search": "bst,kd"}, "search must be"),
+        ({"search": ","}, "search must be"),
+        ({"search": "activeset"}, "needs the mp-QP"),
         ({"prefix": "9lives"}, "prefix must be a C identifier"),
         ({"prefix": "a-b"}, "prefix must be a C identifier"),
         ({"nu": 7}, "nu must be"),
@@ -238,7 +271,7 @@ def test_single_law_firmware(tmp_path) -> None:
         subprocess.run(cmd, check=True)
     ctrl = CController.build(tmp_path)
     assert ctrl.evaluate(np.array([0.25])) == (0, pytest.approx([-0.25]))
-    assert ctrl.evaluate_sequential(np.array([0.25])) == (0, pytest.approx([-0.25]))
+    assert ctrl.evaluate(np.array([0.25]), "sequential") == (0, pytest.approx([-0.25]))
 
 
 @pytest.mark.parametrize("real", ["float", "double"])
@@ -260,26 +293,38 @@ def test_sanitized_hostile_inputs(emitted, tmp_path, real: str) -> None:
     assert "failures 0" in run.stdout
 
 
-@pytest.mark.parametrize("search", ["bst", "sequential"])
-def test_single_search_firmware(partition, tree, emitted, samples, tmp_path, search: str) -> None:
-    report = emit_c(partition, tmp_path, real="double", nu=NU, search=search, tree=tree)
+@pytest.mark.parametrize("search", ["bst", "activeset", "sequential"])
+def test_single_search_firmware(
+    partition, mpqp, tree, emitted, samples, tmp_path, search: str
+) -> None:
+    kwargs = {"real": "double", "nu": NU, "tree": tree, "mpqp": mpqp}
+    report = emit_c(partition, tmp_path, search=search, **kwargs)
     for src in ("empc.c", "empc_data.c"):
         cmd = [require("gcc"), *STRICT, "-c", str(tmp_path / src), "-o", "/dev/null"]
         subprocess.run(cmd, check=True)
     ctrl = CController.build(tmp_path)
+    assert ctrl.info.searches == (search,)
     inside = -samples["worst"].min(axis=1) > 1e-7
     X = samples["theta"][inside][:500]
     status, u = ctrl.evaluate_many(X)
     assert np.all(status >= 0)
-    np.testing.assert_allclose(u, CController.build(emitted["double"]).evaluate_many(X)[1])
-    both = emit_c(partition, tmp_path / "both", real="double", nu=NU, tree=tree)
-    assert report.table_bytes < both.table_bytes
-    if search == "sequential":
-        np.testing.assert_array_equal(u, ctrl.evaluate_many(X, sequential=True)[1])
-        assert report.tree_depth_max is None
-    else:
-        with pytest.raises(RuntimeError, match="without the sequential"):
-            ctrl.evaluate_sequential(X[0])
+    full = CController.build(emitted["double"])
+    np.testing.assert_allclose(u, full.evaluate_many(X, search)[1], rtol=0, atol=1e-12)
+    all_three = emit_c(partition, tmp_path / "all", search=ALL, **kwargs)
+    assert report.table_bytes < all_three.table_bytes
+    assert (report.tree_depth_max is None) == (search != "bst")
+    assert (report.active_set_max_steps is None) == (search != "activeset")
+    others = {"bst", "activeset", "sequential"} - {search}
+    for other in others:
+        with pytest.raises(RuntimeError, match=f"without the {other}"):
+            ctrl.evaluate(X[0], other)
+
+
+def test_active_set_needs_the_partitions_mpqp(partition, mpqp, tmp_path) -> None:
+    other = examples.random_system(4, 2, 3, seed=3, unstable=True)
+    with pytest.raises(CodegenError, match="not the one the partition was computed from"):
+        emit_c(partition, tmp_path, nu=NU, search="activeset", mpqp=other)
+    assert not any(tmp_path.iterdir())
 
 
 def test_extension_build_is_cached(emitted, tmp_path) -> None:

@@ -11,7 +11,7 @@ from tiltgen.mpqp import save_mpqp
 from tiltgen.partition import save_partition
 
 GENERATED = Path(__file__).resolve().parent.parent / "generated"
-EMIT_ARGS = ("--real", "float", "--search", "sequential")
+EMIT_ARGS = ("--real", "double", "--search", "activeset,sequential")
 """The arguments `make generated` passes to `tiltgen emit-c`."""
 
 

@@ -12,11 +12,12 @@ from firmware_sim.explicit_mpc import build_firmware
 @pytest.fixture(scope="module")
 def firmware(design, partition, tmp_path_factory):
     directory = tmp_path_factory.mktemp("firmware")
-    return build_firmware(design, partition, directory, real="double", search="sequential")
+    return build_firmware(design, partition, directory, real="double")
 
 
-def test_short_flight_tracks_and_equals_the_online_mpc(design, firmware):
-    run = fly(design, "empc-seq", "nominal", duration=4.0, firmware=firmware, check_exactness=True)
+@pytest.mark.parametrize("controller", ["empc", "empc-seq"])
+def test_short_flight_tracks_and_equals_the_online_mpc(design, firmware, controller: str):
+    run = fly(design, controller, "nominal", duration=4.0, firmware=firmware, check_exactness=True)
     m, v = run.metrics, design.config.vehicle
     assert not m.diverged
     assert m.max_position_error < 0.2 and m.max_load_angle < 0.2
@@ -30,13 +31,14 @@ def test_short_flight_tracks_and_equals_the_online_mpc(design, firmware):
     assert np.nanmax(run.deviation) <= 1e-6
 
 
-def test_outside_the_partition_the_firmware_applies_the_terminal_gain(design, firmware):
+@pytest.mark.parametrize("search", ["activeset", "sequential"])
+def test_outside_the_partition_the_firmware_applies_the_terminal_gain(design, firmware, search):
     b = design.condensed.bounds
     x_a = np.zeros(24)
     x_a[0] = 5.0  # far beyond the box: no region, no QP solution
-    status, u = firmware.evaluate_sequential(x_a)
+    status, u = firmware.evaluate(x_a, search)
     assert status == -1
     expected = np.clip(design.terminal.K @ x_a, b.u_tilde_min, b.u_tilde_max)
     assert u == pytest.approx(expected, rel=1e-12, abs=1e-12)
-    status, u = firmware.evaluate_sequential(np.full(24, np.nan))
+    status, u = firmware.evaluate(np.full(24, np.nan), search)
     assert status == -2 and not u.any()

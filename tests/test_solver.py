@@ -13,6 +13,7 @@ from tiltgen import examples
 from tiltgen.mpqp import MPQP, MPQPError, solve_qp
 from tiltgen.partition import Partition, save_partition, verify
 from tiltgen.solver import solve, subproblems
+from tiltgen.solver.ldp import to_ldp
 
 
 def _by_active(part: Partition) -> dict[tuple[int, ...], int]:
@@ -274,3 +275,46 @@ def _assert_no_full_dimensional_overlap(part: Partition) -> None:
                 bounds=[(None, None)] * A.shape[1] + [(None, 1.0)],
             )
             assert res.status != 0 or -res.fun < 1e-7, (i, j)
+
+
+def test_projection_witnesses_agree_with_the_facet_ldp():
+    """A row certified as a facet by projecting the centre is one, and its witness is the point
+    the facet LDP returns (the closest point to the centre beyond the row)."""
+    rng = np.random.default_rng(4)
+    A = rng.standard_normal((40, 3))
+    A /= np.linalg.norm(A, axis=1)[:, None]
+    b = rng.uniform(0.5, 1.5, size=40)
+    t = np.zeros(3)
+    certified, points = subproblems._projection_witnesses(A, b, t, 1e-9)
+    assert 0 < certified.sum() < 40
+    for r in np.flatnonzero(certified):
+        others = np.delete(np.arange(40), r)
+        x, _, flag, _ = daqp.solve(
+            np.eye(3), -t, A, np.where(np.arange(40) == r, 1e30, b),
+            np.where(np.arange(40) == r, b + 1e-9, -1e30), np.zeros(40, dtype=np.int32),
+        )  # fmt: skip
+        assert flag == 1
+        np.testing.assert_allclose(points[r], x, atol=1e-9)
+        assert np.all(A[others] @ points[r] <= b[others])
+
+
+def test_daqp_false_empty_verdict_is_rechecked(monkeypatch):
+    """Regression (3-mass example: thin regions lost): DAQP declared thin sets empty from far
+    targets. Where the unshrunk set is not empty, the verdict is checked again from a point of it
+    and then by an LP (here both DAQP answers on the shrunk set are "empty")."""
+    p = examples.hand_2d()
+    sub = subproblems.Subproblems(to_ldp(p), subproblems.Tolerances())
+    real = daqp.solve
+    calls = []
+
+    def shrunk_says_empty(*args, **kwargs):
+        calls.append(1)
+        if len(calls) in (1, 3):
+            x, fval, _, info = real(*args, **kwargs)
+            return x, fval, -1, info
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(subproblems.daqp, "solve", shrunk_says_empty)
+    cand = sub.evaluate((), np.zeros(2))
+    assert cand.status is subproblems.Status.REGION
+    assert sub.n_fallback == 1

@@ -111,9 +111,9 @@ def flight_options(fn: Callable) -> Callable:
     fn = click.option(
         "--controller",
         "controllers",
-        default="empc-seq,mpc",
+        default="empc,empc-seq,mpc",
         show_default=True,
-        help="Comma-separated: empc (generated C, search tree), empc-seq (generated C, "
+        help="Comma-separated: empc (generated C, active-set search), empc-seq (generated C, "
         "sequential search), mpc (online, nominal model), mpc-ltv (online, LTV model).",
     )(fn)
     fn = click.option(
@@ -166,9 +166,7 @@ def _fly_all(
         else:
             partition = solve(d.mpqp())
             click.echo(f"synth: {partition.n_regions} regions in {_seconds(partition):.1f} s")
-        # The search tree is built only when its controller flies (it is the slow part).
-        search = "both" if "empc" in names else "sequential"
-        firmware = build_firmware(d, partition, work_dir / "firmware", search=search)
+        firmware = build_firmware(d, partition, work_dir / "firmware")
         click.echo(f"emit-c + cffi build: {work_dir / 'firmware'}")
     click.echo(
         f"{seconds:g} s along the circle from q0 = {list(config.simulation.q0)} with "
@@ -295,7 +293,12 @@ def verify_cmd(directory: Path, samples: int, seed: int, tol: float) -> None:
 @click.option("--real", type=click.Choice(["float", "double"]), default="float", show_default=True)
 @click.option("--prefix", default="empc", show_default=True, help="C identifier prefix.")
 @click.option(
-    "--search", type=click.Choice(["bst", "sequential", "both"]), default="both", show_default=True
+    "--search",
+    default="activeset,sequential",
+    show_default=True,
+    help="Comma-separated point locations: bst (search tree), activeset (dual active-set "
+    "search on the mp-QP data), sequential (the paper's Algorithm 1); 'both' = bst,sequential. "
+    "The first of bst, activeset, sequential present is <prefix>_evaluate.",
 )
 @click.option(
     "--tree-budget",
@@ -313,7 +316,8 @@ def emit_c_cmd(
 
     partition = load_partition(directory)
     mpqp_file = directory / MPQP_FILE
-    meta = load_mpqp(mpqp_file).meta if mpqp_file.exists() else {}
+    mpqp = load_mpqp(mpqp_file) if mpqp_file.exists() else None
+    meta = mpqp.meta if mpqp is not None else {}
     bounds = None
     if "u_tilde_min" in meta:
         bounds = (np.array(meta["u_tilde_min"]), np.array(meta["u_tilde_max"]))
@@ -323,6 +327,7 @@ def emit_c_cmd(
         real=real,
         prefix=prefix,
         search=search,
+        mpqp=mpqp,
         nu=meta.get("nu"),
         u_bounds=bounds,
         config_hash=meta.get("config_hash"),
@@ -341,3 +346,5 @@ def emit_c_cmd(
             f"search tree: depth max {report.tree_depth_max}, mean {report.tree_depth_mean:.1f}, "
             f"{report.tree_leaves} leaves, built in {report.tree_build_seconds:.1f} s"
         )
+    if report.active_set_max_steps is not None:
+        click.echo(f"active-set search: at most {report.active_set_max_steps} steps")

@@ -1,12 +1,14 @@
 """Plain C99 firmware for an explicit MPC partition, rendered from the Jinja templates in
 ``templates/``.
 
-:func:`emit_c` writes ``<prefix>.h`` (contract, dimensions, types), ``<prefix>.c`` (the binary
-search tree of Tøndel, Johansen & Bemporad 2003 and the sequential search of the paper's
-Algorithm 1) and ``<prefix>_data.c`` (static const tables). The tables are the
-:class:`~tiltgen.search_tree.CompactPartition` (distinct laws once, box rows dropped); every C
-construct lives in the templates, Python only supplies numbers. Output is byte-identical for
-the same inputs and written atomically (all files or none).
+:func:`emit_c` writes ``<prefix>.h`` (contract, dimensions, types), ``<prefix>.c`` (any of three
+point locations: the binary search tree of Tøndel, Johansen & Bemporad 2003, the active-set
+search of :mod:`tiltgen.active_set`, and the sequential search of the paper's Algorithm 1) and
+``<prefix>_data.c`` (static const tables). The tree and the sequential search store the
+:class:`~tiltgen.search_tree.CompactPartition` (distinct laws once, box rows dropped), the
+active-set search the mp-QP and one bitmask per region. Every C construct lives in the
+templates, Python only supplies numbers. Output is byte-identical for the same inputs and
+written atomically (all files or none).
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ import jinja2
 import numpy as np
 
 import tiltgen
+from tiltgen.active_set import DEPENDENCY_RTOL, ActiveSetTables, active_set_tables, distance_eps
 from tiltgen.artifacts import hash_arrays
+from tiltgen.mpqp import MPQP
 from tiltgen.partition import Partition
 from tiltgen.search_tree import (
     CompactPartition,
@@ -37,7 +41,15 @@ __all__ = ["CodegenError", "EmitReport", "emit_c", "paper_table_bytes"]
 
 TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
 REALS = {"float": 4, "double": 8}
-SEARCHES = ("bst", "sequential", "both")
+#: The point locations, in the order the fast path ``<prefix>_evaluate`` prefers them.
+SEARCHES = ("bst", "activeset", "sequential")
+_SEARCH_ALIASES = {"both": "bst,sequential"}
+_FAST = {"bst": "tree", "activeset": "active_set", "sequential": "sequential"}
+_SEARCH_NAMES = {
+    "bst": "binary search tree",
+    "activeset": "active-set search",
+    "sequential": "sequential search",
+}
 #: Containment tolerance in double, as in the paper.
 EPS_DOUBLE = 1e-8
 # Float: a dot product of nth + 1 terms is good to about (nth + 1) ulp of its largest partial
@@ -59,7 +71,8 @@ class EmitReport:
 
     ``table_bytes`` counts every table in ``<prefix>_data.c`` at its emitted type;
     ``paper_bytes`` is the paper's layout for the same partition (:func:`paper_table_bytes`).
-    Tree fields are None when no tree was emitted.
+    Tree fields are None when no tree was emitted, ``active_set_max_steps`` (the step bound)
+    when no active-set search was.
     """
 
     files: tuple[Path, ...]
@@ -78,6 +91,7 @@ class EmitReport:
     tree_depth_mean: float | None
     tree_leaves: int | None
     tree_build_seconds: float | None
+    active_set_max_steps: int | None = None
 
 
 def paper_table_bytes(partition: Partition, nu: int) -> int:
@@ -89,6 +103,19 @@ def paper_table_bytes(partition: Partition, nu: int) -> int:
     return partition.n_regions * (m_max + nu) * (nth + 1) * 8
 
 
+def parse_search(search: str) -> tuple[str, ...]:
+    """The searches named by ``search``: a comma-separated subset of :data:`SEARCHES` (or
+    ``"both"``, the tree and the sequential search), in :data:`SEARCHES` order."""
+    names = [s.strip() for s in _SEARCH_ALIASES.get(search, search).split(",") if s.strip()]
+    unknown = sorted(set(names) - set(SEARCHES))
+    if unknown or not names:
+        raise CodegenError(
+            f"search must be a comma-separated subset of {', '.join(SEARCHES)} (or 'both'), "
+            f"got {search!r}"
+        )
+    return tuple(s for s in SEARCHES if s in names)
+
+
 def emit_c(
     partition: Partition,
     out_dir: str | Path,
@@ -96,6 +123,7 @@ def emit_c(
     real: str = "float",
     prefix: str = "empc",
     search: str = "both",
+    mpqp: MPQP | None = None,
     nu: int | None = None,
     u_bounds: tuple[np.ndarray, np.ndarray] | None = None,
     config_hash: str | None = None,
@@ -106,9 +134,10 @@ def emit_c(
     """Write ``<prefix>.h``, ``<prefix>.c`` and ``<prefix>_data.c`` for ``partition`` into
     ``out_dir`` (all three or none).
 
-    ``search``: ``"bst"`` emits the tree as ``<prefix>_evaluate``, ``"sequential"`` only the
-    sequential search (``<prefix>_evaluate`` then calls it), ``"both"`` both. ``nu`` outputs are
-    the first entries of ``z`` (default :func:`~tiltgen.search_tree.default_nu`). ``u_bounds``
+    ``search`` (see :func:`parse_search`) picks the point locations emitted; the first of
+    ``bst``, ``activeset``, ``sequential`` present is the fast path ``<prefix>_evaluate``. The
+    active-set search needs ``mpqp``, the problem ``partition`` solves. ``nu`` outputs are the
+    first entries of ``z`` (default :func:`~tiltgen.search_tree.default_nu`). ``u_bounds``
     (lower, upper; default ``meta["u_tilde_min"/"u_tilde_max"]`` if present) clamp the fallback
     law returned outside the partition. ``tree`` reuses a tree built by
     :func:`~tiltgen.search_tree.build_tree` for the same partition and ``nu``.
@@ -120,8 +149,7 @@ def emit_c(
     """
     if real not in REALS:
         raise CodegenError(f"real must be one of {', '.join(REALS)}, got {real!r}")
-    if search not in SEARCHES:
-        raise CodegenError(f"search must be one of {', '.join(SEARCHES)}, got {search!r}")
+    searches = parse_search(search)
     if not _IDENTIFIER.match(prefix):
         raise CodegenError(f"prefix must be a C identifier, got {prefix!r}")
     if partition.n_regions == 0:
@@ -142,20 +170,21 @@ def emit_c(
             )
         if not np.all(np.isfinite(fallback_gain)):
             raise CodegenError("fallback gain has NaN or infinite entries")
-    has_bst = search != "sequential"
+    has_bst = "bst" in searches
     if has_bst:
         if tree is None:
             try:
                 tree = build_tree(partition, nu=nu, max_region_visits=tree_budget)
             except TreeTooLargeError as exc:
                 raise CodegenError(
-                    f"no search tree within the budget ({exc}); use search='sequential'"
+                    f"no search tree within the budget ({exc}); use search='activeset'"
                 ) from None
         if tree.tables.nu != nu or tree.tables.n_regions != partition.n_regions:
             raise CodegenError("the given tree was built for another partition or nu")
         tables = tree.tables
     else:
         tree, tables = None, compact_partition(partition, nu)
+    qp = _active_set(partition, mpqp, nu) if "activeset" in searches else None
     if config_hash is None:
         config_hash = str(
             partition.meta.get("config_hash")
@@ -163,15 +192,24 @@ def emit_c(
             or hash_arrays(partition.K, partition.c, partition.A, partition.b)
         )
     eps = _eps(tables, real)
-    context, table_bytes = _context(tables, tree, search != "bst", bounds, real, eps)
+    context, table_bytes = _context(tables, tree, "sequential" in searches, qp, bounds, real, eps)
     context.update(
         prefix=prefix,
         PREFIX=prefix.upper(),
         real=real,
         version=tiltgen.__version__,
         config_hash=config_hash,
+        fast=_FAST[searches[0]],
+        fast_doc=f"the {_SEARCH_NAMES[searches[0]]}.",
         has_bst=has_bst,
-        has_sequential=search != "bst",
+        has_sequential="sequential" in searches,
+        has_active_set=qp is not None,
+        has_laws=has_bst or "sequential" in searches,
+        # With a faster search present, a firmware build may leave the sequential one out.
+        seq_guard="sequential" in searches and searches[0] != "sequential",
+        laws_guard=not has_bst and searches[0] != "sequential",
+        fast_name=_SEARCH_NAMES[searches[0]],
+        seq_bytes=_sequential_bytes(tables, real, has_laws=not has_bst),
         has_u_bounds=bounds is not None,
         has_fallback=fallback_gain is not None,
     )
@@ -189,7 +227,7 @@ def emit_c(
         files=files,
         prefix=prefix,
         real=real,
-        search=search,
+        search=",".join(searches),
         nu=nu,
         config_hash=config_hash,
         eps=eps,
@@ -202,7 +240,33 @@ def emit_c(
         tree_depth_mean=tree.depth_mean if tree else None,
         tree_leaves=tree.n_leaves if tree else None,
         tree_build_seconds=tree.build_seconds if tree else None,
+        active_set_max_steps=qp.max_steps if qp else None,
     )
+
+
+def _sequential_bytes(tables: CompactPartition, real: str, has_laws: bool) -> int:
+    """Bytes of the sequential search's own tables (rows, offsets, region laws, and the laws
+    when nothing else uses them), as :func:`_context` counts them."""
+    nbytes = REALS[real] * tables.rows.size
+    nbytes += _uint(tables.rows.shape[0])[1] * (tables.n_regions + 1)
+    nbytes += _uint(tables.n_laws)[1] * tables.n_regions
+    return nbytes + (REALS[real] * tables.laws.size if has_laws else 0)
+
+
+def _active_set(partition: Partition, mpqp: MPQP | None, nu: int) -> ActiveSetTables:
+    """The active-set search's tables, with the checks that ``mpqp`` belongs to ``partition``."""
+    if mpqp is None:
+        raise CodegenError("the active-set search needs the mp-QP the partition solves")
+    expected = partition.meta.get("mpqp_hash")
+    if expected is not None and expected != mpqp.content_hash():
+        raise CodegenError("the mp-QP is not the one the partition was computed from (hash)")
+    try:
+        tables = active_set_tables(mpqp, partition, nu)
+    except ValueError as exc:
+        raise CodegenError(str(exc)) from None
+    if tables.nc > 255:  # act[] holds uint8_t row numbers
+        raise CodegenError(f"the active-set search supports up to 255 rows, got {tables.nc}")
+    return tables
 
 
 def _u_bounds(
@@ -245,6 +309,7 @@ def _context(
     tables: CompactPartition,
     tree: SearchTree | None,
     sequential: bool,
+    qp: ActiveSetTables | None,
     bounds: tuple[np.ndarray, np.ndarray] | None,
     real: str,
     eps: float,
@@ -279,10 +344,11 @@ def _context(
         "types": types,
         "theta_lb": reals(tables.theta_lb)[0],
         "theta_ub": reals(tables.theta_ub)[0],
-        "laws": [reals(law) for law in tables.laws],
         "eps": num(eps),
         "eps_doc": _eps_doc(real, eps),
     }
+    if sequential or tree is not None:
+        ctx["laws"] = [reals(law) for law in tables.laws]
     if bounds is not None:
         ctx["u_lb"], ctx["u_ub"] = reals(bounds[0])[0], reals(bounds[1])[0]
     if sequential:
@@ -316,6 +382,30 @@ def _context(
             leaf_checks=ints("outer", tree.leaf_checks, tree.outer_rows.shape[0]),
             leaf_checks_len=max(1, tree.leaf_checks.size),
         )
+    if qp is not None:
+        as_eps = distance_eps(qp, real)
+        ctx.update(
+            nz=qp.nz,
+            nc=qp.nc,
+            n_words=qp.n_words,
+            max_steps=qp.max_steps,
+            steps_doc="a bound on the steps: 4 (NC + NZ)",
+            dep_rtol=num(DEPENDENCY_RTOL[real]),
+            as_eps=num(as_eps),
+            as_eps_doc=_as_eps_doc(real, as_eps),
+            as_matrices=[  # (name, the C macro of the row length, rows)
+                ("Kut", "NZ", reals(qp.Ku.T)),
+                ("Gt", "NC", reals(qp.G.T)),
+                ("St", "NC", reals(qp.S.T)),
+                ("M", "NC", reals(qp.M)),
+                ("Hi_G", "NZ", reals(qp.HiGt.T)),
+            ],
+            as_w=reals(qp.w)[0],
+            as_inv_norm=reals(qp.inv_norm)[0],
+            as_masks=[", ".join(f"{int(v)}u" for v in row) for row in qp.masks],
+            as_mask_region=ints("region", qp.mask_region, qp.n_regions),
+        )
+        nbytes += 4 * qp.masks.size
     types.setdefault("law", _uint(tables.n_laws)[0])
     return ctx, nbytes
 
@@ -343,6 +433,16 @@ def _float_literal(v: float) -> str:
     """Nine significant digits of the nearest float (enough to read back exactly), 'f'."""
     text = f"{float(np.float32(v)):.9g}"
     return (text if any(ch in text for ch in ".e") else text + ".0") + "f"
+
+
+def _as_eps_doc(real: str, eps: float) -> str:
+    if real == "double":
+        return "Double: 1e-8."
+    return (
+        "Float: 8 (nth + 1) 2^-24 max_i (|S_i| |x|_box + |w_i|) / sqrt(M_ii), rounded up to one "
+        f"digit: the round-off of w + S x over the box in the H metric, four times over (here "
+        f"{eps:g})."
+    )
 
 
 def _eps_doc(real: str, eps: float) -> str:

@@ -14,8 +14,15 @@
 
 #if EMPC_HAS_BST
 #define FAST_LIMIT EMPC_N_LEAVES
+#elif EMPC_HAS_ACTIVE_SET
+#define FAST_LIMIT (EMPC_N_REGIONS + 1) /* N_REGIONS: optimal, no stored region's active set */
 #else
 #define FAST_LIMIT EMPC_N_REGIONS
+#endif
+#if EMPC_HAS_ACTIVE_SET
+#define LOWEST_STATUS EMPC_UNCERTIFIED
+#else
+#define LOWEST_STATUS EMPC_NONFINITE
 #endif
 
 static uint64_t rng_state = 0x9E3779B97F4A7C15ULL;
@@ -60,7 +67,8 @@ static empc_real entry(int j, int hostile)
     return (empc_real)(lo - 0.1 * width + 1.2 * width * uniform());
 }
 
-/* `limit`: statuses >= 0 are below it (regions for the sequential search, leaves for the tree). */
+/* `limit`: statuses >= 0 are below it (regions for the sequential search, leaves for the tree,
+ * regions or N_REGIONS for the active-set search). */
 static int check(const char *name, int status, int limit, const empc_real x[EMPC_NX],
                  const empc_real u[EMPC_NU])
 {
@@ -72,7 +80,7 @@ static int check(const char *name, int status, int limit, const empc_real x[EMPC
         finite_out &= isfinite(u[j]) != 0;
         zero_out &= u[j] == 0;
     }
-    if (status < EMPC_NONFINITE || status >= limit
+    if (status < LOWEST_STATUS || status >= limit
         || (status == EMPC_NONFINITE) != !finite_in
         || (status == EMPC_NONFINITE && !zero_out) || (finite_in && !finite_out)) {
         fprintf(stderr, "%s: contract violated (status %d)\n", name, status);
@@ -84,7 +92,7 @@ static int check(const char *name, int status, int limit, const empc_real x[EMPC
 int main(int argc, char **argv)
 {
     const long n = argc > 1 ? atol(argv[1]) : 100000;
-    long i, failures = 0, counts[3] = {0, 0, 0};
+    long i, failures = 0, counts[4] = {0, 0, 0, 0};
     for (i = 0; i < n; ++i) {
         empc_real x[EMPC_NX], u[EMPC_NU];
         const int hostile = (int)(i % 2);
@@ -95,12 +103,20 @@ int main(int argc, char **argv)
         status = empc_evaluate(x, u);
         failures += check("evaluate", status, FAST_LIMIT, x, u);
         counts[status >= 0 ? 0 : -status] += 1;
+#if EMPC_HAS_BST
+        status = empc_evaluate_tree(x, u);
+        failures += check("evaluate_tree", status, EMPC_N_LEAVES, x, u);
+#endif
+#if EMPC_HAS_ACTIVE_SET
+        status = empc_evaluate_active_set(x, u);
+        failures += check("evaluate_active_set", status, EMPC_N_REGIONS + 1, x, u);
+#endif
 #if EMPC_HAS_SEQUENTIAL
         status = empc_evaluate_sequential(x, u);
         failures += check("evaluate_sequential", status, EMPC_N_REGIONS, x, u);
 #endif
     }
-    printf("samples %ld inside %ld outside %ld nonfinite %ld failures %ld\n", n, counts[0],
-           counts[1], counts[2], failures);
+    printf("samples %ld inside %ld outside %ld nonfinite %ld uncertified %ld failures %ld\n", n,
+           counts[0], counts[1], counts[2], counts[3], failures);
     return failures != 0;
 }

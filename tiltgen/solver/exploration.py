@@ -4,10 +4,12 @@ Combinatorial adjacency exploration after Arnström & Axehill, "A high-performan
 multi-parametric quadratic programming solver", CDC 2024 (ParametricDAQP.jl): active sets are
 tested by one least-distance feasibility problem each and the frontier moves by adding or
 removing one constraint. Here the moves are steered by the facets of each region found, which
-the output needs anyway (minimal H-representation): beyond every facet a witness point is probed
-by solving the QP there (the geometric step of Bemporad et al., 2002), and the set differing by
-that facet's constraint is queued too. Sets violating LICQ are not regions but their subsets are
-explored; degenerate ties are broken lexicographically (see :mod:`.subproblems`).
+the output needs anyway (minimal H-representation): the set differing by each facet's constraint
+is queued, and a witness point just beyond the facet must lie in its region; where it does not
+(degenerate facets, thin regions stepped over), the QP is solved at the witness and its active
+set queued (the geometric step of Bemporad et al., 2002). Sets violating LICQ are not regions but
+their subsets one exchange deep are explored; degenerate ties are broken lexicographically (see
+:mod:`.subproblems`).
 
 Completeness is checked, not assumed: every witness must end up inside a region unless the QP
 is infeasible there, and so must a fixed number of seeded random parameters; points that are
@@ -30,6 +32,9 @@ from tiltgen.mpqp import MPQP, MPQPError
 from tiltgen.partition import Partition, contains_matrix
 from tiltgen.solver.ldp import LDPForm, to_ldp
 from tiltgen.solver.subproblems import DUAL, INF, PRIMAL, Candidate, Status, Subproblems, Tolerances
+
+# Up to this many region rows in all, testing containment of a point costs less than a QP.
+_CONTAINMENT_ROWS = 5000
 
 
 @dataclass(frozen=True)
@@ -54,11 +59,16 @@ class _Region:
 
 @dataclass
 class _Probe:
-    """A witness point beyond a facet of region ``source`` and the QP's active set there."""
+    """A witness point beyond a facet of region ``source``.
+
+    ``near`` is the active set whose region and neighbours are searched for the point: the set
+    across the facet, and once the QP has been solved there (``solved``), its active set.
+    """
 
     source: int
     point: np.ndarray
-    active: tuple[int, ...]
+    near: tuple[int, ...]
+    solved: bool = False
     found_in: int = -1  # region containing the point
 
 
@@ -67,10 +77,13 @@ class _Explorer:
         self.ldp = ldp
         self.settings = settings
         self.sub = Subproblems(ldp, settings.tolerances)
-        self.queue: deque[tuple[tuple[int, ...], np.ndarray]] = deque()
+        # (active set, hint, whether a LICQ violation expands it into its subsets)
+        self.queue: deque[tuple[tuple[int, ...], np.ndarray, bool]] = deque()
         self.seen: set[int] = set()
         self.regions: list[_Region] = []
         self.by_active: dict[tuple[int, ...], int] = {}
+        # Regions whose active set is the key plus one constraint: (that constraint, region).
+        self.by_subset: dict[tuple[int, ...], list[tuple[int, int]]] = {}
         self.probes: list[_Probe] = []
         self.status_counts = {s.value: 0 for s in Status}
         self.bar = bar
@@ -78,15 +91,22 @@ class _Explorer:
         # regions: a point this close to a region counts as covered.
         self.cover_tol = 2.0 * settings.tolerances.lowdim
 
-    def push(self, active: tuple[int, ...], hint: np.ndarray) -> bool:
-        """Queue ``active`` unless it was queued before; whether it is new."""
+    def push(self, active: tuple[int, ...], hint: np.ndarray, expand: bool = True) -> bool:
+        """Queue ``active`` unless it was queued before; whether it is new.
+
+        ``expand=False`` marks a subset of a set violating LICQ: if it violates LICQ too, its own
+        subsets are not queued. One exchange beyond a degenerate facet finds the sets there;
+        deeper exchanges are nearly all empty (2-mass example: 18 000 candidates giving 14
+        regions, which are found without them too), and what they could find is reached through
+        the witnesses, whose coverage is checked.
+        """
         mask = 0
         for i in active:
             mask |= 1 << i
         if mask in self.seen:
             return False
         self.seen.add(mask)
-        self.queue.append((active, hint))
+        self.queue.append((active, hint, expand))
         return True
 
     def run(self) -> None:
@@ -94,14 +114,14 @@ class _Explorer:
         while self.queue:
             if len(self.regions) >= self.settings.max_regions:
                 raise MPQPError(f"more than {self.settings.max_regions} regions: stopped")
-            active, hint = self.queue.popleft()
+            active, hint, expand = self.queue.popleft()
             cand = self.sub.evaluate(active, hint)
             self.status_counts[cand.status.value] += 1
             if cand.status is Status.REGION:
                 self._add_region(cand)
-            elif cand.status is Status.LICQ_BROKEN:
+            elif cand.status is Status.LICQ_BROKEN and expand:
                 for k in range(len(active)):
-                    self.push(active[:k] + active[k + 1 :], hint)
+                    self.push(active[:k] + active[k + 1 :], hint, expand=False)
             elif cand.status is Status.LEX_REJECTED:
                 for i in cand.weak_add:
                     self.push(tuple(sorted((*active, i))), hint)
@@ -113,8 +133,11 @@ class _Explorer:
         index = len(self.regions)
         self.regions.append(_Region(cand.active, cand.A[rows], cand.b[rows], cand.law, center))
         self.by_active[cand.active] = index
-        # Beyond each facet, the QP's active set at the witness and the set differing by the
-        # facet's constraint (the same set unless the problem is degenerate there).
+        for k, i in enumerate(cand.active):
+            subset = cand.active[:k] + cand.active[k + 1 :]
+            self.by_subset.setdefault(subset, []).append((i, index))
+        # Beyond each facet the set differing by the facet's constraint; the witness is checked
+        # against it later, and only where it is not inside that region is the QP solved there.
         for r, witness in zip(rows, witnesses, strict=True):
             kind, i = cand.kinds[r], int(cand.index[r])
             if kind == PRIMAL:
@@ -123,10 +146,7 @@ class _Explorer:
                 neighbour = tuple(x for x in cand.active if x != i)
             else:
                 continue
-            probe = self.sub.active_set_at(witness)
-            if probe is not None:
-                self.probes.append(_Probe(index, witness, probe))
-                self.push(probe, witness)
+            self.probes.append(_Probe(index, witness, neighbour))
             self.push(neighbour, witness)
         self.bar.update(1)
         if index % 64 == 0:
@@ -159,40 +179,76 @@ class _Explorer:
 
     def locate(self, point: np.ndarray, active: tuple[int, ...]) -> int:
         """A region containing ``point`` among those of ``active`` (the QP's active set at the
-        point) and of the sets differing from it by one constraint, or -1 if none does.
+        point) and of the sets differing from it by one constraint (in the order of that
+        constraint), or -1 if none does.
 
         Witnesses and samples nearly always lie there, which saves scanning every region.
         """
-        members = set(active)
-        for i in (-1, *range(self.ldp.m)):
-            if i < 0:
-                near = active
-            elif i in members:
-                near = tuple(x for x in active if x != i)
-            else:
-                near = tuple(sorted((*active, i)))
-            j = self.by_active.get(near, -1)
-            if j >= 0 and np.all(self.regions[j].A @ point <= self.regions[j].b + self.cover_tol):
+        j = self.by_active.get(active, -1)
+        if j >= 0 and self._contains(j, point):
+            return j
+        near = [
+            (i, self.by_active.get(active[:k] + active[k + 1 :], -1)) for k, i in enumerate(active)
+        ]
+        near += self.by_subset.get(active, [])
+        for _, j in sorted(near):
+            if j >= 0 and self._contains(j, point):
                 return j
         return -1
 
-    def resolve_probes(self) -> list[_Probe]:
-        """Match witnesses to the regions containing them; return the uncovered feasible ones."""
-        open_probes = []
+    def _contains(self, j: int, point: np.ndarray) -> bool:
+        """Whether region ``j`` contains ``point`` (within ``cover_tol``)."""
+        region = self.regions[j]
+        return bool((region.A @ point - region.b).max() <= self.cover_tol)
+
+    def resolve_probes(self) -> tuple[list[_Probe], bool]:
+        """Match witnesses to the regions containing them.
+
+        A witness outside the region across its facet (degenerate facets, thin regions jumped
+        over) gets the QP solved there: it is dropped if the QP is infeasible (the facet bounds
+        the feasible set), else the QP's active set is queued and searched. Returns the feasible
+        witnesses that no region contains and whose set was not just queued, and whether a
+        set was queued.
+        """
+        kept, open_probes, new = [], [], False
         for probe in self.probes:
             if probe.found_in < 0:
-                probe.found_in = self.locate(probe.point, probe.active)
-                if probe.found_in < 0:
-                    open_probes.append(probe)
+                probe.found_in = self.locate(probe.point, probe.near)
+            if probe.found_in < 0 and not probe.solved:
+                active = self.sub.active_set_at(probe.point)
+                if active is None:
+                    continue
+                probe.near, probe.solved = active, True
+                if self.push(active, probe.point):
+                    new = True
+                    kept.append(probe)
+                    continue
+                probe.found_in = self.locate(probe.point, active)
+            kept.append(probe)
+            if probe.found_in < 0:
+                open_probes.append(probe)
+        self.probes = kept
         points = np.array([p.point for p in open_probes]).reshape(-1, self.ldp.nf)
         for probe, j in zip(open_probes, self.first_region(points), strict=True):
             probe.found_in = int(j)
-        return [p for p in open_probes if p.found_in < 0]
+        return [p for p in open_probes if p.found_in < 0], new
 
-    def uncovered(self, points: np.ndarray, actives: list[tuple[int, ...]]) -> np.ndarray:
-        """The points (rows, with the QP's active set at each) that no region contains."""
-        near = np.array([self.locate(t, a) >= 0 for t, a in zip(points, actives, strict=True)])
-        rest = points[~near] if near.size else points
+    def uncovered(self, points: np.ndarray) -> np.ndarray:
+        """The points (rows) that no region contains and where the QP is feasible.
+
+        While the regions have few rows in all, containment is tested first for all points at
+        once, and the QP is solved only at the points outside; beyond that one QP per point
+        and a look-up among the regions of its active set and its neighbours is cheaper.
+        """
+        n_rows = sum(r.b.size for r in self.regions)
+        if n_rows <= _CONTAINMENT_ROWS:
+            rest = points[self.first_region(points) < 0]
+            feasible = [self.sub.active_set_at(t) is not None for t in rest]
+            return rest[np.asarray(feasible, dtype=bool)]
+        actives = [self.sub.active_set_at(t) for t in points]
+        feasible = [i for i, a in enumerate(actives) if a is not None]
+        near = [self.locate(points[i], actives[i]) >= 0 for i in feasible]
+        rest = points[[i for i, hit in zip(feasible, near, strict=True) if not hit]]
         return rest[self.first_region(rest) < 0]
 
     def repair(self, probes: list[_Probe], points: np.ndarray, rng: np.random.Generator) -> bool:
@@ -239,18 +295,15 @@ def solve(
         ex.seed_point(start)
         ex.run()
         t_explore = time.perf_counter() - t_start
-        samples = rng.uniform(-1.0, 1.0, size=(settings.coverage_samples, ldp.nf))
-        actives = [ex.sub.active_set_at(t) for t in samples]
-        samples = samples[[a is not None for a in actives]]
-        actives = [a for a in actives if a is not None]
+        open_samples = rng.uniform(-1.0, 1.0, size=(settings.coverage_samples, ldp.nf))
         rounds = 0
         while True:
             # Witnesses and samples outside every region seed the QP's active set there; when
-            # that finds nothing new, repair rounds search around them more widely.
-            open_probes = ex.resolve_probes()
-            open_samples = ex.uncovered(samples, actives)
-            new = False
-            for t in [p.point for p in open_probes] + list(open_samples):
+            # that finds nothing new, repair rounds search around them more widely. Regions are
+            # only ever added, so a covered sample stays covered.
+            open_probes, new = ex.resolve_probes()
+            open_samples = ex.uncovered(open_samples)
+            for t in open_samples:
                 new |= ex.seed_point(t)
             if not new and (open_probes or open_samples.size) and rounds < settings.repair_rounds:
                 rounds += 1
@@ -278,7 +331,6 @@ def solve(
         "repair_rounds": rounds,
         "unresolved_witnesses": len(open_probes),
         "unresolved_samples": int(open_samples.shape[0]),
-        "coverage_samples_feasible": int(samples.shape[0]),
         "seconds_exploration": t_explore,
         "seconds_coverage": t_total - t_explore,
         "seconds_total": t_total,

@@ -156,7 +156,7 @@ class Subproblems:
         # Cheap rejection before the LDP: a row that no point of the box satisfies with margin.
         if np.any(np.abs(A).sum(axis=1) < tol.lowdim - b):
             return Candidate(active, Status.EMPTY)
-        t0 = self._feasible_point(A, b - tol.lowdim, hint)
+        t0 = self._interior_point(A, b, hint)
         if t0 is None:
             return Candidate(active, Status.EMPTY)
 
@@ -203,6 +203,28 @@ class Subproblems:
         row = scipy.linalg.cho_solve((chol, True), e)
         return {int(j): -float(v) for j, v in zip(act, row, strict=True)}
 
+    def _interior_point(self, A: np.ndarray, b: np.ndarray, hint: np.ndarray) -> np.ndarray | None:
+        """A point of ``{A t <= b}`` shrunk by ``lowdim`` (the closest to ``hint``), or None.
+
+        DAQP's verdict "empty" on thin sets depends on the target: on the 3-mass example it
+        declared sets of inscribed radius 2e-8 empty from targets far away and not from near
+        ones, which lost regions. So where the unshrunk set is not empty, the shrunk one is
+        tested again from a point of it and, if still empty, an LP decides (counted in
+        ``n_fallback``).
+        """
+        shrunk = b - self.tol.lowdim
+        t0 = self._feasible_point(A, shrunk, hint)
+        if t0 is not None:
+            return t0
+        near = self._feasible_point(A, b, hint)
+        if near is None:
+            return None
+        t0 = self._feasible_point(A, shrunk, near)
+        if t0 is not None:
+            return t0
+        self.n_fallback += 1
+        return self._lp_point(A, shrunk, np.full(b.size, -INF))
+
     def _feasible_point(
         self, A: np.ndarray, b: np.ndarray, target: np.ndarray
     ) -> np.ndarray | None:
@@ -247,7 +269,8 @@ class Subproblems:
 
     def _lp_point(self, A: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray | None:
         """A point of ``{lower <= A t <= upper}`` from the LP ``min s  s.t.  violation <= s``
-        (HiGHS dual simplex), or None if its least violation exceeds ``feasible``.
+        (HiGHS dual simplex, its interior point method where that fails), or None if its least
+        violation exceeds ``feasible``.
 
         ``t`` is bounded by twice the box: the sets here are the box (or the box without one
         of its rows, which by convexity meets the half space beyond that row near the box if at
@@ -257,15 +280,21 @@ class Subproblems:
         has_upper = upper < INF
         rows = np.vstack([A[has_upper], -A[has_lower]])
         rhs = np.concatenate([upper[has_upper], -lower[has_lower]])
-        res = scipy.optimize.linprog(
-            np.r_[np.zeros(A.shape[1]), 1.0],
-            A_ub=np.hstack([rows, -np.ones((rows.shape[0], 1))]),
-            b_ub=rhs,
-            bounds=[(-2.0, 2.0)] * A.shape[1] + [(0.0, None)],
-            method="highs-ds",
-            options={"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
-        )
-        if res.status != 0:
+        for method in ("highs-ds", "highs-ipm"):
+            res = scipy.optimize.linprog(
+                np.r_[np.zeros(A.shape[1]), 1.0],
+                A_ub=np.hstack([rows, -np.ones((rows.shape[0], 1))]),
+                b_ub=rhs,
+                bounds=[(-2.0, 2.0)] * A.shape[1] + [(0.0, None)],
+                method=method,
+                options={
+                    "primal_feasibility_tolerance": 1e-10,
+                    "dual_feasibility_tolerance": 1e-10,
+                },
+            )
+            if res.status == 0:
+                break
+        else:
             raise RuntimeError(f"HiGHS failed on a feasibility LP: {res.message}")
         x = np.asarray(res.x[:-1])
         return x if _violation(A, upper, lower, x) <= self.tol.feasible else None
@@ -277,34 +306,36 @@ class Subproblems:
 
         Returns the facet row indices (into ``cand.A``), per facet a point in the box just beyond
         it (NaN for box facets), and a central interior point. Rows that cannot bind anywhere in
-        the box are dropped without an LDP; every other row gets one feasibility LDP "is there a
-        point of the region without this row that violates it by ``facet``?", tested in order
-        and removed as soon as found redundant (so duplicated rows keep exactly one copy).
+        the box are dropped without an LDP, and so are rows that :func:`_projection_witnesses`
+        certifies as facets. Every other row gets one feasibility LDP "is there a point of the
+        region without this row that violates it by ``facet``?", tested in order and removed as
+        soon as found redundant (so duplicated rows keep exactly one copy).
         """
         tol = self.tol
         A, b, kinds = cand.A, cand.b, cand.kinds
         is_box = kinds == BOX
         can_bind = is_box | (np.abs(A).sum(axis=1) > b)
         t0 = self._center(cand.t0, A, b)
+        binding = np.flatnonzero(can_bind)
+        certified, beyond = _projection_witnesses(A[binding], b[binding], t0, tol.facet)
+        points = np.full(A.shape, np.nan)
+        points[binding[certified]] = beyond[certified]
+        is_facet = np.zeros(b.size, dtype=bool)
+        is_facet[binding[certified]] = True
         upper = np.where(can_bind, b, INF)
         lower = np.full(b.size, -INF)
-        facet_rows: list[int] = []
-        witnesses: list[np.ndarray] = []
-        nan = np.full(A.shape[1], np.nan)
-        for r in np.flatnonzero(can_bind):
+        for r in binding[~certified]:
             upper[r], lower[r] = INF, b[r] + tol.facet
             x = self._closest(t0, A, upper, lower)
             lower[r] = -INF
             if x is not None:
                 upper[r] = b[r]
-                facet_rows.append(int(r))
-                if is_box[r]:
-                    witnesses.append(nan)
-                else:
-                    witnesses.append(np.clip(x + tol.witness * A[r], -1.0, 1.0))
-        rows = np.asarray(facet_rows, dtype=np.intp)
-        wit = np.array(witnesses) if witnesses else np.zeros((0, A.shape[1]))
-        return rows, wit, t0
+                is_facet[r] = True
+                points[r] = x
+        rows = np.flatnonzero(is_facet)
+        witnesses = np.clip(points[rows] + tol.witness * A[rows], -1.0, 1.0)
+        witnesses[is_box[rows]] = np.nan
+        return rows, witnesses, t0
 
     def _center(self, t: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Move ``t`` towards the middle of the region by chord midpoints along the axes.
@@ -363,6 +394,22 @@ def _violation(A: np.ndarray, upper: np.ndarray, lower: np.ndarray, x: np.ndarra
     """Largest violation of ``lower <= A x <= upper`` at ``x``."""
     Ax = A @ x
     return float(max(np.max(Ax - upper, initial=0.0), np.max(lower - Ax, initial=0.0)))
+
+
+def _projection_witnesses(
+    A: np.ndarray, b: np.ndarray, t: np.ndarray, margin: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of ``{A x <= b}`` (unit rows, ``t`` inside) certified as facets without an LDP.
+
+    Row ``r`` is a facet if the projection of ``t`` onto its hyperplane, moved ``margin``
+    beyond it, satisfies every other row: that point is then exactly what the facet LDP of
+    :meth:`Subproblems.facets` returns (the closest point to ``t`` beyond the row), so certified
+    rows get the same witness as with the LDP. Returns the mask and the points (rows).
+    """
+    points = t + (b - A @ t + margin)[:, None] * A
+    slack = b[None, :] - points @ A.T
+    np.fill_diagonal(slack, 0.0)
+    return np.all(slack >= 0.0, axis=1), points
 
 
 def _lex_positive(coef: dict[int, float], tol: float = 1e-9) -> bool:

@@ -1,0 +1,331 @@
+"""Point location by the active set: the explicit law computed from the QP data.
+
+For the mp-QP ``min 1/2 z'Hz + (F theta)'z  s.t.  G z <= w + S theta`` the law of the critical
+region with active set ``A`` is (eq. (17) written through its KKT system)::
+
+    z_u = -H^-1 F theta,   r = w + S theta,   M = G H^-1 G',
+    lambda_A = M_AA^-1 (G_A z_u - r_A),   z = z_u - H^-1 G_A' lambda_A,
+
+and ``theta`` lies in that region if and only if ``lambda_A >= 0`` and ``G z <= r``: the region's
+inequalities *are* the KKT conditions. So neither the regions' rows nor their laws need storing:
+the firmware keeps the QP data (``O(nc (nth + nc))`` numbers) and one active-set bitmask per
+region, and finds the region of ``theta`` with the dual active-set method of Goldfarb & Idnani,
+"A numerically stable dual method for solving strictly convex quadratic programs", Math. Prog.
+27 (1983). It starts from ``z_u`` and adds the most violated constraint (by its distance in the
+``H`` metric) or drops the multiplier that reaches zero first, one step at a time, and stops
+where the KKT conditions hold. After each constraint joins, the multipliers and ``z`` are
+recomputed from the KKT system of the new set (steps reach 1e8 on the nearly dependent
+constraints of real MPC problems, and accumulated round-off would otherwise decide the next
+step), so the answer is the region's law evaluated from its active set. A step that cannot be
+taken (a violated constraint with no dual step direction left) proves the QP infeasible: ``theta``
+is outside the partition. The answer is returned only if it passes the KKT check (active rows
+tight, multipliers non-negative): in float, an ill-conditioned active set can fail it, and the
+firmware then says so (``UNCERTIFIED``) instead of returning a wrong law.
+
+The partition is used for what it certifies: the regions' active sets (bitmasks, sorted, so the
+firmware returns the region index by binary search) and the parameter box. The step count is
+bounded by ``max_steps``; the method is finite, so the bound only guards against cycling on
+degenerate ties and round-off, and :func:`step_statistics` measures how far below it the
+partition's regions stay.
+
+:func:`locate` is the double-precision model of the C in ``templates/empc.c.j2`` (same steps,
+same tie-breaking), used to size the tables and to test the firmware against.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tiltgen.mpqp import MPQP
+from tiltgen.partition import Partition
+
+__all__ = [
+    "ActiveSetTables",
+    "Located",
+    "active_set_tables",
+    "distance_eps",
+    "locate",
+    "step_statistics",
+]
+
+#: A constraint joins the active set only if the part of its normal (in the ``H^-1`` metric)
+#: independent of the active ones is at least this fraction of the whole (relative Schur
+#: complement); below it, the step is a pure dual step that drops a constraint instead.
+DEPENDENCY_RTOL = {"double": 1e-12, "float": 1e-4}
+# Rows equal after scaling to unit norm and rounding to this many decimals are one row.
+_DUPLICATE_DECIMALS = 12
+# Rows whose normal in z is this small relative to the largest act on theta alone.
+_PARAMETER_ROW_RTOL = 1e-14
+_WORD = 32  # bits per mask word (uint32_t in C)
+
+OUTSIDE, UNCERTIFIED = -1, -3
+
+
+@dataclass(frozen=True, eq=False)
+class ActiveSetTables:
+    """The QP data and region bitmasks the active-set point location needs.
+
+    ``z_u = Ku @ theta``, ``r = w + S @ theta``; ``M = G H^-1 G'`` and ``HiGt = H^-1 G'``.
+    Rows are the mp-QP's distinct ones: row ``k`` is the mp-QP's row ``row_index[k]``.
+    ``inv_norm[i] = 1 / sqrt(M_ii)`` scales violations to distances in the ``H`` metric; it is 0
+    for rows with no ``z`` (``parameter_row``), which are checked once, on ``r`` alone.
+    ``masks[k]`` (``n_words`` little-endian 32-bit words, sorted lexicographically from the
+    last word) is the active set of region ``mask_region[k]``. ``max_steps`` bounds the steps.
+    """
+
+    nu: int
+    theta_lb: np.ndarray
+    theta_ub: np.ndarray
+    Ku: np.ndarray
+    G: np.ndarray
+    S: np.ndarray
+    w: np.ndarray
+    row_index: np.ndarray
+    M: np.ndarray
+    HiGt: np.ndarray
+    inv_norm: np.ndarray
+    parameter_row: np.ndarray
+    masks: np.ndarray
+    mask_region: np.ndarray
+    max_steps: int
+
+    @property
+    def nz(self) -> int:
+        return self.G.shape[1]
+
+    @property
+    def nc(self) -> int:
+        return self.G.shape[0]
+
+    @property
+    def nth(self) -> int:
+        return self.S.shape[1]
+
+    @property
+    def n_regions(self) -> int:
+        return self.mask_region.shape[0]
+
+    @property
+    def n_words(self) -> int:
+        return self.masks.shape[1]
+
+
+@dataclass(frozen=True)
+class Located:
+    """What :func:`locate` found: ``status`` (the region index >= 0, ``n_regions`` if the
+    optimal active set is no stored region's, or :data:`OUTSIDE` / :data:`UNCERTIFIED`), the
+    minimiser ``z`` (None unless optimal), its active set (the mp-QP's rows) and the steps."""
+
+    status: int
+    z: np.ndarray | None
+    active: tuple[int, ...]
+    steps: int
+
+
+def active_set_tables(mpqp: MPQP, partition: Partition, nu: int | None = None) -> ActiveSetTables:
+    """The tables of the active-set point location for ``partition``, the explicit solution of
+    ``mpqp`` (same constraint numbering; raises ValueError if they cannot belong together)."""
+    nz, nc = mpqp.nz, mpqp.nc
+    nu = nz if nu is None else int(nu)
+    if not 1 <= nu <= nz:
+        raise ValueError(f"nu must be in 1..{nz}, got {nu}")
+    if partition.K.shape[1:] != (nz, mpqp.nth) or not (
+        np.array_equal(partition.theta_lb, mpqp.theta_lb)
+        and np.array_equal(partition.theta_ub, mpqp.theta_ub)
+    ):
+        raise ValueError("the partition was not computed from this mp-QP (sizes or box differ)")
+    if partition.active_sets.size and partition.active_sets.max() >= nc:
+        raise ValueError("the partition's active sets name constraints the mp-QP does not have")
+    # Duplicated rows are stored once (the first), so the search cannot pick a twin of the row
+    # the partition names: the region's active set is mapped onto the representatives.
+    rows = np.column_stack([mpqp.G, mpqp.S, mpqp.w])
+    norms = np.maximum(np.linalg.norm(rows, axis=1), 1e-300)
+    _, row_index, representative = np.unique(
+        np.round(rows / norms[:, None], _DUPLICATE_DECIMALS),
+        axis=0,
+        return_index=True,
+        return_inverse=True,
+    )
+    order = np.argsort(row_index)
+    row_index = row_index[order]  # kept rows, in their original order
+    position = np.empty(order.size, dtype=np.int64)
+    position[order] = np.arange(order.size)
+    representative = position[representative.ravel()]  # original row -> kept row
+    G, S, w = mpqp.G[row_index], mpqp.S[row_index], mpqp.w[row_index]
+    Hi = np.linalg.inv(mpqp.H)
+    HiGt = Hi @ G.T
+    M = G @ HiGt
+    M = 0.5 * (M + M.T)
+    diag = np.diag(M)
+    parameter_row = diag <= _PARAMETER_ROW_RTOL * max(float(diag.max(initial=0.0)), 1e-300)
+    inv_norm = np.where(parameter_row, 0.0, 1.0 / np.sqrt(np.where(parameter_row, 1.0, diag)))
+    n_words = max(1, -(-len(row_index) // _WORD))
+    raw = np.zeros((partition.n_regions, n_words), dtype=np.uint64)
+    for i in range(partition.n_regions):
+        for j in representative[list(partition.active_set(i))]:
+            raw[i, j // _WORD] |= np.uint64(1) << np.uint64(j % _WORD)
+    order = np.lexsort(raw.T)  # last word is the primary key, as the C compares
+    masks = raw[order].astype(np.uint32)
+    if n_words and len(masks) > 1 and np.any(np.all(masks[1:] == masks[:-1], axis=1)):
+        raise ValueError("two regions of the partition have the same active set")
+    return ActiveSetTables(
+        nu=nu,
+        theta_lb=partition.theta_lb,
+        theta_ub=partition.theta_ub,
+        Ku=-Hi @ mpqp.F,
+        G=G,
+        S=S,
+        w=w,
+        row_index=row_index,
+        M=M,
+        HiGt=HiGt,
+        inv_norm=inv_norm,
+        parameter_row=parameter_row,
+        masks=masks,
+        mask_region=order.astype(np.int64),
+        max_steps=4 * (len(row_index) + nz),
+    )
+
+
+def distance_eps(tables: ActiveSetTables, real: str) -> float:
+    """The violation (distance in the ``H`` metric) the firmware of type ``real`` accepts: 1e-8
+    in double; in float the round-off of ``r = w + S theta`` over the box, scaled to that
+    distance, four times over (``8 (nth + 1) 2^-24 max_i (|S_i| |theta| + |w_i|) / sqrt(M_ii)``,
+    the 8 covering ``G_i z`` of the same size), rounded up to one significant digit."""
+    if real == "double":
+        return 1e-8
+    theta_abs = np.maximum(np.abs(tables.theta_lb), np.abs(tables.theta_ub))
+    size = (np.abs(tables.S) @ theta_abs + np.abs(tables.w)) * tables.inv_norm
+    raw = 8.0 * 2.0**-24 * (tables.nth + 1) * max(float(size.max(initial=0.0)), 1e-30)
+    exponent = np.floor(np.log10(raw))
+    return float(np.ceil(raw / 10.0**exponent) * 10.0**exponent)
+
+
+def locate(
+    tables: ActiveSetTables,
+    theta: np.ndarray,
+    eps: float = 1e-8,
+    distance_eps: float = 1e-8,
+    real: str = "double",
+) -> Located:
+    """The dual active-set point location at ``theta`` (in the box), in double precision.
+
+    A constraint may stay violated by ``distance_eps`` in the ``H`` metric of ``z`` (a row
+    acting on ``theta`` alone by ``eps`` in its own units); ``real`` selects the dependency
+    tolerance of the firmware of that type.
+    """
+    t = tables
+    theta = np.asarray(theta, dtype=np.float64)
+    r = t.w + t.S @ theta
+    if np.any(r[t.parameter_row] < -eps):
+        return Located(OUTSIDE, None, (), 0)
+    z_u = t.Ku @ theta
+    z = z_u.copy()
+    active: list[int] = []
+    lam = np.zeros(0)
+    dep_rtol = DEPENDENCY_RTOL[real]
+    steps = 0
+    while True:
+        violation = t.G @ z - r
+        distance = violation * t.inv_norm
+        distance[active] = 0.0
+        # The farthest in the H metric; the lowest index among equals, as in C.
+        p = int(np.argmax(distance))
+        if distance[p] <= distance_eps:
+            break
+        while True:
+            steps += 1
+            if steps > t.max_steps:
+                return Located(UNCERTIFIED, None, _original(t, active), steps)
+            ratios = _solve(t.M[np.ix_(active, active)], t.M[active, p])
+            curvature = t.M[p, p] - t.M[p, active] @ ratios
+            dependent = len(active) >= t.nz or curvature <= dep_rtol * t.M[p, p]
+            partial, k = np.inf, -1
+            for q, rq in enumerate(ratios):
+                if rq > 0.0 and lam[q] / rq < partial:
+                    partial, k = lam[q] / rq, q
+            full = np.inf if dependent else (t.G[p] @ z - r[p]) / curvature
+            step = min(partial, full)
+            if not np.isfinite(step):
+                return Located(OUTSIDE, None, _original(t, active), steps)
+            if not dependent:
+                z = z - step * (t.HiGt[:, p] - t.HiGt[:, active] @ ratios)
+            lam = lam - step * ratios
+            if full <= partial:
+                active.append(p)
+                # Restart from the exact KKT point of the new set: steps reach 1e8 on nearly
+                # dependent constraints, and their round-off would decide the next ones.
+                lam = _multipliers(t, active, z_u, r)
+                z = z_u - t.HiGt[:, active] @ lam
+                break
+            del active[k]
+            lam = np.delete(lam, k)
+    # The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0.
+    if active:
+        lam = _multipliers(t, active, z_u, r)
+        tight = np.abs(t.G[active] @ z - r[active]) * t.inv_norm[active]
+        if np.any(tight > distance_eps) or np.any(lam < -distance_eps * t.inv_norm[active]):
+            return Located(UNCERTIFIED, None, _original(t, active), steps)
+    return Located(_region_of(t, active), z, _original(t, active), steps)
+
+
+def _solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``M^-1 b`` by Cholesky (``M`` symmetric positive definite, possibly 0 x 0)."""
+    if M.shape[0] == 0:
+        return np.zeros(0)
+    L = np.linalg.cholesky(M)
+    return np.linalg.solve(L.T, np.linalg.solve(L, b))
+
+
+def _multipliers(
+    t: ActiveSetTables, active: list[int], z_u: np.ndarray, r: np.ndarray
+) -> np.ndarray:
+    """The multipliers of ``active`` at this parameter, from its KKT system."""
+    return _solve(t.M[np.ix_(active, active)], t.G[active] @ z_u - r[active])
+
+
+def _original(t: ActiveSetTables, active: list[int]) -> tuple[int, ...]:
+    """An active set of table rows in the mp-QP's row numbering, sorted."""
+    return tuple(sorted(int(t.row_index[k]) for k in active))
+
+
+def _region_of(t: ActiveSetTables, active: list[int]) -> int:
+    """The region with this active set (binary search over the sorted masks), or n_regions."""
+    mask = np.zeros(t.n_words, dtype=np.uint64)
+    for j in active:
+        mask[j // _WORD] |= np.uint64(1) << np.uint64(j % _WORD)
+    lo, hi = 0, t.n_regions
+    key = tuple(int(v) for v in mask[::-1])
+    while lo < hi:
+        mid = (lo + hi) // 2
+        here = tuple(int(v) for v in t.masks[mid, ::-1])
+        if here == key:
+            return int(t.mask_region[mid])
+        lo, hi = (mid + 1, hi) if here < key else (lo, mid)
+    return t.n_regions
+
+
+def step_statistics(
+    tables: ActiveSetTables,
+    points: np.ndarray,
+    eps: float = 1e-8,
+    distance_eps: float = 1e-8,
+    real: str = "double",
+) -> dict[str, int]:
+    """Steps :func:`locate` takes over ``points`` (rows): their maximum, how many points were
+    inside, outside, or hit the step limit, and how many found an active set of no region."""
+    counts = {"points": len(points), "max_steps": 0, "inside": 0, "outside": 0, "step_limit": 0}
+    counts["unmatched"] = 0
+    for theta in points:
+        found = locate(tables, theta, eps, distance_eps, real)
+        counts["max_steps"] = max(counts["max_steps"], found.steps)
+        if found.status == OUTSIDE:
+            counts["outside"] += 1
+        elif found.status == UNCERTIFIED:
+            counts["step_limit"] += 1
+        else:
+            counts["inside"] += 1
+            counts["unmatched"] += found.status == tables.n_regions
+    return counts
