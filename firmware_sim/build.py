@@ -7,6 +7,7 @@ interpreter, so a second :func:`build_extension` on unchanged sources just impor
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib.machinery
 import importlib.util
@@ -16,9 +17,9 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import cffi
 import numpy as np
@@ -43,7 +44,7 @@ def default_build_dir() -> Path:
     return Path(env) if env else Path(__file__).resolve().parent.parent / "build" / "firmware_sim"
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class FirmwareInfo:
     """What the generated header declares: sizes, scalar type and the searches present
     (``searches``: a subset of ``("bst", "activeset", "sequential")``, the fast path first)."""
@@ -100,7 +101,7 @@ def build_extension(
     The module's ``lib`` has the two evaluate functions and the header's size macros.
     """
     c_dir = Path(c_dir).resolve()
-    info = read_header(c_dir, prefix)
+    info = _built_info(c_dir, prefix, extra_cflags)
     sources = [c_dir / f"{prefix}.c", c_dir / f"{prefix}_data.c"]
     cflags = [*BASE_CFLAGS, *(("-fopenmp",) if openmp else ()), *extra_cflags]
     cflags += list(SANITIZE_FLAGS) if sanitize else []
@@ -108,7 +109,7 @@ def build_extension(
     digest = hashlib.sha256()
     for path in [c_dir / f"{prefix}.h", *sources]:
         digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
-    digest.update(repr((cflags, sys.version, cffi.__version__)).encode())
+    digest.update(repr((cflags, _cdef(info), sys.version, cffi.__version__)).encode())
     name = f"_{prefix}_{digest.hexdigest()[:16]}"
     out = Path(build_dir) if build_dir is not None else default_build_dir()
     suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
@@ -135,6 +136,16 @@ def build_extension(
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _built_info(c_dir: Path, prefix: str, cflags: tuple[str, ...]) -> FirmwareInfo:
+    """The header's declarations as compiled with ``cflags`` (``-D<PREFIX>_OMIT_SEQUENTIAL``
+    leaves the sequential search out)."""
+    info = read_header(c_dir, prefix)
+    if f"-D{prefix.upper()}_OMIT_SEQUENTIAL" in cflags:
+        searches = tuple(s for s in info.searches if s != "sequential")
+        info = dataclasses.replace(info, searches=searches)
+    return info
 
 
 def _cdef(info: FirmwareInfo) -> str:
@@ -173,9 +184,10 @@ class CController:
             self._functions[search] = getattr(self._lib, name)
 
     @classmethod
-    def build(cls, c_dir: str | Path, prefix: str = "empc", **kwargs: object) -> CController:
+    def build(cls, c_dir: str | Path, prefix: str = "empc", **kwargs: Any) -> CController:
         """:func:`build_extension` then wrap it."""
-        return cls(build_extension(c_dir, prefix, **kwargs), read_header(c_dir, prefix))
+        info = _built_info(Path(c_dir).resolve(), prefix, tuple(kwargs.get("extra_cflags", ())))
+        return cls(build_extension(c_dir, prefix, **kwargs), info)
 
     def evaluate(self, x: np.ndarray, search: str | None = None) -> tuple[int, np.ndarray]:
         """Status and first move at parameter ``x`` (fast path, or the named search)."""

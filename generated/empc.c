@@ -16,10 +16,8 @@
 #define T_ (&empc_tables)
 #if EMPC_REAL_IS_DOUBLE
 #define REAL_MAX_ DBL_MAX
-#define SQRT_ sqrt
 #else
 #define REAL_MAX_ FLT_MAX
-#define SQRT_ sqrtf
 #endif
 
 typedef empc_real real_t;
@@ -216,42 +214,49 @@ int empc_evaluate_sequential(const real_t x[EMPC_NX], real_t u[EMPC_NU])
 #endif
 
 
-/* Cholesky factor L (lower) of M restricted to the m constraints in act. M_AA is positive
- * definite by construction (a constraint joins only if independent of the others). */
-static void factor_active(const uint8_t act[EMPC_NZ], int m, real_t L[EMPC_NZ][EMPC_NZ])
+/* L D L' of M restricted to the m constraints in act: L unit lower triangular (below the
+ * diagonal of F), D on the diagonal of F. M_AA is positive definite by construction (a
+ * constraint joins only if independent of the others). Needed only after a drop: a joining
+ * constraint appends its row (see dual_active_set). */
+static void factor_active(const uint8_t act[EMPC_NZ], int m, real_t F[EMPC_NZ][EMPC_NZ])
 {
     int i, j, k;
     for (j = 0; j < m; ++j) {
         real_t d = T_->as_M[act[j]][act[j]];
         for (k = 0; k < j; ++k) {
-            d -= L[j][k] * L[j][k];
+            d -= F[j][k] * F[j][k] * F[k][k];
         }
-        L[j][j] = d > 0 ? SQRT_(d) : (real_t)1; /* d <= 0 only from corrupted tables */
+        F[j][j] = d > 0 ? d : (real_t)1; /* d <= 0 only from corrupted tables */
         for (i = j + 1; i < m; ++i) {
             real_t s = T_->as_M[act[i]][act[j]];
             for (k = 0; k < j; ++k) {
-                s -= L[i][k] * L[j][k];
+                s -= F[i][k] * F[j][k] * F[k][k];
             }
-            L[i][j] = s / L[j][j];
+            F[i][j] = s / F[j][j];
         }
     }
 }
 
-/* b = M_AA^-1 b, with L from factor_active (not const: C99 cannot pass a 2-D array as const). */
-static void solve_active(int m, real_t L[EMPC_NZ][EMPC_NZ], real_t b[EMPC_NZ])
+/* b = L^-1 b (F from factor_active; not const: C99 cannot pass a 2-D array as const). */
+static void forward(int m, real_t F[EMPC_NZ][EMPC_NZ], real_t b[EMPC_NZ])
 {
     int i, k;
     for (i = 0; i < m; ++i) {
         for (k = 0; k < i; ++k) {
-            b[i] -= L[i][k] * b[k];
+            b[i] -= F[i][k] * b[k];
         }
-        b[i] /= L[i][i];
     }
+}
+
+/* b = L^-T D^-1 b: after forward, b = M_AA^-1 b. */
+static void backward(int m, real_t F[EMPC_NZ][EMPC_NZ], real_t b[EMPC_NZ])
+{
+    int i, k;
     for (i = m - 1; i >= 0; --i) {
+        b[i] /= F[i][i];
         for (k = i + 1; k < m; ++k) {
-            b[i] -= L[k][i] * b[k];
+            b[i] -= F[k][i] * b[k];
         }
-        b[i] /= L[i][i];
     }
 }
 
@@ -281,16 +286,16 @@ static void violations(const real_t z[EMPC_NZ], const real_t r[EMPC_NC], real_t 
     }
 }
 
-/* The multipliers of the set act at this parameter (its KKT system) and z = z_u - Hi_G' lam. */
-static void kkt_point(const uint8_t act[EMPC_NZ], int m, const real_t zu[EMPC_NZ], const real_t r[EMPC_NC], real_t lam[EMPC_NZ], real_t z[EMPC_NZ])
+/* The multipliers of the set act at this parameter (its KKT system, F its factor) and
+ * z = z_u - Hi_G' lam. */
+static void kkt_point(const uint8_t act[EMPC_NZ], int m, real_t F[EMPC_NZ][EMPC_NZ], const real_t zu[EMPC_NZ], const real_t r[EMPC_NC], real_t lam[EMPC_NZ], real_t z[EMPC_NZ])
 {
-    real_t L[EMPC_NZ][EMPC_NZ];
     int q, k;
     for (q = 0; q < m; ++q) {
         lam[q] = violation(act[q], zu, r);
     }
-    factor_active(act, m, L);
-    solve_active(m, L, lam);
+    forward(m, F, lam);
+    backward(m, F, lam);
     for (k = 0; k < EMPC_NZ; ++k) {
         real_t s = zu[k];
         for (q = 0; q < m; ++q) {
@@ -333,7 +338,7 @@ static int region_of_mask(const uint32_t mask[EMPC_N_WORDS])
 static int dual_active_set(const real_t xc[EMPC_NX], real_t z[EMPC_NZ])
 {
     real_t r[EMPC_NC], v[EMPC_NC], zu[EMPC_NZ], lam[EMPC_NZ];
-    real_t ratio[EMPC_NZ], L[EMPC_NZ][EMPC_NZ];
+    real_t ratio[EMPC_NZ], row[EMPC_NZ], F[EMPC_NZ][EMPC_NZ];
     uint8_t act[EMPC_NZ], in_set[EMPC_NC];
     uint32_t mask[EMPC_N_WORDS];
     int i, j, k, q, m = 0, steps = 0;
@@ -383,15 +388,18 @@ static int dual_active_set(const real_t xc[EMPC_NX], real_t z[EMPC_NZ])
             if (++steps > EMPC_MAX_STEPS) {
                 return EMPC_UNCERTIFIED;
             }
-            /* ratio = M_AA^-1 M_Ap: how the active multipliers move per unit of lam_p. */
+            /* ratio = M_AA^-1 M_Ap: how the active multipliers move per unit of lam_p. On the
+             * way, row = D^-1 L^-1 M_Ap and curvature = M_pp - M_pA ratio are p's row of the
+             * factor if it joins. */
             for (q = 0; q < m; ++q) {
                 ratio[q] = T_->as_M[act[q]][p];
             }
-            factor_active(act, m, L);
-            solve_active(m, L, ratio);
+            forward(m, F, ratio);
             for (q = 0; q < m; ++q) {
-                curvature -= T_->as_M[p][act[q]] * ratio[q];
+                row[q] = ratio[q] / F[q][q];
+                curvature -= row[q] * ratio[q];
             }
+            backward(m, F, ratio);
             dependent = m >= EMPC_NZ || curvature <= EMPC_DEP_RTOL * T_->as_M[p][p];
             for (q = 0; q < m; ++q) {
                 if (ratio[q] > 0 && (drop < 0 || lam[q] / ratio[q] < partial)) {
@@ -422,9 +430,13 @@ static int dual_active_set(const real_t xc[EMPC_NX], real_t z[EMPC_NZ])
             if (joins) {
                 /* p joins; restart from the exact KKT point of the new set (steps reach 1e8
                  * on nearly dependent constraints: their round-off must not carry over). */
+                for (q = 0; q < m; ++q) {
+                    F[m][q] = row[q];
+                }
+                F[m][m] = curvature;
                 act[m++] = (uint8_t)p;
                 in_set[p] = 1;
-                kkt_point(act, m, zu, r, lam, z);
+                kkt_point(act, m, F, zu, r, lam, z);
                 break;
             }
             in_set[act[drop]] = 0;
@@ -433,6 +445,7 @@ static int dual_active_set(const real_t xc[EMPC_NX], real_t z[EMPC_NZ])
                 lam[q] = lam[q + 1];
             }
             --m;
+            factor_active(act, m, F);
         }
     }
     /* The KKT certificate: the active rows tight and their multipliers >= 0, in the same

@@ -103,7 +103,7 @@ def test_tiltrotor_partition_in_python_and_c(design, partition, tmp_path) -> Non
     points, owner = probe_points(partition, rays=2, seed=2)
     d = depth(partition, points, owner)
     stats = step_statistics(tables, points)
-    assert stats["outside"] == stats["step_limit"] == 0
+    assert stats["outside"] == stats["uncertified"] == 0
     assert stats["max_steps"] <= tables.max_steps // 4
     emit_c(partition, tmp_path, real="double", search="activeset", mpqp=mpqp)
     status, u = CController.build(tmp_path).evaluate_many(points)

@@ -357,3 +357,30 @@ def test_emit_c_cli_stops_a_tree_over_budget_with_exit_2(tmp_path):
     assert result.exit_code == 2
     assert "no search tree within the budget" in result.output and not out.exists()
     assert CliRunner().invoke(main, args).exit_code == 0 and (out / "empc_data.c").exists()
+
+
+def test_omit_sequential_leaves_the_fast_path_alone(partition, mpqp, tmp_path) -> None:
+    """-DEMPC_OMIT_SEQUENTIAL drops Algorithm 1 and its tables; the active-set search stays."""
+    report = emit_c(
+        partition, tmp_path, real="double", nu=NU, search="activeset,sequential", mpqp=mpqp
+    )
+    assert 0 < report.sequential_bytes < report.table_bytes
+    cc, sizes = require("gcc"), {}
+    for flags in ((), ("-DEMPC_OMIT_SEQUENTIAL",)):
+        objects = []
+        for src in ("empc.c", "empc_data.c"):
+            objects.append(tmp_path / f"{src}{len(flags)}.o")
+            cmd = [cc, *STRICT, *flags, "-c", str(tmp_path / src), "-o", str(objects[-1])]
+            subprocess.run(cmd, check=True)
+        symbols = subprocess.run(
+            ["nm", str(objects[0])], check=True, capture_output=True, text=True
+        ).stdout
+        assert ("empc_evaluate_sequential" in symbols) == (not flags)
+        assert "empc_evaluate_active_set" in symbols
+        sizes[flags] = objects[1].stat().st_size
+    saved = sizes[()] - sizes[("-DEMPC_OMIT_SEQUENTIAL",)]
+    assert saved >= 0.9 * report.sequential_bytes
+    ctrl = CController.build(tmp_path, extra_cflags=("-DEMPC_OMIT_SEQUENTIAL",))
+    X = np.array([partition.interior_points[i] for i in range(0, partition.n_regions, 7)])
+    status, _ = ctrl.evaluate_many(X)
+    np.testing.assert_array_equal(status, np.arange(0, partition.n_regions, 7))

@@ -315,8 +315,8 @@ def step_statistics(
     real: str = "double",
 ) -> dict[str, int]:
     """Steps :func:`locate` takes over ``points`` (rows): their maximum, how many points were
-    inside, outside, or hit the step limit, and how many found an active set of no region."""
-    counts = {"points": len(points), "max_steps": 0, "inside": 0, "outside": 0, "step_limit": 0}
+    inside, outside or uncertified, and how many found an active set of no region."""
+    counts = {"points": len(points), "max_steps": 0, "inside": 0, "outside": 0, "uncertified": 0}
     counts["unmatched"] = 0
     for theta in points:
         found = locate(tables, theta, eps, distance_eps, real)
@@ -324,7 +324,7 @@ def step_statistics(
         if found.status == OUTSIDE:
             counts["outside"] += 1
         elif found.status == UNCERTIFIED:
-            counts["step_limit"] += 1
+            counts["uncertified"] += 1
         else:
             counts["inside"] += 1
             counts["unmatched"] += found.status == tables.n_regions

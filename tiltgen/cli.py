@@ -341,10 +341,23 @@ def emit_c_cmd(
         f"{report.table_bytes} bytes ({real}) against {report.paper_bytes} bytes in the paper's "
         f"layout ({report.paper_bytes / report.table_bytes:.0f}x)"
     )
+    if report.sequential_bytes:
+        fast = report.table_bytes - report.sequential_bytes
+        click.echo(
+            f"built with -D{prefix.upper()}_OMIT_SEQUENTIAL: {fast} bytes "
+            f"({report.paper_bytes / fast:.0f}x smaller than the paper's layout)"
+        )
     if report.tree_depth_max is not None:
         click.echo(
             f"search tree: depth max {report.tree_depth_max}, mean {report.tree_depth_mean:.1f}, "
             f"{report.tree_leaves} leaves, built in {report.tree_build_seconds:.1f} s"
         )
     if report.active_set_max_steps is not None:
-        click.echo(f"active-set search: at most {report.active_set_max_steps} steps")
+        from tiltgen.active_set import active_set_tables, step_statistics
+
+        stats = step_statistics(active_set_tables(mpqp, partition), partition.interior_points)
+        click.echo(
+            f"active-set search: at most {report.active_set_max_steps} steps; on the "
+            f"{stats['points']} regions' interior points (Python model, double): max "
+            f"{stats['max_steps']} steps, {stats['outside'] + stats['uncertified']} not found"
+        )

@@ -69,8 +69,10 @@ class CodegenError(ValueError):
 class EmitReport:
     """What :func:`emit_c` wrote and how large it is.
 
-    ``table_bytes`` counts every table in ``<prefix>_data.c`` at its emitted type;
-    ``paper_bytes`` is the paper's layout for the same partition (:func:`paper_table_bytes`).
+    ``table_bytes`` counts every table in ``<prefix>_data.c`` at its emitted type,
+    ``sequential_bytes`` those a build with ``<PREFIX>_OMIT_SEQUENTIAL`` leaves out (0 if it
+    cannot); ``paper_bytes`` is the paper's layout for the same partition
+    (:func:`paper_table_bytes`).
     Tree fields are None when no tree was emitted, ``active_set_max_steps`` (the step bound)
     when no active-set search was.
     """
@@ -92,6 +94,7 @@ class EmitReport:
     tree_leaves: int | None
     tree_build_seconds: float | None
     active_set_max_steps: int | None = None
+    sequential_bytes: int = 0
 
 
 def paper_table_bytes(partition: Partition, nu: int) -> int:
@@ -241,6 +244,7 @@ def emit_c(
         tree_leaves=tree.n_leaves if tree else None,
         tree_build_seconds=tree.build_seconds if tree else None,
         active_set_max_steps=qp.max_steps if qp else None,
+        sequential_bytes=context["seq_bytes"] if context["seq_guard"] else 0,
     )
 
 
@@ -256,7 +260,10 @@ def _sequential_bytes(tables: CompactPartition, real: str, has_laws: bool) -> in
 def _active_set(partition: Partition, mpqp: MPQP | None, nu: int) -> ActiveSetTables:
     """The active-set search's tables, with the checks that ``mpqp`` belongs to ``partition``."""
     if mpqp is None:
-        raise CodegenError("the active-set search needs the mp-QP the partition solves")
+        raise CodegenError(
+            "the active-set search needs the mp-QP the partition solves (emit-c reads "
+            "DIR/mpqp.npz, which tiltgen synth writes)"
+        )
     expected = partition.meta.get("mpqp_hash")
     if expected is not None and expected != mpqp.content_hash():
         raise CodegenError("the mp-QP is not the one the partition was computed from (hash)")
