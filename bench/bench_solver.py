@@ -5,6 +5,10 @@ PPOPT is installed into the running environment on first use (``pip install ppop
 a benchmark-only dependency). Each PPOPT algorithm runs in a subprocess with a time limit so a
 slow or hanging one cannot stall the benchmark. PPOPT's form ``min 1/2 x'Qx + theta'H'x s.t.
 Ax <= b + F theta, A_t theta <= b_t`` maps one to one onto ours (Q = H, H = F, F = S).
+
+Both sides are timed the same way: the solve alone (PPOPT's imports and our first-call set-up
+excluded: one warm-up solve runs first), best of ``REPEATS`` runs for runs under
+``REPEAT_BELOW`` seconds, so that a busy second core does not decide a ratio.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ from tiltgen.partition import verify
 from tiltgen.solver import solve
 
 ALGORITHMS = ("geometric", "graph", "combinatorial_graph")
+REPEATS = 3
+REPEAT_BELOW = 10.0  # seconds
 
 PROBLEMS: dict[str, Callable[[], MPQP]] = {
     "double_integrator_N5": lambda: examples.double_integrator(5),
@@ -75,6 +81,19 @@ def ppopt_child(mpqp_path: str, algorithm: str) -> None:
     print(json.dumps({"regions": len(sol.critical_regions), "seconds": seconds}))
 
 
+def best_of(run: Callable[[], dict]) -> dict:
+    """``run()`` (a dict with ``seconds`` when it succeeded) repeated while it is short: the
+    result with the fewest seconds."""
+    results = [run()]
+    while (
+        len(results) < REPEATS
+        and "seconds" in results[-1]
+        and results[-1]["seconds"] < REPEAT_BELOW
+    ):
+        results.append(run())
+    return min(results, key=lambda r: r.get("seconds", np.inf))
+
+
 def run_ppopt(mpqp_path: Path, algorithm: str, timeout: float) -> dict:
     """One PPOPT algorithm in a subprocess: regions and seconds, or a status on failure."""
     cmd = [sys.executable, "-m", "bench.bench_solver", "--ppopt-child", str(mpqp_path), algorithm]
@@ -111,21 +130,25 @@ def main(argv: list[str] | None = None) -> None:
     head += "".join(f" | {a[:12]:>12} {'s':>7}" for a in ALGORITHMS) + " | ratio"
     print(head)
     print("-" * len(head))
+    solve(examples.double_integrator(3), progress=False)  # warm-up: lazy imports, caches
     with tempfile.TemporaryDirectory() as tmp:
         files = {Path(f).stem: partial(load_mpqp, f) for f in args.mpqp_file}
         for name, make in [(n, PROBLEMS[n]) for n in args.problems] + list(files.items()):
             p = make()
             path = Path(tmp) / f"{name}.npz"
             save_mpqp(p, path)
-            t0 = time.perf_counter()
-            part = solve(p, progress=False)
-            ours = time.perf_counter() - t0
+            mine = best_of(partial(_timed_solve, p))
+            part, ours = mine["partition"], mine["seconds"]
             report = verify(part, p, samples=args.verify_samples)
             row = f"{name:24} {p.nz:>3} {p.nth:>3} {p.nc:>4} | {part.n_regions:>6} {ours:>7.2f}"
             row += f" {'ok' if report.passed else 'FAIL':>4} {report.max_abs_error:.0e}"
             same = []
             for algo in ALGORITHMS:
-                res = run_ppopt(path, algo, args.timeout) if have_ppopt else {"status": "n/a"}
+                res = (
+                    best_of(partial(run_ppopt, path, algo, args.timeout))
+                    if have_ppopt
+                    else {"status": "n/a"}
+                )
                 if res["status"] == "ok":
                     row += f" | {res['regions']:>12} {res['seconds']:>7.2f}"
                     if res["regions"] == part.n_regions:
@@ -134,7 +157,16 @@ def main(argv: list[str] | None = None) -> None:
                     row += f" | {res['status']:>12} {'':>7}"
             row += f" | {ours / min(same):.3f}" if same else " |   -"
             print(row, flush=True)
-    print("ratio: our seconds / fastest PPOPT algorithm with the same region count")
+    print(
+        "ratio: our seconds / fastest PPOPT algorithm with the same region count (each the "
+        f"best of {REPEATS} runs when under {REPEAT_BELOW:g} s)"
+    )
+
+
+def _timed_solve(mpqp: MPQP) -> dict:
+    t0 = time.perf_counter()
+    partition = solve(mpqp, progress=False)
+    return {"partition": partition, "seconds": time.perf_counter() - t0}
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ same tie-breaking), used to size the tables and to test the firmware against.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -162,10 +163,13 @@ def active_set_tables(mpqp: MPQP, partition: Partition, nu: int | None = None) -
     parameter_row = diag <= _PARAMETER_ROW_RTOL * max(float(diag.max(initial=0.0)), 1e-300)
     inv_norm = np.where(parameter_row, 0.0, 1.0 / np.sqrt(np.where(parameter_row, 1.0, diag)))
     n_words = max(1, -(-len(row_index) // _WORD))
-    raw = np.zeros((partition.n_regions, n_words), dtype=np.uint64)
-    for i in range(partition.n_regions):
-        for j in representative[list(partition.active_set(i))]:
-            raw[i, j // _WORD] |= np.uint64(1) << np.uint64(j % _WORD)
+    raw = np.array(
+        [
+            _mask(representative[list(partition.active_set(i))], n_words)
+            for i in range(partition.n_regions)
+        ],
+        dtype=np.uint64,
+    ).reshape(partition.n_regions, n_words)
     order = np.lexsort(raw.T)  # last word is the primary key, as the C compares
     masks = raw[order].astype(np.uint32)
     if n_words and len(masks) > 1 and np.any(np.all(masks[1:] == masks[:-1], axis=1)):
@@ -286,6 +290,14 @@ def _multipliers(
     return _solve(t.M[np.ix_(active, active)], t.G[active] @ z_u - r[active])
 
 
+def _mask(rows: Iterable[int], n_words: int) -> np.ndarray:
+    """The bitmask of ``rows``: bit ``j % 32`` of word ``j // 32`` for row ``j``."""
+    mask = np.zeros(n_words, dtype=np.uint64)
+    for j in rows:
+        mask[j // _WORD] |= np.uint64(1) << np.uint64(j % _WORD)
+    return mask
+
+
 def _original(t: ActiveSetTables, active: list[int]) -> tuple[int, ...]:
     """An active set of table rows in the mp-QP's row numbering, sorted."""
     return tuple(sorted(int(t.row_index[k]) for k in active))
@@ -293,11 +305,8 @@ def _original(t: ActiveSetTables, active: list[int]) -> tuple[int, ...]:
 
 def _region_of(t: ActiveSetTables, active: list[int]) -> int:
     """The region with this active set (binary search over the sorted masks), or n_regions."""
-    mask = np.zeros(t.n_words, dtype=np.uint64)
-    for j in active:
-        mask[j // _WORD] |= np.uint64(1) << np.uint64(j % _WORD)
     lo, hi = 0, t.n_regions
-    key = tuple(int(v) for v in mask[::-1])
+    key = tuple(int(v) for v in _mask(active, t.n_words)[::-1])
     while lo < hi:
         mid = (lo + hi) // 2
         here = tuple(int(v) for v in t.masks[mid, ::-1])

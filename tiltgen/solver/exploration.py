@@ -35,6 +35,8 @@ from tiltgen.solver.subproblems import DUAL, INF, PRIMAL, Candidate, Status, Sub
 
 # Up to this many region rows in all, testing containment of a point costs less than a QP.
 _CONTAINMENT_ROWS = 5000
+# Matrix products up to this many multiply-adds run on one thread in OpenBLAS.
+_BLAS_SERIAL_FLOPS = 1 << 18
 
 
 @dataclass(frozen=True)
@@ -174,7 +176,15 @@ class _Explorer:
         if points.shape[0] == 0:
             return np.zeros(0, dtype=np.intp)
         A, b, offsets = self.stacked()
-        inside = contains_matrix(A, b, offsets, points, self.cover_tol)
+        # Points in chunks that keep each product below OpenBLAS's threading threshold: on a
+        # loaded machine a threaded product leaves a worker spinning for ~10 ms.
+        chunk = max(1, _BLAS_SERIAL_FLOPS // max(1, A.size))
+        inside = np.hstack(
+            [
+                contains_matrix(A, b, offsets, points[j : j + chunk], self.cover_tol)
+                for j in range(0, points.shape[0], chunk)
+            ]
+        )
         return np.where(inside.any(axis=0), inside.argmax(axis=0), -1)
 
     def locate(self, point: np.ndarray, active: tuple[int, ...]) -> int:

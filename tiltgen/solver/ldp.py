@@ -63,7 +63,7 @@ class LDPForm:
 
     def params_ok(self, t: np.ndarray, tol: float) -> bool:
         """Whether ``t`` satisfies the parameter constraints (within ``tol``)."""
-        return bool(np.all(self.param_A @ t <= self.param_b + tol))
+        return bool((self.param_A @ t <= self.param_b + tol).all())
 
     def theta(self, t: np.ndarray) -> np.ndarray:
         """Parameters from normalised free parameters (points as rows or one vector)."""

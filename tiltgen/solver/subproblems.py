@@ -16,12 +16,13 @@ and full-dimensional regions cannot overlap.
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass
 
 import daqp
 import numpy as np
-import scipy.linalg
 import scipy.optimize
+from scipy.linalg import lapack
 
 from tiltgen.mpqp import ReferenceQP
 from tiltgen.solver.ldp import LDPForm
@@ -105,7 +106,6 @@ class Subproblems:
         self.qp_lower = np.full(ldp.m, -INF)
         self.qp_sense = np.zeros(ldp.m, dtype=np.int32)
         self.scale = max(1.0, float(np.abs(ldp.E).max(initial=0.0)))
-        self.reference = ReferenceQP(self.eye_nz, ldp.M)
         # Statistics: feasibility/facet problems solved, and DAQP failures that fell back to an
         # LP (feasibility) or to the reference QP solver (active set at a parameter).
         self.n_ldp = 0
@@ -133,7 +133,7 @@ class Subproblems:
             if np.linalg.eigvalsh(MMA)[0] < tol.licq**2:
                 return Candidate(active, Status.LICQ_BROKEN)
             chol = np.linalg.cholesky(MMA)
-            T = scipy.linalg.cho_solve((chol, True), ldp.E[act])
+            T = _cho_solve(chol, ldp.E[act])
             R = ldp.MM[:, act] @ T - ldp.E  # primal residual M_i u - E_i, zero on A
         else:
             T = np.zeros((0, ldp.E.shape[1]))
@@ -192,7 +192,7 @@ class Subproblems:
         """Coefficients of ``eps^(j+1)`` in the slack of a vanishing row (LDP row j -> coef)."""
         if kind == PRIMAL:
             # slack_i = E_i - MM_iA (MM_AA)^-1 E_A, perturbed in E_i and E_A
-            y = scipy.linalg.cho_solve((chol, True), self.ldp.MM[act, index])
+            y = _cho_solve(chol, self.ldp.MM[act, index])
             coef = {int(j): -float(v) for j, v in zip(act, y, strict=True)}
             coef[int(index)] = 1.0
             return coef
@@ -200,7 +200,7 @@ class Subproblems:
         pos = int(np.flatnonzero(act == index)[0])
         e = np.zeros(act.size)
         e[pos] = 1.0
-        row = scipy.linalg.cho_solve((chol, True), e)
+        row = _cho_solve(chol, e)
         return {int(j): -float(v) for j, v in zip(act, row, strict=True)}
 
     def _interior_point(self, A: np.ndarray, b: np.ndarray, hint: np.ndarray) -> np.ndarray | None:
@@ -344,18 +344,26 @@ class Subproblems:
         the middle of their facets rather than on ridges.
         """
         t = t.copy()
+        # Per axis, the rows bounding the chord upwards and downwards and their coefficients.
+        cols = A.T
+        ups = [(col > 0, col[col > 0]) for col in cols]
+        downs = [(col < 0, -col[col < 0]) for col in cols]
         for _ in range(2):
             for j in range(t.size):
-                col = A[:, j]
                 slack = b - A @ t
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    steps = slack / np.abs(col)
-                up = np.min(steps[col > 0], initial=INF)
-                down = np.min(steps[col < 0], initial=INF)
+                (up_rows, up_coef), (down_rows, down_coef) = ups[j], downs[j]
+                up = (slack[up_rows] / up_coef).min(initial=INF)
+                down = (slack[down_rows] / down_coef).min(initial=INF)
                 t[j] += 0.5 * (up - down)
         return t
 
     # -- the QP at one parameter -------------------------------------------------------------
+
+    @functools.cached_property
+    def reference(self) -> ReferenceQP:
+        """The fallback QP solver, set up on first use (its sparse set-up costs more than a
+        small problem's whole solve, and DAQP rarely fails)."""
+        return ReferenceQP(self.eye_nz, self.ldp.M)
 
     def active_set_at(self, t: np.ndarray) -> tuple[int, ...] | None:
         """The optimal active set (positive multipliers) of the LDP at ``t``, None if infeasible.
@@ -390,10 +398,22 @@ class Subproblems:
         return sol.active
 
 
+def _cho_solve(chol: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``(L L')^-1 rhs`` for the lower Cholesky factor ``L``: LAPACK's potrs directly, as
+    ``scipy.linalg.cho_solve`` does after input checks that cost ten times the solve here."""
+    if chol.shape[0] == 0:  # empty active set; potrs rejects empty arrays
+        return np.zeros_like(rhs, dtype=float)
+    x, info = lapack.dpotrs(chol, rhs, lower=1)
+    if info != 0:
+        raise ValueError(f"potrs failed (info {info})")
+    return x
+
+
 def _violation(A: np.ndarray, upper: np.ndarray, lower: np.ndarray, x: np.ndarray) -> float:
     """Largest violation of ``lower <= A x <= upper`` at ``x``."""
     Ax = A @ x
-    return float(max(np.max(Ax - upper, initial=0.0), np.max(lower - Ax, initial=0.0)))
+    # ndarray methods rather than np.max: this runs once per LDP, where numpy's wrapper counts.
+    return float(max((Ax - upper).max(initial=0.0), (lower - Ax).max(initial=0.0)))
 
 
 def _projection_witnesses(
@@ -409,7 +429,7 @@ def _projection_witnesses(
     points = t + (b - A @ t + margin)[:, None] * A
     slack = b[None, :] - points @ A.T
     np.fill_diagonal(slack, 0.0)
-    return np.all(slack >= 0.0, axis=1), points
+    return (slack >= 0.0).all(axis=1), points
 
 
 def _lex_positive(coef: dict[int, float], tol: float = 1e-9) -> bool:
