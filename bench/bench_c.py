@@ -71,7 +71,8 @@ def draw_states(partition: Partition, n: int, loop: np.ndarray | None, seed: int
 
 def time_search(exe: Path, states: Path, mode: str, threads: int) -> dict[str, float]:
     """Run the harness; ns per evaluation (median, p99, max) and the timer overhead removed."""
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    # Spinning workers: a sleeping team takes tens of microseconds to wake on every call.
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "OMP_WAIT_POLICY": "ACTIVE"}
     out = subprocess.run(
         [str(exe), str(states), mode], check=True, capture_output=True, text=True, env=env
     ).stdout.split()
@@ -183,16 +184,16 @@ def main(argv: list[str] | None = None) -> None:
         for s in fast:
             rows[f"{labels[s]}, -O3 -march=native"] = time_search(native, states, s, 1)
         rows["sequential, 1 thread"] = time_search(serial, states, "seq", 1)
-        rows["sequential, OpenMP 2 threads"] = time_search(omp, states, "seq", 2)
+        rows["sequential, OpenMP 2 threads (active wait)"] = time_search(omp, states, "seq", 2)
     best = rows[labels[fast[0]]]
     print(
         f"\n{X.shape[0]} states ({args.real}), ns per evaluation (fastest of 3 per state, "
         "timer overhead removed):"
     )
-    print(f"{'search':<30}{'median':>12}{'p99':>12}{'max':>12}{'median / fast':>15}")
+    print(f"{'search':<44}{'median':>10}{'p99':>12}{'max':>12}{'median / fast':>15}")
     for label, r in rows.items():
         ratio = r["median"] / max(best["median"], 1e-9)
-        print(f"{label:<30}{r['median']:>12.1f}{r['p99']:>12.1f}{r['max']:>12.1f}{ratio:>15.1f}")
+        print(f"{label:<44}{r['median']:>10.1f}{r['p99']:>12.1f}{r['max']:>12.1f}{ratio:>15.1f}")
     print(f"(timer overhead {best['overhead']:.1f} ns per pair; all -O2 unless marked)")
     seq = rows["sequential, 1 thread"]
     print(

@@ -8,6 +8,8 @@
 #include "empc.h"
 
 #include <float.h>
+#include <limits.h>
+#include <stddef.h>
 #include <math.h>
 #ifdef _OPENMP
 #include <omp.h>
@@ -144,9 +146,11 @@ static real_t region_violation(uint32_t i, const real_t x[EMPC_NX], real_t cutof
 
 /*
  * Regions lo..hi-1 in index order: the first with violation <= EPS (returned, *best_v is its
- * violation), or -1 with *best the region of smallest violation (ties: lowest index).
+ * violation), or -1 with *best the region of smallest violation (ties: lowest index). With
+ * OpenMP, `hit_chunk` (shared, NULL in the serial loop) holds a chunk that has found a region:
+ * once it is lower than `chunk`, no region here can win, and the scan stops early.
  */
-static int32_t scan(uint32_t lo, uint32_t hi, const real_t x[EMPC_NX], uint32_t *best, real_t *best_v)
+static int32_t scan(uint32_t lo, uint32_t hi, const real_t x[EMPC_NX], uint32_t *best, real_t *best_v, const int *hit_chunk, int chunk)
 {
     uint32_t i;
     *best = lo;
@@ -163,6 +167,19 @@ static int32_t scan(uint32_t lo, uint32_t hi, const real_t x[EMPC_NX], uint32_t 
             *best = i;
             *best_v = v;
         }
+#ifdef _OPENMP
+        if (hit_chunk != NULL && (i - lo) % 16 == 15) {
+            int lower;
+#pragma omp atomic read
+            lower = *hit_chunk;
+            if (lower < chunk) {
+                return -1;
+            }
+        }
+#else
+        (void)hit_chunk;
+        (void)chunk;
+#endif
     }
     return -1;
 }
@@ -179,9 +196,11 @@ int empc_evaluate_sequential(const real_t x[EMPC_NX], real_t u[EMPC_NU])
     }
 #ifdef _OPENMP
     /* One contiguous chunk per thread; a `break` cannot leave an OpenMP loop, so each chunk
-     * stops at its own first hit and the lowest chunk's hit wins. The merge is ordered by
-     * (hit or not, index, violation): deterministic for any number of threads. */
-#pragma omp parallel default(none) shared(xc, hit, nearest, nearest_v)
+     * stops at its own first hit, or once a lower chunk has one, and the lowest chunk's hit
+     * wins. The merge is ordered by (hit or not, index, violation): deterministic for any
+     * number of threads. */
+    int hit_chunk = INT_MAX;
+#pragma omp parallel default(none) shared(xc, hit, nearest, nearest_v, hit_chunk)
     {
         const uint32_t nt = (uint32_t)omp_get_num_threads();
         const uint32_t t = (uint32_t)omp_get_thread_num();
@@ -189,7 +208,12 @@ int empc_evaluate_sequential(const real_t x[EMPC_NX], real_t u[EMPC_NU])
         const uint32_t hi = (uint32_t)(((uint64_t)EMPC_N_REGIONS * (t + 1)) / nt);
         uint32_t best = lo;
         real_t best_v = REAL_MAX_;
-        const int32_t mine = lo < hi ? scan(lo, hi, xc, &best, &best_v) : -1;
+        const int32_t mine = lo < hi ? scan(lo, hi, xc, &best, &best_v, &hit_chunk, (int)t) : -1;
+        if (mine >= 0) {
+            /* Any chunk's hit lets the higher chunks stop (a lost race only stops fewer). */
+#pragma omp atomic write
+            hit_chunk = (int)t;
+        }
 #pragma omp critical(empc_sequential_merge)
         {
             if (mine >= 0 && (hit < 0 || mine < hit)) {
@@ -202,7 +226,7 @@ int empc_evaluate_sequential(const real_t x[EMPC_NX], real_t u[EMPC_NU])
         }
     }
 #else
-    hit = scan(0, EMPC_N_REGIONS, xc, &nearest, &nearest_v);
+    hit = scan(0, EMPC_N_REGIONS, xc, &nearest, &nearest_v, NULL, 0);
 #endif
     if (hit < 0 || outside) {
         apply_fallback(x, u);
