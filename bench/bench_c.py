@@ -93,6 +93,12 @@ def arm_sizes(c_dir: Path, work: Path) -> str:
     return ", ".join(parts)
 
 
+def _harness(c_dir: Path, exe: Path, cflags: tuple[str, ...]) -> Path:
+    """The timing harness compiled with the firmware emitted into ``c_dir``."""
+    sources = [HARNESS, c_dir / "empc.c", c_dir / "empc_data.c"]
+    return compile_executable(sources, c_dir, exe, cflags=cflags)
+
+
 def _tree(partition: Partition, nu: int | None) -> SearchTree | None:
     try:
         tree = build_tree(partition, nu=nu, max_region_visits=TREE_BUDGET)
@@ -170,19 +176,19 @@ def main(argv: list[str] | None = None) -> None:
 
         states = work / "states.f64"
         X.astype(np.float64).tofile(states)
-        c_dir = work / f"{args.real}_{'_'.join([*fast, 'sequential'])}"
-        sources = [HARNESS, c_dir / "empc.c", c_dir / "empc_data.c"]
-        serial = compile_executable(sources, c_dir, work / "bench_serial")
-        omp = compile_executable(
-            sources, c_dir, work / "bench_omp", cflags=("-std=c99", "-O2", "-fopenmp")
-        )
-        native = compile_executable(
-            sources, c_dir, work / "bench_native", cflags=("-std=c99", "-O3", "-march=native")
-        )
         labels = {"bst": "BST", "activeset": "active set"}
-        rows = {labels[s]: time_search(serial, states, s, 1) for s in fast}
+        rows = {}
+        # Each fast path from its own emission (the firmware image without Algorithm 1), the
+        # sequential search from the one holding all.
         for s in fast:
-            rows[f"{labels[s]}, -O3 -march=native"] = time_search(native, states, s, 1)
+            exe = _harness(work / f"{args.real}_{s}", work / f"bench_{s}", ("-std=c99", "-O2"))
+            rows[labels[s]] = time_search(exe, states, s, 1)
+            native = ("-std=c99", "-O3", "-march=native")
+            exe = _harness(work / f"{args.real}_{s}", work / f"bench_{s}_native", native)
+            rows[f"{labels[s]}, -O3 -march=native"] = time_search(exe, states, s, 1)
+        c_dir = work / f"{args.real}_{'_'.join([*fast, 'sequential'])}"
+        serial = _harness(c_dir, work / "bench_serial", ("-std=c99", "-O2"))
+        omp = _harness(c_dir, work / "bench_omp", ("-std=c99", "-O2", "-fopenmp"))
         rows["sequential, 1 thread"] = time_search(serial, states, "seq", 1)
         rows["sequential, OpenMP 2 threads (active wait)"] = time_search(omp, states, "seq", 2)
     best = rows[labels[fast[0]]]
