@@ -63,6 +63,7 @@ def test_locate_finds_every_region(name: str) -> None:
     deep = depth(partition, points, owner) > 1e-7
     for x, i in zip(points[deep], owner[deep], strict=True):
         found = locate(tables, x)
+        assert found.status >= 0, (i, found)
         # Under degeneracy several active sets share the law (the vertex of primal_degenerate,
         # the meeting faces of dual_degenerate): the one found may be no region's.
         assert (
