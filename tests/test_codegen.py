@@ -384,3 +384,12 @@ def test_omit_sequential_leaves_the_fast_path_alone(partition, mpqp, tmp_path) -
     X = np.array([partition.interior_points[i] for i in range(0, partition.n_regions, 7)])
     status, _ = ctrl.evaluate_many(X)
     np.testing.assert_array_equal(status, np.arange(0, partition.n_regions, 7))
+
+
+def test_emit_c_cli_needs_the_mpqp_for_the_active_set(tmp_path):
+    """Without DIR/mpqp.npz the default search (activeset,sequential) is a one-line exit 2."""
+    save_partition(solve(examples.double_integrator(5), progress=False), tmp_path / "synth")
+    out = tmp_path / "c"
+    result = CliRunner().invoke(main, ["emit-c", str(tmp_path / "synth"), "--out", str(out)])
+    assert result.exit_code == 2 and not out.exists()
+    assert "needs the mp-QP" in result.output and len(result.output.strip().splitlines()) == 1
