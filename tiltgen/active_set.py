@@ -48,6 +48,7 @@ __all__ = [
     "active_set_tables",
     "distance_eps",
     "locate",
+    "round_up",
     "step_statistics",
 ]
 
@@ -202,9 +203,13 @@ def distance_eps(tables: ActiveSetTables, real: str) -> float:
         return 1e-8
     theta_abs = np.maximum(np.abs(tables.theta_lb), np.abs(tables.theta_ub))
     size = (np.abs(tables.S) @ theta_abs + np.abs(tables.w)) * tables.inv_norm
-    raw = 8.0 * 2.0**-24 * (tables.nth + 1) * max(float(size.max(initial=0.0)), 1e-30)
-    exponent = np.floor(np.log10(raw))
-    return float(np.ceil(raw / 10.0**exponent) * 10.0**exponent)
+    return round_up(8.0 * 2.0**-24 * (tables.nth + 1) * max(float(size.max(initial=0.0)), 1e-30))
+
+
+def round_up(value: float) -> float:
+    """``value`` (> 0) rounded up to one significant digit: a tolerance a header can print."""
+    exponent = np.floor(np.log10(value))
+    return float(np.ceil(value / 10.0**exponent) * 10.0**exponent)
 
 
 def locate(
@@ -266,9 +271,9 @@ def locate(
                 break
             del active[k]
             lam = np.delete(lam, k)
-    # The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0.
+    # The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0
+    # (lam and z are those of the last join's KKT system).
     if active:
-        lam = _multipliers(t, active, z_u, r)
         tight = np.abs(t.G[active] @ z - r[active]) * t.inv_norm[active]
         if np.any(tight > distance_eps) or np.any(lam < -distance_eps * t.inv_norm[active]):
             return Located(UNCERTIFIED, None, _original(t, active), steps)

@@ -352,10 +352,10 @@ def emit_c_cmd(
             f"search tree: depth max {report.tree_depth_max}, mean {report.tree_depth_mean:.1f}, "
             f"{report.tree_leaves} leaves, built in {report.tree_build_seconds:.1f} s"
         )
-    if report.active_set_max_steps is not None:
-        from tiltgen.active_set import active_set_tables, step_statistics
+    if report.active_set is not None:
+        from tiltgen.active_set import step_statistics
 
-        stats = step_statistics(active_set_tables(mpqp, partition), partition.interior_points)
+        stats = step_statistics(report.active_set, partition.interior_points)
         click.echo(
             f"active-set search: at most {report.active_set_max_steps} steps; on the "
             f"{stats['points']} regions' interior points (Python model, double): max "

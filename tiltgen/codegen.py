@@ -24,7 +24,13 @@ import jinja2
 import numpy as np
 
 import tiltgen
-from tiltgen.active_set import DEPENDENCY_RTOL, ActiveSetTables, active_set_tables, distance_eps
+from tiltgen.active_set import (
+    DEPENDENCY_RTOL,
+    ActiveSetTables,
+    active_set_tables,
+    distance_eps,
+    round_up,
+)
 from tiltgen.artifacts import hash_arrays
 from tiltgen.mpqp import MPQP
 from tiltgen.partition import Partition
@@ -73,8 +79,8 @@ class EmitReport:
     ``sequential_bytes`` those a build with ``<PREFIX>_OMIT_SEQUENTIAL`` leaves out (0 if it
     cannot); ``paper_bytes`` is the paper's layout for the same partition
     (:func:`paper_table_bytes`).
-    Tree fields are None when no tree was emitted, ``active_set_max_steps`` (the step bound)
-    when no active-set search was.
+    Tree fields are None when no tree was emitted, ``active_set`` (the active-set search's
+    tables) when no active-set search was.
     """
 
     files: tuple[Path, ...]
@@ -93,8 +99,13 @@ class EmitReport:
     tree_depth_mean: float | None
     tree_leaves: int | None
     tree_build_seconds: float | None
-    active_set_max_steps: int | None = None
+    active_set: ActiveSetTables | None = None
     sequential_bytes: int = 0
+
+    @property
+    def active_set_max_steps(self) -> int | None:
+        """The active-set search's step bound (None without one)."""
+        return self.active_set.max_steps if self.active_set else None
 
 
 def paper_table_bytes(partition: Partition, nu: int) -> int:
@@ -243,7 +254,7 @@ def emit_c(
         tree_depth_mean=tree.depth_mean if tree else None,
         tree_leaves=tree.n_leaves if tree else None,
         tree_build_seconds=tree.build_seconds if tree else None,
-        active_set_max_steps=qp.max_steps if qp else None,
+        active_set=qp,
         sequential_bytes=context["seq_bytes"] if context["seq_guard"] else 0,
     )
 
@@ -299,9 +310,7 @@ def _eps(tables: CompactPartition, real: str) -> float:
     theta_abs = np.maximum(np.abs(tables.theta_lb), np.abs(tables.theta_ub))
     scale = max(1.0, float(np.max(np.abs(tables.rows[:, :-1]) @ theta_abs, initial=0.0)))
     scale = max(scale, float(np.max(np.abs(tables.rows[:, -1]), initial=0.0)))
-    raw = _FLOAT_SAFETY * _FLOAT_ULP * (tables.nth + 1) * scale
-    exponent = np.floor(np.log10(raw))
-    return float(np.ceil(raw / 10.0**exponent) * 10.0**exponent)
+    return round_up(_FLOAT_SAFETY * _FLOAT_ULP * (tables.nth + 1) * scale)
 
 
 def _uint(max_value: int) -> tuple[str, int]:
