@@ -9,8 +9,9 @@ solved on the spot. States are drawn uniformly from the box, plus closed-loop st
 ``$TILTGEN_BENCH_FLIGHT``) the x_a of S-second flights of the online MPC in the three mass cases
 of the default configuration. Timing is one clock_gettime pair per evaluation in a C harness
 (``bench/bench_c.c``) built with -O2 (the fast path also with -O3 -march=native); each state is
-evaluated three times and its fastest kept, so the maximum is the slowest state's cost, not the
-machine's worst preemption. All searches are timed in one run, on the same states.
+evaluated three times and its fastest kept, and the slowest 1 % are evaluated up to 100 times
+more, so the maximum is the slowest state's cost, not the machine's worst preemption. All searches
+are timed in one run, on the same states.
 """
 
 from __future__ import annotations
@@ -193,8 +194,8 @@ def main(argv: list[str] | None = None) -> None:
         rows["sequential, OpenMP 2 threads (active wait)"] = time_search(omp, states, "seq", 2)
     best = rows[labels[fast[0]]]
     print(
-        f"\n{X.shape[0]} states ({args.real}), ns per evaluation (fastest of 3 per state, "
-        "timer overhead removed):"
+        f"\n{X.shape[0]} states ({args.real}), ns per evaluation (fastest of 3 per state, of up "
+        "to 103 for the slowest 1 %, timer overhead removed):"
     )
     print(f"{'search':<44}{'median':>10}{'p99':>12}{'max':>12}{'median / fast':>15}")
     for label, r in rows.items():

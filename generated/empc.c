@@ -95,11 +95,12 @@ static void apply_fallback(const real_t x[EMPC_NX], real_t u[EMPC_NU])
 {
     int j, k;
     for (k = 0; k < EMPC_NU; ++k) {
-        real_t s = 0;
-        for (j = 0; j < EMPC_NX; ++j) {
-            s += T_->fallback_gain[k][j] * x[j];
+        u[k] = 0;
+    }
+    for (j = 0; j < EMPC_NX; ++j) {
+        for (k = 0; k < EMPC_NU; ++k) {
+            u[k] += T_->fallback_gain[j][k] * x[j];
         }
-        u[k] = s;
     }
     clamp_u(u);
 }
@@ -239,87 +240,105 @@ int empc_evaluate_sequential(const real_t x[EMPC_NX], real_t u[EMPC_NU])
 
 
 /* L D L' of M restricted to the m constraints in act: L unit lower triangular (below the
- * diagonal of F), D on the diagonal of F. M_AA is positive definite by construction (a
- * constraint joins only if independent of the others). Needed only after a drop: a joining
- * constraint appends its row (see dual_active_set). */
-static void factor_active(const uint8_t act[EMPC_NZ], int m, real_t F[EMPC_NZ][EMPC_NZ])
+ * diagonal), D and its reciprocal (the solves multiply: a division costs a dozen products). */
+struct factor {
+    real_t L[EMPC_NZ][EMPC_NZ];
+    real_t d[EMPC_NZ];
+    real_t d_inv[EMPC_NZ];
+};
+
+/* M_AA is positive definite by construction (a constraint joins only if independent of the
+ * others). Needed only after a drop: a joining constraint appends its row (see
+ * dual_active_set). */
+static void factor_active(const uint8_t act[EMPC_NZ], int m, struct factor *f)
 {
     int i, j, k;
     for (j = 0; j < m; ++j) {
         real_t d = T_->as_M[act[j]][act[j]];
         for (k = 0; k < j; ++k) {
-            d -= F[j][k] * F[j][k] * F[k][k];
+            d -= f->L[j][k] * f->L[j][k] * f->d[k];
         }
-        F[j][j] = d > 0 ? d : (real_t)1; /* d <= 0 only from corrupted tables */
+        f->d[j] = d > 0 ? d : (real_t)1; /* d <= 0 only from corrupted tables */
+        f->d_inv[j] = 1 / f->d[j];
         for (i = j + 1; i < m; ++i) {
             real_t s = T_->as_M[act[i]][act[j]];
             for (k = 0; k < j; ++k) {
-                s -= F[i][k] * F[j][k] * F[k][k];
+                s -= f->L[i][k] * f->L[j][k] * f->d[k];
             }
-            F[i][j] = s / F[j][j];
+            f->L[i][j] = s * f->d_inv[j];
         }
     }
 }
 
-/* b = L^-1 b (F from factor_active; not const: C99 cannot pass a 2-D array as const). */
-static void forward(int m, real_t F[EMPC_NZ][EMPC_NZ], real_t b[EMPC_NZ])
+/* b = L^-1 b. */
+static void forward(int m, const struct factor *f, real_t b[EMPC_NZ])
 {
     int i, k;
     for (i = 0; i < m; ++i) {
         for (k = 0; k < i; ++k) {
-            b[i] -= F[i][k] * b[k];
+            b[i] -= f->L[i][k] * b[k];
         }
     }
 }
 
 /* b = L^-T D^-1 b: after forward, b = M_AA^-1 b. */
-static void backward(int m, real_t F[EMPC_NZ][EMPC_NZ], real_t b[EMPC_NZ])
+static void backward(int m, const struct factor *f, real_t b[EMPC_NZ])
 {
     int i, k;
     for (i = m - 1; i >= 0; --i) {
-        b[i] /= F[i][i];
+        b[i] *= f->d_inv[i];
         for (k = i + 1; k < m; ++k) {
-            b[i] -= F[k][i] * b[k];
+            b[i] -= f->L[k][i] * b[k];
         }
     }
 }
 
-/* G_i z - r_i. */
-static real_t violation(int i, const real_t z[EMPC_NZ], const real_t r[EMPC_NC])
+/* Row i's violation, its distance from z in the H metric (unit rows): g_i - w_i for a normal,
+ * -g_n - w_i for the negation of normal n = i - N_NORMALS, with g = G z - s and s = S x. */
+static real_t violation(int i, const real_t z[EMPC_NZ], const real_t s[EMPC_N_NORMALS])
 {
-    real_t s = -r[i];
+    const int n = i < EMPC_N_NORMALS ? i : i - EMPC_N_NORMALS;
+    real_t g = -s[n];
     int k;
     for (k = 0; k < EMPC_NZ; ++k) {
-        s += T_->as_Gt[k][i] * z[k];
+        g += T_->as_Gt[k][n] * z[k];
     }
-    return s;
+    return (i < EMPC_N_NORMALS ? g : -g) - T_->as_w[i];
 }
 
-/* v = G z - r for every row. Column by column (the tables hold G transposed): the inner loop
- * carries no dependency, so it pipelines (and vectorises on a host). */
-static void violations(const real_t z[EMPC_NZ], const real_t r[EMPC_NC], real_t v[EMPC_NC])
+/* v = every row's violation. g column by column (the tables hold G transposed): the inner loop
+ * carries no dependency, so it pipelines (and vectorises on a host); a pair of rows shares its
+ * g. */
+static void violations(const real_t z[EMPC_NZ], const real_t s[EMPC_N_NORMALS], real_t v[EMPC_NC])
 {
+    real_t g[EMPC_N_NORMALS];
     int i, k;
-    for (i = 0; i < EMPC_NC; ++i) {
-        v[i] = -r[i];
+    for (i = 0; i < EMPC_N_NORMALS; ++i) {
+        g[i] = -s[i];
     }
     for (k = 0; k < EMPC_NZ; ++k) {
-        for (i = 0; i < EMPC_NC; ++i) {
-            v[i] += T_->as_Gt[k][i] * z[k];
+        for (i = 0; i < EMPC_N_NORMALS; ++i) {
+            g[i] += T_->as_Gt[k][i] * z[k];
         }
+    }
+    for (i = 0; i < EMPC_N_NORMALS; ++i) {
+        v[i] = g[i] - T_->as_w[i];
+    }
+    for (i = 0; i < EMPC_NC - EMPC_N_NORMALS; ++i) {
+        v[EMPC_N_NORMALS + i] = -g[i] - T_->as_w[EMPC_N_NORMALS + i];
     }
 }
 
 /* The multipliers of the set act at this parameter (its KKT system, F its factor) and
  * z = z_u - Hi_G' lam. */
-static void kkt_point(const uint8_t act[EMPC_NZ], int m, real_t F[EMPC_NZ][EMPC_NZ], const real_t zu[EMPC_NZ], const real_t r[EMPC_NC], real_t lam[EMPC_NZ], real_t z[EMPC_NZ])
+static void kkt_point(const uint8_t act[EMPC_NZ], int m, const struct factor *f, const real_t zu[EMPC_NZ], const real_t s[EMPC_N_NORMALS], real_t lam[EMPC_NZ], real_t z[EMPC_NZ])
 {
     int q, k;
     for (q = 0; q < m; ++q) {
-        lam[q] = violation(act[q], zu, r);
+        lam[q] = violation(act[q], zu, s);
     }
-    forward(m, F, lam);
-    backward(m, F, lam);
+    forward(m, f, lam);
+    backward(m, f, lam);
     for (k = 0; k < EMPC_NZ; ++k) {
         real_t s = zu[k];
         for (q = 0; q < m; ++q) {
@@ -329,28 +348,29 @@ static void kkt_point(const uint8_t act[EMPC_NZ], int m, real_t F[EMPC_NZ][EMPC_
     }
 }
 
-/* The region whose active-set mask equals mask (binary search, masks compared from the last
- * word), or N_REGIONS. */
+/* a <= b, masks compared from the last word. */
+static int mask_le(const uint32_t a[EMPC_N_WORDS], const uint32_t b[EMPC_N_WORDS])
+{
+    int w = EMPC_N_WORDS - 1;
+    while (w > 0 && a[w] == b[w]) {
+        --w;
+    }
+    return a[w] <= b[w];
+}
+
+/* The region whose active-set mask equals mask, or N_REGIONS: the last stored mask <= mask by
+ * a binary search whose steps are selects, not branches (a branch per step would be
+ * mispredicted half the time), then one equality test. */
 static int region_of_mask(const uint32_t mask[EMPC_N_WORDS])
 {
-    uint32_t lo = 0, hi = EMPC_N_REGIONS;
-    while (lo < hi) {
-        const uint32_t mid = lo + (hi - lo) / 2;
-        int w, cmp = 0;
-        for (w = EMPC_N_WORDS - 1; w >= 0 && cmp == 0; --w) {
-            const uint32_t here = T_->as_masks[mid][w];
-            cmp = here < mask[w] ? -1 : (here > mask[w] ? 1 : 0);
-        }
-        if (cmp == 0) {
-            return (int)T_->as_mask_region[mid];
-        }
-        if (cmp < 0) {
-            lo = mid + 1;
-        } else {
-            hi = mid;
-        }
+    uint32_t base = 0, n = EMPC_N_REGIONS;
+    while (n > 1) {
+        const uint32_t half = n / 2;
+        base = mask_le(T_->as_masks[base + half], mask) ? base + half : base;
+        n -= half;
     }
-    return EMPC_N_REGIONS;
+    return mask_le(mask, T_->as_masks[base]) && mask_le(T_->as_masks[base], mask)
+        ? (int)T_->as_mask_region[base] : EMPC_N_REGIONS;
 }
 
 /*
@@ -361,31 +381,39 @@ static int region_of_mask(const uint32_t mask[EMPC_N_WORDS])
  */
 static int dual_active_set(const real_t xc[EMPC_NX], real_t z[EMPC_NZ])
 {
-    real_t r[EMPC_NC], v[EMPC_NC], zu[EMPC_NZ], lam[EMPC_NZ];
-    real_t ratio[EMPC_NZ], row[EMPC_NZ], F[EMPC_NZ][EMPC_NZ];
-    uint8_t act[EMPC_NZ], in_set[EMPC_NC];
+    real_t s[EMPC_N_NORMALS], v[EMPC_NC], zu[EMPC_NZ], lam[EMPC_NZ];
+    real_t ratio[EMPC_NZ], row[EMPC_NZ];
+    struct factor f;
+    uint8_t act[EMPC_NZ];
     uint32_t mask[EMPC_N_WORDS];
     int i, j, k, q, m = 0, steps = 0;
-    /* r = w + S x and z_u = Ku x, column by column (see violations). */
-    for (i = 0; i < EMPC_NC; ++i) {
-        r[i] = T_->as_w[i];
-        in_set[i] = 0;
+    /* The rows without z bound the parameter alone. */
+    for (i = 0; i < EMPC_N_PARAM_ROWS; ++i) {
+        real_t r = T_->as_param_w[i];
+        for (j = 0; j < EMPC_N_PARAM_COLS; ++j) {
+            r += T_->as_param_S[i][j] * xc[T_->as_param_cols[j]];
+        }
+        if (r < -EMPC_EPS) {
+            return EMPC_OUTSIDE;
+        }
+    }
+    /* s = S x over the columns of S that are not zero, and z_u = Ku x, column by column (see
+     * violations). */
+    for (i = 0; i < EMPC_N_NORMALS; ++i) {
+        s[i] = 0;
+    }
+    for (j = 0; j < EMPC_N_S_COLS; ++j) {
+        const real_t xj = xc[T_->as_S_cols[j]];
+        for (i = 0; i < EMPC_N_NORMALS; ++i) {
+            s[i] += T_->as_St[j][i] * xj;
+        }
     }
     for (k = 0; k < EMPC_NZ; ++k) {
         zu[k] = 0;
     }
     for (j = 0; j < EMPC_NX; ++j) {
-        for (i = 0; i < EMPC_NC; ++i) {
-            r[i] += T_->as_St[j][i] * xc[j];
-        }
         for (k = 0; k < EMPC_NZ; ++k) {
             zu[k] += T_->as_Kut[j][k] * xc[j];
-        }
-    }
-    for (i = 0; i < EMPC_NC; ++i) {
-        /* A row without z bounds the parameter alone. */
-        if (T_->as_inv_norm[i] == 0 && r[i] < -EMPC_EPS) {
-            return EMPC_OUTSIDE;
         }
     }
     for (k = 0; k < EMPC_NZ; ++k) {
@@ -395,11 +423,13 @@ static int dual_active_set(const real_t xc[EMPC_NX], real_t z[EMPC_NZ])
         /* The violated constraint farthest from z in the H metric (lowest index on ties). */
         int p = -1;
         real_t best = EMPC_AS_EPS;
-        violations(z, r, v);
+        violations(z, s, v);
+        for (q = 0; q < m; ++q) {
+            v[act[q]] = 0;
+        }
         for (i = 0; i < EMPC_NC; ++i) {
-            const real_t d = v[i] * T_->as_inv_norm[i];
-            if (!in_set[i] && d > best) {
-                best = d;
+            if (v[i] > best) {
+                best = v[i];
                 p = i;
             }
         }
@@ -418,21 +448,25 @@ static int dual_active_set(const real_t xc[EMPC_NX], real_t z[EMPC_NZ])
             for (q = 0; q < m; ++q) {
                 ratio[q] = T_->as_M[act[q]][p];
             }
-            forward(m, F, ratio);
+            forward(m, &f, ratio);
             for (q = 0; q < m; ++q) {
-                row[q] = ratio[q] / F[q][q];
+                row[q] = ratio[q] * f.d_inv[q];
                 curvature -= row[q] * ratio[q];
             }
-            backward(m, F, ratio);
+            backward(m, &f, ratio);
             dependent = m >= EMPC_NZ || curvature <= EMPC_DEP_RTOL * T_->as_M[p][p];
+            /* The first multiplier to reach zero: the least lam_q / ratio_q over ratio_q > 0,
+             * compared cross-multiplied (one division for the winner). */
             for (q = 0; q < m; ++q) {
-                if (ratio[q] > 0 && (drop < 0 || lam[q] / ratio[q] < partial)) {
-                    partial = lam[q] / ratio[q];
+                if (ratio[q] > 0 && (drop < 0 || lam[q] * ratio[drop] < lam[drop] * ratio[q])) {
                     drop = q;
                 }
             }
+            if (drop >= 0) {
+                partial = lam[drop] / ratio[drop];
+            }
             if (!dependent) {
-                full = violation(p, z, r) / curvature;
+                full = violation(p, z, s) / curvature;
             }
             if (drop < 0 && dependent) {
                 return EMPC_OUTSIDE; /* no dual direction left: the QP is infeasible */
@@ -455,29 +489,27 @@ static int dual_active_set(const real_t xc[EMPC_NX], real_t z[EMPC_NZ])
                 /* p joins; restart from the exact KKT point of the new set (steps reach 1e8
                  * on nearly dependent constraints: their round-off must not carry over). */
                 for (q = 0; q < m; ++q) {
-                    F[m][q] = row[q];
+                    f.L[m][q] = row[q];
                 }
-                F[m][m] = curvature;
+                f.d[m] = curvature;
+                f.d_inv[m] = 1 / curvature;
                 act[m++] = (uint8_t)p;
-                in_set[p] = 1;
-                kkt_point(act, m, F, zu, r, lam, z);
+                kkt_point(act, m, &f, zu, s, lam, z);
                 break;
             }
-            in_set[act[drop]] = 0;
             for (q = drop; q + 1 < m; ++q) {
                 act[q] = act[q + 1];
                 lam[q] = lam[q + 1];
             }
             --m;
-            factor_active(act, m, F);
+            factor_active(act, m, &f);
         }
     }
     /* The KKT certificate: the active rows tight and their multipliers >= 0, in the same
      * distance units. Round-off on an ill-conditioned active set is caught here. */
     for (q = 0; q < m; ++q) {
-        const real_t d = violation(act[q], z, r) * T_->as_inv_norm[act[q]];
-        const real_t lam_min = -EMPC_AS_EPS * T_->as_inv_norm[act[q]];
-        if (d > EMPC_AS_EPS || d < -EMPC_AS_EPS || lam[q] < lam_min) {
+        const real_t d = violation(act[q], z, s);
+        if (d > EMPC_AS_EPS || d < -EMPC_AS_EPS || lam[q] < -EMPC_AS_EPS) {
             return EMPC_UNCERTIFIED;
         }
     }

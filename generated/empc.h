@@ -60,9 +60,13 @@ typedef double empc_real;
 #define EMPC_HAS_ACTIVE_SET 1
 #define EMPC_HAS_U_BOUNDS 1
 #define EMPC_NZ 4                 /* decision variables of the mp-QP */
-#define EMPC_NC 32                 /* its constraints */
+#define EMPC_NC 28                 /* its constraints on z (distinct rows) */
+#define EMPC_N_NORMALS 14          /* rows N_NORMALS + j negate rows j (j < NC - N_NORMALS) */
+#define EMPC_N_S_COLS 18           /* columns of S that are not zero */
+#define EMPC_N_PARAM_ROWS 4       /* rows on x alone: w_p + S_p x >= 0 */
+#define EMPC_N_PARAM_COLS 4       /* their columns that are not zero */
 #define EMPC_N_WORDS 1            /* 32-bit words per active-set mask */
-#define EMPC_MAX_STEPS 144          /* a bound on the steps: 4 (NC + NZ) */
+#define EMPC_MAX_STEPS 128          /* a bound on the steps: 4 (NC + NZ) */
 /* A constraint joins only if its normal's part independent of the active ones (H^-1 metric)
  * is at least this fraction of it; otherwise the step drops a constraint instead. */
 #define EMPC_DEP_RTOL 1e-12
@@ -102,14 +106,17 @@ struct empc_tables {
 #endif
     const empc_real *u_lb;                                   /* [NU] */
     const empc_real *u_ub;                                   /* [NU] */
-    const empc_real (*fallback_gain)[EMPC_NX];       /* [NU]: u = K_f x outside */
+    const empc_real (*fallback_gain)[EMPC_NU];       /* [NX]: u = K_f x outside, K_f transposed */
     const empc_real (*as_Kut)[EMPC_NZ];              /* [NX]: z_u = Kut' x = -H^-1 F x */
-    const empc_real (*as_Gt)[EMPC_NC];               /* [NZ]: G transposed */
-    const empc_real (*as_St)[EMPC_NC];               /* [NX]: S transposed */
+    const empc_real (*as_Gt)[EMPC_N_NORMALS];        /* [NZ]: G of the normals, transposed */
+    const empc_real (*as_St)[EMPC_N_NORMALS];        /* [N_S_COLS]: S's columns S_cols, transposed */
+    const uint8_t *as_S_cols;                                        /* [N_S_COLS] */
     const empc_real *as_w;                                   /* [NC] */
-    const empc_real (*as_M)[EMPC_NC];                /* [NC]: G H^-1 G' */
+    const empc_real (*as_M)[EMPC_NC];                /* [NC]: G H^-1 G' over all rows (unit diagonal) */
     const empc_real (*as_Hi_G)[EMPC_NZ];             /* [NC]: row i = H^-1 G_i' */
-    const empc_real *as_inv_norm;                            /* [NC]: 1/sqrt(M_ii), 0: no z */
+    const empc_real (*as_param_S)[EMPC_N_PARAM_COLS]; /* [N_PARAM_ROWS]: columns as_param_cols */
+    const empc_real *as_param_w;                             /* [N_PARAM_ROWS] */
+    const uint8_t *as_param_cols;                                    /* [N_PARAM_COLS] */
     const uint32_t (*as_masks)[EMPC_N_WORDS];                /* [N_REGIONS], sorted */
     const empc_region_index *as_mask_region;                /* [N_REGIONS] */
 };
@@ -120,7 +127,8 @@ extern const struct empc_tables empc_tables;
 int empc_evaluate(const empc_real x[EMPC_NX], empc_real u[EMPC_NU]);
 
 /* Active-set search: the dual active-set method on the mp-QP data, the law from the active set
- * (see above). Worst case: NC x NX for S x, then MAX_STEPS steps of O(NC NZ + NZ^3). */
+ * (see above). Worst case: N_NORMALS x N_S_COLS for S x, then MAX_STEPS steps of
+ * O(N_NORMALS NZ + NC + NZ^3). */
 int empc_evaluate_active_set(const empc_real x[EMPC_NX], empc_real u[EMPC_NU]);
 
 /* Sequential search (the paper's Algorithm 1): the lowest-index region containing x wins. With

@@ -10,12 +10,30 @@ from firmware_sim.build import CController
 from tiltgen import examples
 from tiltgen.active_set import OUTSIDE, active_set_tables, locate, step_statistics
 from tiltgen.codegen import emit_c
-from tiltgen.mpqp import solve_qp
+from tiltgen.mpqp import MPQP, solve_qp
 from tiltgen.partition import Partition
 from tiltgen.solver import solve
 
+
+def one_sided() -> MPQP:
+    """The double integrator (N = 5) with the lower bounds of the first two inputs and of three
+    states dropped: normals without a negation, between and after those with one."""
+    full = examples.double_integrator(5)
+    keep = [i for i in range(full.nc) if i not in (5, 6, 20, 22, 29)]
+    return MPQP(
+        H=full.H,
+        F=full.F,
+        G=full.G[keep],
+        w=full.w[keep],
+        S=full.S[keep],
+        theta_lb=full.theta_lb,
+        theta_ub=full.theta_ub,
+    )
+
+
 PROBLEMS = {
     "double_integrator_N10": lambda: examples.double_integrator(10),  # 60 rows: two mask words
+    "one_sided": one_sided,
     "masses_2_N4": lambda: examples.oscillating_masses(2, 4),
     "random_4x2_unstable": lambda: examples.random_system(4, 2, 3, seed=2, unstable=True),
     "primal_degenerate": examples.primal_degenerate,
@@ -77,6 +95,46 @@ def test_locate_finds_every_region(name: str) -> None:
         tight = mpqp.G[active] @ found.z - mpqp.w[active] - mpqp.S[active] @ x
         assert np.all(np.abs(tight) <= 1e-10)
         assert found.steps <= tables.max_steps
+
+
+@pytest.mark.parametrize("name", ["double_integrator_N10", "one_sided", "near_parameter_rows"])
+def test_tables_hold_the_mp_qp_rows(name: str) -> None:
+    """Each search row is its mp-QP row scaled to unit length in the H^-1 metric, a negation is
+    exactly its normal negated, and the rows on theta alone are kept apart unscaled."""
+    mpqp = PROBLEMS[name]()
+    t = active_set_tables(mpqp, solve(mpqp, progress=False))
+    rows = np.column_stack([t.G_rows, t.S_rows, t.w])
+    original = np.column_stack([mpqp.G, mpqp.S, mpqp.w])[t.row_index]
+    scale = np.linalg.norm(rows, axis=1) / np.linalg.norm(original, axis=1)
+    np.testing.assert_allclose(rows, original * scale[:, None], rtol=1e-14, atol=1e-300)
+    np.testing.assert_allclose(np.diag(t.M), 1.0, rtol=1e-12)
+    P = t.n_pairs
+    np.testing.assert_array_equal(original[t.n_normals :, :-1], -original[:P, :-1])
+    assert P == {"double_integrator_N10": 30, "one_sided": 10}.get(name, P)
+    param = np.flatnonzero(~np.any(mpqp.G != 0, axis=1))
+    assert t.param_w.size <= param.size and set(t.row_index).isdisjoint(param)
+    if name == "near_parameter_rows":
+        assert t.param_w.size > 0
+
+
+@pytest.mark.parametrize("name", ["one_sided", "near_parameter_rows"])
+def test_c_takes_the_decisions_of_its_model(name: str, tmp_path) -> None:
+    """Unpaired normals and rows on theta alone in C: the same status at every probe point,
+    outside points included."""
+    mpqp = PROBLEMS[name]()
+    partition = solve(mpqp, progress=False)
+    tables = active_set_tables(mpqp, partition)
+    points, _ = probe_points(partition, rays=4, seed=4)
+    rng = np.random.default_rng(4)
+    points = np.vstack([points, rng.uniform(mpqp.theta_lb, mpqp.theta_ub, (500, mpqp.nth))])
+    emit_c(partition, tmp_path, real="double", search="activeset", mpqp=mpqp)
+    status, u = CController.build(tmp_path).evaluate_many(points)
+    expected = [locate(tables, x) for x in points]
+    np.testing.assert_array_equal(status, [e.status for e in expected])
+    inside = status >= 0
+    assert 0 < inside.sum() < len(points)  # both branches of the search are compared
+    z = np.array([e.z[: u.shape[1]] for e, ok in zip(expected, inside, strict=True) if ok])
+    np.testing.assert_allclose(u[inside], z, rtol=1e-9, atol=1e-9)
 
 
 def test_locate_says_outside_where_the_qp_is_infeasible() -> None:

@@ -22,6 +22,13 @@ is outside the partition. The answer is returned only if it passes the KKT check
 tight, multipliers non-negative): in float, an ill-conditioned active set can fail it, and the
 firmware then says so (``UNCERTIFIED``) instead of returning a wrong law.
 
+MPC constraints come in two-sided pairs (``lb <= g <= ub`` gives rows ``(G_i, S_i)`` and
+``-(G_i, S_i)``), so the tables store each pair's normal once: ``g = G z - S theta`` is computed
+for the normals, and a row's violation is ``g_n - w_i`` or ``-g_n - w_i``. Every row is scaled to
+unit length in the ``H^-1`` metric, so a violation is the distance from ``z`` in the ``H``
+metric. Rows with no ``z`` bound the parameter alone; they are a separate check on ``theta``
+before the search.
+
 The partition is used for what it certifies: the regions' active sets (bitmasks, sorted, so the
 firmware returns the region index by binary search) and the parameter box. The step count is
 bounded by ``max_steps``; the method is finite, so the bound only guards against cycling on
@@ -69,12 +76,16 @@ OUTSIDE, UNCERTIFIED = -1, -3
 class ActiveSetTables:
     """The QP data and region bitmasks the active-set point location needs.
 
-    ``z_u = Ku @ theta``, ``r = w + S @ theta``; ``M = G H^-1 G'`` and ``HiGt = H^-1 G'``.
-    Rows are the mp-QP's distinct ones: row ``k`` is the mp-QP's row ``row_index[k]``.
-    ``inv_norm[i] = 1 / sqrt(M_ii)`` scales violations to distances in the ``H`` metric; it is 0
-    for rows with no ``z`` (``parameter_row``), which are checked once, on ``r`` alone.
-    ``masks[k]`` (``n_words`` little-endian 32-bit words, sorted lexicographically from the
-    last word) is the active set of region ``mask_region[k]``. ``max_steps`` bounds the steps.
+    The search rows are the mp-QP's distinct rows with a ``z`` part, each scaled to unit length
+    in the ``H^-1`` metric (``diag(M) = 1``): row ``k`` is the mp-QP's row ``row_index[k]``.
+    Rows ``0 .. n_normals - 1`` are the normals ``(G, S)``; row ``n_normals + j`` is the
+    negation of normal ``j`` for ``j < n_pairs``. So the violation of row ``i`` is
+    ``g_i - w_i`` (or ``-g_j - w_i``) with ``g = G z - S theta``. ``z_u = Ku @ theta``;
+    ``M = G_r H^-1 G_r'`` and ``HiGt = H^-1 G_r'`` over all search rows ``G_r`` (see
+    :attr:`G_rows`). The rows acting on ``theta`` alone, ``param_w + param_S theta >= 0``
+    (unscaled), are checked once before the search. ``masks[k]`` (``n_words`` little-endian
+    32-bit words, sorted lexicographically from the last word) is the active set of region
+    ``mask_region[k]``. ``max_steps`` bounds the steps.
     """
 
     nu: int
@@ -83,12 +94,13 @@ class ActiveSetTables:
     Ku: np.ndarray
     G: np.ndarray
     S: np.ndarray
+    n_pairs: int
     w: np.ndarray
     row_index: np.ndarray
     M: np.ndarray
     HiGt: np.ndarray
-    inv_norm: np.ndarray
-    parameter_row: np.ndarray
+    param_S: np.ndarray
+    param_w: np.ndarray
     masks: np.ndarray
     mask_region: np.ndarray
     max_steps: int
@@ -98,8 +110,13 @@ class ActiveSetTables:
         return self.G.shape[1]
 
     @property
-    def nc(self) -> int:
+    def n_normals(self) -> int:
         return self.G.shape[0]
+
+    @property
+    def nc(self) -> int:
+        """Search rows: the normals and the negations."""
+        return self.w.shape[0]
 
     @property
     def nth(self) -> int:
@@ -112,6 +129,22 @@ class ActiveSetTables:
     @property
     def n_words(self) -> int:
         return self.masks.shape[1]
+
+    @property
+    def G_rows(self) -> np.ndarray:
+        """``G`` of every search row (the negations spelled out)."""
+        return np.vstack([self.G, -self.G[: self.n_pairs]])
+
+    @property
+    def S_rows(self) -> np.ndarray:
+        """``S`` of every search row (the negations spelled out)."""
+        return np.vstack([self.S, -self.S[: self.n_pairs]])
+
+    def violations(self, z: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """``G_r z - w - S_r theta`` of every search row, with ``s = S theta`` (the normals),
+        in the firmware's order of operations."""
+        g = self.G @ z - s
+        return np.concatenate([g, -g[: self.n_pairs]]) - self.w
 
 
 @dataclass(frozen=True)
@@ -144,29 +177,35 @@ def active_set_tables(mpqp: MPQP, partition: Partition, nu: int | None = None) -
     # the partition names: the region's active set is mapped onto the representatives.
     rows = np.column_stack([mpqp.G, mpqp.S, mpqp.w])
     norms = np.maximum(np.linalg.norm(rows, axis=1), 1e-300)
-    _, row_index, representative = np.unique(
+    _, first, representative = np.unique(
         np.round(rows / norms[:, None], _DUPLICATE_DECIMALS),
         axis=0,
         return_index=True,
         return_inverse=True,
     )
-    order = np.argsort(row_index)
-    row_index = row_index[order]  # kept rows, in their original order
-    position = np.empty(order.size, dtype=np.int64)
-    position[order] = np.arange(order.size)
-    representative = position[representative.ravel()]  # original row -> kept row
-    G, S, w = mpqp.G[row_index], mpqp.S[row_index], mpqp.w[row_index]
+    representative = first[representative.ravel()]  # original row -> the first of its twins
+    kept = np.sort(first)
     Hi = np.linalg.inv(mpqp.H)
-    HiGt = Hi @ G.T
-    M = G @ HiGt
+    size = np.einsum("ij,jk,ik->i", mpqp.G, Hi, mpqp.G)  # diag(G H^-1 G')
+    on_z = size > _PARAMETER_ROW_RTOL * max(float(size.max(initial=0.0)), 1e-300)
+    normals, negations = _pair_rows(mpqp, kept[on_z[kept]])
+    row_index = np.concatenate([normals, negations]).astype(np.int64)
+    position = np.full(nc, -1, dtype=np.int64)
+    position[row_index] = np.arange(row_index.size)
+    param = kept[~on_z[kept]]
+    # Unit rows in the H^-1 metric; a negation takes its normal's factor, so it stays exact.
+    scale = 1.0 / np.sqrt(size[normals])
+    scale = np.concatenate([scale, scale[: negations.size]])
+    G_rows = mpqp.G[row_index] * scale[:, None]
+    HiGt = Hi @ G_rows.T
+    M = G_rows @ HiGt
     M = 0.5 * (M + M.T)
-    diag = np.diag(M)
-    parameter_row = diag <= _PARAMETER_ROW_RTOL * max(float(diag.max(initial=0.0)), 1e-300)
-    inv_norm = np.where(parameter_row, 0.0, 1.0 / np.sqrt(np.where(parameter_row, 1.0, diag)))
+    S = mpqp.S[normals] * scale[: normals.size, None]
     n_words = max(1, -(-len(row_index) // _WORD))
+    # A row on theta alone carries no multiplier: it is not part of the search's active set.
     raw = np.array(
         [
-            _mask(representative[list(partition.active_set(i))], n_words)
+            _mask(_kept(position[representative[list(partition.active_set(i))]]), n_words)
             for i in range(partition.n_regions)
         ],
         dtype=np.uint64,
@@ -180,18 +219,44 @@ def active_set_tables(mpqp: MPQP, partition: Partition, nu: int | None = None) -
         theta_lb=partition.theta_lb,
         theta_ub=partition.theta_ub,
         Ku=-Hi @ mpqp.F,
-        G=G,
+        G=G_rows[: normals.size],
         S=S,
-        w=w,
+        n_pairs=negations.size,
+        w=mpqp.w[row_index] * scale,
         row_index=row_index,
         M=M,
         HiGt=HiGt,
-        inv_norm=inv_norm,
-        parameter_row=parameter_row,
+        param_S=mpqp.S[param],
+        param_w=mpqp.w[param],
         masks=masks,
         mask_region=order.astype(np.int64),
         max_steps=4 * (len(row_index) + nz),
     )
+
+
+def _pair_rows(mpqp: MPQP, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Order ``rows`` (mp-QP row numbers, increasing) as normals, then negations: rows exactly
+    the negation of a normal in ``(G, S)``. The normals with a negation come first, in the
+    order of their negations, so that negation ``j`` negates normal ``j``."""
+    GS = np.column_stack([mpqp.G, mpqp.S]) + 0.0  # + 0.0: -0.0 and 0.0 are one key
+    unpaired: dict[bytes, int] = {}  # normal's key -> the normal, while it has no negation
+    normals: list[int] = []
+    pairs: list[tuple[int, int]] = []
+    for i in rows:
+        partner = unpaired.pop((-GS[i] + 0.0).tobytes(), None)
+        if partner is not None:
+            pairs.append((partner, int(i)))
+            continue
+        unpaired.setdefault(GS[i].tobytes(), int(i))
+        normals.append(int(i))
+    paired = {n for n, _ in pairs}
+    ordered = [n for n, _ in pairs] + [n for n in normals if n not in paired]
+    return np.array(ordered, dtype=np.int64), np.array([i for _, i in pairs], dtype=np.int64)
+
+
+def _kept(rows: np.ndarray) -> np.ndarray:
+    """The search rows among ``rows`` (table positions; -1 marks a row on theta alone)."""
+    return rows[rows >= 0]
 
 
 def distance_eps(tables: ActiveSetTables, real: str) -> float:
@@ -202,7 +267,7 @@ def distance_eps(tables: ActiveSetTables, real: str) -> float:
     if real == "double":
         return 1e-8
     theta_abs = np.maximum(np.abs(tables.theta_lb), np.abs(tables.theta_ub))
-    size = (np.abs(tables.S) @ theta_abs + np.abs(tables.w)) * tables.inv_norm
+    size = np.abs(tables.S_rows) @ theta_abs + np.abs(tables.w)
     return round_up(8.0 * 2.0**-24 * (tables.nth + 1) * max(float(size.max(initial=0.0)), 1e-30))
 
 
@@ -227,9 +292,9 @@ def locate(
     """
     t = tables
     theta = np.asarray(theta, dtype=np.float64)
-    r = t.w + t.S @ theta
-    if np.any(r[t.parameter_row] < -eps):
+    if np.any(t.param_w + t.param_S @ theta < -eps):
         return Located(OUTSIDE, None, (), 0)
+    s = t.S @ theta
     z_u = t.Ku @ theta
     z = z_u.copy()
     active: list[int] = []
@@ -237,12 +302,11 @@ def locate(
     dep_rtol = DEPENDENCY_RTOL[real]
     steps = 0
     while True:
-        violation = t.G @ z - r
-        distance = violation * t.inv_norm
+        distance = t.violations(z, s)  # unit rows: the distance in the H metric
         distance[active] = 0.0
         # The farthest in the H metric; the lowest index among equals, as in C.
-        p = int(np.argmax(distance))
-        if distance[p] <= distance_eps:
+        p = int(np.argmax(distance)) if distance.size else 0
+        if distance.size == 0 or distance[p] <= distance_eps:
             break
         while True:
             steps += 1
@@ -251,11 +315,13 @@ def locate(
             ratios = _solve(t.M[np.ix_(active, active)], t.M[active, p])
             curvature = t.M[p, p] - t.M[p, active] @ ratios
             dependent = len(active) >= t.nz or curvature <= dep_rtol * t.M[p, p]
-            partial, k = np.inf, -1
+            # The first multiplier to reach zero, compared cross-multiplied as in C.
+            k = -1
             for q, rq in enumerate(ratios):
-                if rq > 0.0 and lam[q] / rq < partial:
-                    partial, k = lam[q] / rq, q
-            full = np.inf if dependent else (t.G[p] @ z - r[p]) / curvature
+                if rq > 0.0 and (k < 0 or lam[q] * ratios[k] < lam[k] * rq):
+                    k = q
+            partial = lam[k] / ratios[k] if k >= 0 else np.inf
+            full = np.inf if dependent else t.violations(z, s)[p] / curvature
             step = min(partial, full)
             if not np.isfinite(step):
                 return Located(OUTSIDE, None, _original(t, active), steps)
@@ -266,7 +332,7 @@ def locate(
                 active.append(p)
                 # Restart from the exact KKT point of the new set: steps reach 1e8 on nearly
                 # dependent constraints, and their round-off would decide the next ones.
-                lam = _multipliers(t, active, z_u, r)
+                lam = _solve(t.M[np.ix_(active, active)], t.violations(z_u, s)[active])
                 z = z_u - t.HiGt[:, active] @ lam
                 break
             del active[k]
@@ -274,8 +340,8 @@ def locate(
     # The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0
     # (lam and z are those of the last join's KKT system).
     if active:
-        tight = np.abs(t.G[active] @ z - r[active]) * t.inv_norm[active]
-        if np.any(tight > distance_eps) or np.any(lam < -distance_eps * t.inv_norm[active]):
+        tight = np.abs(t.violations(z, s)[active])
+        if np.any(tight > distance_eps) or np.any(lam < -distance_eps):
             return Located(UNCERTIFIED, None, _original(t, active), steps)
     return Located(_region_of(t, active), z, _original(t, active), steps)
 
@@ -286,13 +352,6 @@ def _solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.zeros(0)
     L = np.linalg.cholesky(M)
     return np.linalg.solve(L.T, np.linalg.solve(L, b))
-
-
-def _multipliers(
-    t: ActiveSetTables, active: list[int], z_u: np.ndarray, r: np.ndarray
-) -> np.ndarray:
-    """The multipliers of ``active`` at this parameter, from its KKT system."""
-    return _solve(t.M[np.ix_(active, active)], t.G[active] @ z_u - r[active])
 
 
 def _mask(rows: Iterable[int], n_words: int) -> np.ndarray:

@@ -229,7 +229,7 @@ def emit_c(
     )
     if fallback_gain is not None:
         num = _float_literal if real == "float" else _double_literal
-        context["fallback"] = [", ".join(num(v) for v in row) for row in fallback_gain]
+        context["fallback"] = [", ".join(num(v) for v in row) for row in fallback_gain.T]
         table_bytes += REALS[real] * fallback_gain.size
     texts = {
         f"{prefix}.h": _render("empc.h.j2", context),
@@ -282,8 +282,14 @@ def _active_set(partition: Partition, mpqp: MPQP | None, nu: int) -> ActiveSetTa
         tables = active_set_tables(mpqp, partition, nu)
     except ValueError as exc:
         raise CodegenError(str(exc)) from None
-    if tables.nc > 255:  # act[] holds uint8_t row numbers
-        raise CodegenError(f"the active-set search supports up to 255 rows, got {tables.nc}")
+    if tables.n_normals == 0:
+        raise CodegenError("the active-set search needs a constraint on z; use --search bst")
+    # act[] and as_S_cols hold uint8_t row and column numbers.
+    if tables.nc > 255 or tables.nth > 256:
+        raise CodegenError(
+            "the active-set search supports up to 255 rows and 256 parameters, got "
+            f"{tables.nc} and {tables.nth}"
+        )
     return tables
 
 
@@ -400,9 +406,15 @@ def _context(
         )
     if qp is not None:
         as_eps = distance_eps(qp, real)
+        s_cols = _columns(qp.S)
+        param_cols = _columns(qp.param_S)
         ctx.update(
             nz=qp.nz,
             nc=qp.nc,
+            n_normals=qp.n_normals,
+            n_s_cols=s_cols.size,
+            n_param_rows=qp.param_w.size,
+            n_param_cols=param_cols.size,
             n_words=qp.n_words,
             max_steps=qp.max_steps,
             steps_doc="a bound on the steps: 4 (NC + NZ)",
@@ -411,19 +423,31 @@ def _context(
             as_eps_doc=_as_eps_doc(real, as_eps),
             as_matrices=[  # (name, the C macro of the row length, rows)
                 ("Kut", "NZ", reals(qp.Ku.T)),
-                ("Gt", "NC", reals(qp.G.T)),
-                ("St", "NC", reals(qp.S.T)),
+                ("Gt", "N_NORMALS", reals(qp.G.T)),
+                ("St", "N_NORMALS", reals(qp.S[:, s_cols].T)),
                 ("M", "NC", reals(qp.M)),
                 ("Hi_G", "NZ", reals(qp.HiGt.T)),
             ],
             as_w=reals(qp.w)[0],
-            as_inv_norm=reals(qp.inv_norm)[0],
+            as_S_cols=", ".join(map(str, s_cols)),
             as_masks=[", ".join(f"{int(v)}u" for v in row) for row in qp.masks],
             as_mask_region=ints("region", qp.mask_region, qp.n_regions),
         )
-        nbytes += 4 * qp.masks.size
+        nbytes += 4 * qp.masks.size + s_cols.size
+        if qp.param_w.size:
+            ctx["as_matrices"].append(("param_S", "N_PARAM_COLS", reals(qp.param_S[:, param_cols])))
+            ctx["as_param_w"] = reals(qp.param_w)[0]
+            ctx["as_param_cols"] = ", ".join(map(str, param_cols))
+            nbytes += param_cols.size
     types.setdefault("law", _uint(tables.n_laws)[0])
     return ctx, nbytes
+
+
+def _columns(a: np.ndarray) -> np.ndarray:
+    """The columns of ``a`` that are not zero, or column 0 if none is (C99 has no empty
+    arrays; a zero column multiplies to 0)."""
+    cols = np.flatnonzero(np.any(a != 0, axis=0))
+    return cols if cols.size else np.zeros(1, dtype=np.int64)
 
 
 def _nonempty(a: np.ndarray) -> np.ndarray:
