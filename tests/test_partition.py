@@ -9,8 +9,15 @@ import pytest
 
 from tiltgen import examples
 from tiltgen.mpqp import MPQP, MPQPError
-from tiltgen.partition import Partition, load_partition, save_partition, verify
+from tiltgen.partition import (
+    Partition,
+    load_partition,
+    reverse_row_pairs,
+    save_partition,
+    verify,
+)
 from tiltgen.solver import solve
+from tiltgen.solver.adjacency import facet_adjacency
 
 
 @pytest.fixture(scope="module")
@@ -121,3 +128,107 @@ def _only_regions(part: Partition, keep: list[int]) -> Partition:
         adjacency_offsets=np.zeros(len(keep) + 1),
         interior_points=part.interior_points[keep],
     )
+
+
+def _boxes(lb: list[float], ub: list[float], boxes: list[tuple[list, list]]) -> Partition:
+    """A partition of axis-aligned boxes ``(lo, hi)`` in the box ``lb, ub`` (law z = 0), each with
+    its minimal rows (box faces included where they are faces of the parameter box)."""
+    nth = len(lb)
+    A, b, sizes = [], [], []
+    for lo, hi in boxes:
+        for j in range(nth):
+            A += [np.eye(nth)[j], -np.eye(nth)[j]]
+            b += [hi[j], -lo[j]]
+        sizes.append(2 * nth)
+    return Partition(
+        theta_lb=np.array(lb, float),
+        theta_ub=np.array(ub, float),
+        K=np.zeros((len(boxes), 1, nth)),
+        c=np.zeros((len(boxes), 1)),
+        A=np.array(A),
+        b=np.array(b, float),
+        row_offsets=np.concatenate([[0], np.cumsum(sizes)]),
+        active_sets=np.zeros(0),
+        active_set_offsets=np.zeros(len(boxes) + 1),
+        adjacency=np.zeros(0),
+        adjacency_offsets=np.zeros(len(boxes) + 1),
+        interior_points=np.array([0.5 * (np.array(lo) + np.array(hi)) for lo, hi in boxes]),
+    )
+
+
+def _adjacency(part: Partition, hints: np.ndarray | None = None) -> list[set[int]]:
+    flat, offsets = facet_adjacency(
+        part.A, part.b, part.row_offsets, part.theta_lb, part.theta_ub, hints=hints
+    )
+    out = [set(flat[offsets[i] : offsets[i + 1]].tolist()) for i in range(part.n_regions)]
+    for i, s in enumerate(out):  # symmetric, sorted, never a region with itself
+        assert i not in s and all(i in out[j] for j in s)
+        assert flat[offsets[i] : offsets[i + 1]].tolist() == sorted(s)
+    return out
+
+
+def test_adjacency_1d():
+    part = _boxes([-1.0], [2.0], [([-1.0], [0.0]), ([0.0], [0.5]), ([0.5], [2.0])])
+    assert _adjacency(part) == [{1}, {0, 2}, {1}]
+
+
+def test_adjacency_facet_shared_by_two_neighbours_2d():
+    # Region 0's facet theta1 = 0 is shared by regions 1 and 2 (a witness finds one of them);
+    # region 3, beyond theta1 = 0.5, meets both of those but not 0.
+    part = _boxes(
+        [-1.0, -1.0],
+        [1.0, 1.0],
+        [
+            ([-1.0, -1.0], [0.0, 1.0]),
+            ([0.0, -1.0], [0.5, 0.2]),
+            ([0.0, 0.2], [0.5, 1.0]),
+            ([0.5, -1.0], [1.0, 1.0]),
+        ],
+    )
+    assert _adjacency(part) == [{1, 2}, {0, 2, 3}, {0, 1, 3}, {1, 2}]
+
+
+def test_adjacency_corners_are_not_facets_2d():
+    # four quadrants: the diagonal ones share only the centre point
+    quads = [([-1.0, -1.0], [0.0, 0.0]), ([0.0, -1.0], [1.0, 0.0])]
+    quads += [([-1.0, 0.0], [0.0, 1.0]), ([0.0, 0.0], [1.0, 1.0])]
+    part = _boxes([-1.0, -1.0], [1.0, 1.0], quads)
+    assert _adjacency(part) == [{1, 2}, {0, 3}, {0, 3}, {1, 2}]
+
+
+@pytest.mark.parametrize("with_hints", [False, True])
+def test_adjacency_3d(with_hints):
+    # 0 = {x <= 0}: its facet x = 0 is shared by 1, 2 and 3; 1's facet y = 0 by 2 and 3 (which
+    # share z = 0). Beyond x = 0.5, 4 meets 1 and 5; 5 meets 2, 3 and 4. Region 1 and 5, 2 and
+    # 4, 3 and 4 meet along edges only.
+    part = _boxes(
+        [-1.0, -1.0, -1.0],
+        [1.0, 1.0, 1.0],
+        [
+            ([-1.0, -1.0, -1.0], [0.0, 1.0, 1.0]),
+            ([0.0, -1.0, -1.0], [0.5, 0.0, 1.0]),
+            ([0.0, 0.0, -1.0], [0.5, 1.0, 0.0]),
+            ([0.0, 0.0, 0.0], [0.5, 1.0, 1.0]),
+            ([0.5, -1.0, -1.0], [1.0, 0.0, 1.0]),
+            ([0.5, 0.0, -1.0], [1.0, 1.0, 1.0]),
+        ],
+    )
+    hints = None
+    if with_hints:  # a point of each facet, on its corner: a ridge, where no ball fits
+        hints = np.repeat(part.interior_points, np.diff(part.row_offsets), axis=0)
+        hints = np.where(part.A > 0, part.b[:, None] * part.A, hints)
+    expected = [{1, 2, 3}, {0, 2, 3, 4}, {0, 1, 3, 5}, {0, 1, 2, 5}, {1, 5}, {2, 3, 4}]
+    assert _adjacency(part, hints) == expected
+
+
+def test_reverse_row_pairs_finds_all():
+    rng = np.random.default_rng(3)
+    rows = rng.standard_normal((300, 4))
+    rows[100:150] = -rows[:50] + 1e-8 * rng.standard_normal((50, 4))  # partners
+    rows[150:160] = -rows[:10]  # a second partner for some
+    rows[160:170] = -rows[10:20] + 1e-4  # near misses
+    u, v = reverse_row_pairs(rows, 1e-6)
+    gap = np.linalg.norm(rows[:, None, :] + rows[None, :, :], axis=2)
+    expected = set(zip(*np.nonzero(gap <= 1e-6), strict=True))
+    assert set(zip(u.tolist(), v.tolist(), strict=True)) == expected
+    assert len(expected) == 2 * (50 + 10)  # both orders, near misses excluded

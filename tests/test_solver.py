@@ -12,7 +12,7 @@ import scipy.optimize
 from tiltgen import examples
 from tiltgen.mpqp import MPQP, MPQPError, solve_qp
 from tiltgen.partition import Partition, save_partition, verify
-from tiltgen.solver import solve, subproblems
+from tiltgen.solver import SolverSettings, solve, subproblems
 from tiltgen.solver.ldp import to_ldp
 
 
@@ -318,3 +318,107 @@ def test_daqp_false_empty_verdict_is_rechecked(monkeypatch):
     cand = sub.evaluate((), np.zeros(2))
     assert cand.status is subproblems.Status.REGION
     assert sub.n_fallback == 1
+
+
+def _brute_force_adjacency(part: Partition) -> list[set[int]]:
+    """Reference adjacency: for every pair of regions whose bounding boxes meet, and every row
+    ``k`` of the first, the largest ball within row ``k``'s hyperplane inside both closures (an
+    LP); rows of the second that are row ``k`` reversed (within 1e-6) are that hyperplane."""
+    nr, nth = part.n_regions, part.theta_lb.size
+    scale = np.append(
+        np.ones(nth), max(1.0, float(np.abs(np.r_[part.theta_lb, part.theta_ub]).max()))
+    )
+    free = [(None, None)] * nth
+    boxes = []
+    for i in range(nr):
+        A, b = part.region(i)
+        ends = [
+            scipy.optimize.linprog(s * e, A_ub=A, b_ub=b, bounds=free).x
+            for e in np.eye(nth)
+            for s in (1, -1)
+        ]
+        boxes.append((np.min(ends, axis=0), np.max(ends, axis=0)))
+    out: list[set[int]] = [set() for _ in range(nr)]
+    for i in range(nr):
+        Ai, bi = part.region(i)
+        for j in range(i + 1, nr):
+            if np.any(boxes[i][0] > boxes[j][1] + 1e-7) or np.any(boxes[j][0] > boxes[i][1] + 1e-7):
+                continue
+            Aj, bj = part.region(j)
+            for k in range(bi.size):
+                same = np.linalg.norm((np.c_[Aj, bj] + np.r_[Ai[k], bi[k]]) / scale, axis=1) <= 1e-6
+                if not same.any():
+                    continue
+                Aq = np.vstack([np.delete(Ai, k, axis=0), Aj[~same]])
+                bq = np.r_[np.delete(bi, k), bj[~same]]
+                within = np.sqrt(np.maximum(1.0 - (Aq @ Ai[k]) ** 2, 0.0))
+                res = scipy.optimize.linprog(
+                    np.r_[np.zeros(nth), -1.0], A_ub=np.c_[Aq, within], b_ub=bq,
+                    A_eq=np.r_[Ai[k], 0.0][None], b_eq=[bi[k]], bounds=[*free, (None, 1.0)],
+                )  # fmt: skip
+                if res.status == 0 and -res.fun > 1e-6:
+                    out[i].add(j)
+                    out[j].add(i)
+                    break
+    return out
+
+
+def _facets_with_several_neighbours(part: Partition) -> int:
+    """How many facets (region, row) are shared by more than one neighbour."""
+    nth = part.theta_lb.size
+    scale = np.append(
+        np.ones(nth), max(1.0, float(np.abs(np.r_[part.theta_lb, part.theta_ub]).max()))
+    )
+    count = 0
+    for i in range(part.n_regions):
+        for row in np.c_[part.region(i)[0], part.region(i)[1]]:
+            across = 0
+            for j in part.neighbours(i):
+                other = np.c_[part.region(j)[0], part.region(j)[1]]
+                across += bool(np.any(np.linalg.norm((other + row) / scale, axis=1) <= 1e-6))
+            count += across > 1
+    return count
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        examples.hand_2d,
+        examples.dual_degenerate,
+        lambda: examples.double_integrator(5),
+        lambda: examples.random_system(3, 1, 4, seed=1),
+        lambda: examples.near_parameter_rows(seed=3),
+    ],
+    ids=["hand_2d", "dual_degenerate", "double_integrator_N5", "random_3x1", "near_rows"],
+)
+def test_adjacency_is_exact(make):
+    """Adjacency = closures sharing an (nth-1)-dimensional piece of facet, against an LP per
+    pair of regions and facet; symmetric and sorted."""
+    part = solve(make(), progress=False)
+    got = [set(part.neighbours(i)) for i in range(part.n_regions)]
+    for i, s in enumerate(got):
+        assert i not in s and all(i in got[j] for j in s)
+        assert list(part.neighbours(i)) == sorted(s)
+    assert got == _brute_force_adjacency(part)
+    assert part.meta["seconds_adjacency"] >= 0.0
+
+
+def test_adjacency_facet_shared_by_several_neighbours():
+    """Regression: each facet witness records one region, so a facet shared by several regions
+    lost all but one, and a witness landing in a region that touches only along a ridge (30 of
+    368 inner facets of the double integrator with N = 10) lost the neighbour and added a wrong
+    one. Here two facets are shared by two regions each."""
+    part = solve(examples.random_system(3, 2, 2, seed=4, unstable=True), progress=False)
+    assert _facets_with_several_neighbours(part) >= 2
+    assert [set(part.neighbours(i)) for i in range(part.n_regions)] == _brute_force_adjacency(part)
+
+
+def test_adjacency_can_be_left_out():
+    """``SolverSettings(adjacency=False)``: same regions, no adjacency."""
+    p = examples.double_integrator(3)
+    full = solve(p, progress=False)
+    bare = solve(p, progress=False, settings=SolverSettings(adjacency=False))
+    for name in ("A", "b", "K", "c", "row_offsets", "interior_points"):
+        np.testing.assert_array_equal(getattr(bare, name), getattr(full, name))
+    assert bare.adjacency.size == 0 and not bare.adjacency_offsets.any()
+    assert full.adjacency.size > 0 and bare.meta["settings"]["adjacency"] is False

@@ -19,7 +19,14 @@ import numpy as np
 from tiltgen.artifacts import load_npz, save_npz
 from tiltgen.mpqp import MPQP, MPQPError, ReferenceQP
 
-__all__ = ["Partition", "VerifyReport", "load_partition", "save_partition", "verify"]
+__all__ = [
+    "Partition",
+    "VerifyReport",
+    "load_partition",
+    "reverse_row_pairs",
+    "save_partition",
+    "verify",
+]
 
 PARTITION_FILE = "partition.npz"
 _ARRAYS = (
@@ -44,7 +51,9 @@ class Partition:
 
     ``active_sets[active_set_offsets[i]:active_set_offsets[i+1]]`` are the constraint indices
     (sorted) active in region ``i``; ``adjacency[adjacency_offsets[i]:adjacency_offsets[i+1]]``
-    are the regions (sorted) met just across a non-box facet of region ``i`` (symmetric).
+    are the regions (sorted) whose closures share an ``(nth-1)``-dimensional piece of facet with
+    region ``i``'s (symmetric; see :func:`tiltgen.solver.adjacency.facet_adjacency`; empty when
+    the solver was told not to compute it, ``meta["settings"]["adjacency"]``).
     ``interior_points[i]`` lies inside region ``i`` with a positive margin.
     """
 
@@ -145,6 +154,38 @@ def contains_matrix(
         counts[empty] = 0
         out[:, j : j + chunk] = counts == 0
     return out
+
+
+def reverse_row_pairs(rows: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """All index pairs ``(u, v)`` with ``|rows[u] + rows[v]| <= tol`` (Euclidean), both orders.
+
+    Rows are sorted along one fixed direction ``w`` (unit): ``|rows[u] + rows[v]| <= tol``
+    implies ``|rows[u] @ w + rows[v] @ w| <= tol``, so the partners of ``u`` lie in one window of
+    the sorted projections. A second direction discards most of the window, and only the rest
+    is compared in full.
+    """
+    n = rows.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    w = np.random.default_rng(12345).standard_normal((rows.shape[1], 2))
+    w /= np.linalg.norm(w, axis=0)
+    proj = rows @ w
+    order = np.argsort(proj[:, 0], kind="stable")
+    sorted_proj = proj[order, 0]
+    lo = np.searchsorted(sorted_proj, -proj[:, 0] - tol, side="left")
+    hi = np.searchsorted(sorted_proj, -proj[:, 0] + tol, side="right")
+    counts = np.maximum(hi - lo, 0)
+    u = np.repeat(np.arange(n), counts)
+    within = np.arange(u.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    v = order[np.repeat(lo, counts) + within]
+    near = np.abs(proj[u, 1] + proj[v, 1]) <= tol
+    u, v = u[near], v[near]
+    close = np.zeros(u.size, dtype=bool)
+    step = 1 << 16
+    for k in range(0, u.size, step):
+        gap = rows[u[k : k + step]] + rows[v[k : k + step]]
+        close[k : k + step] = np.einsum("ij,ij->i", gap, gap) <= tol * tol
+    return u[close], v[close]
 
 
 def save_partition(partition: Partition, directory: str | Path) -> Path:

@@ -31,9 +31,8 @@ from dataclasses import dataclass
 import daqp
 import numpy as np
 import scipy.optimize
-import scipy.spatial
 
-from tiltgen.partition import Partition
+from tiltgen.partition import Partition, reverse_row_pairs
 
 __all__ = [
     "CompactPartition",
@@ -625,16 +624,17 @@ def _boundary_rows(partition: Partition, keep: np.ndarray) -> tuple[np.ndarray, 
     The union of the regions is the feasible parameter set, which is convex: a hyperplane that
     carries a facet of it has the whole set on one side, so no region can have that facet facing
     the other way, while an inner facet is the reverse of its neighbour's. A (non-box) row is
-    therefore outer if and only if no region has its reverse (nearest-neighbour match within
-    ``_MATCH_TOL``). Returns ``outer`` = ``[a | b]`` rows, ``outer[0] = [0 | -1]`` being never
-    satisfied, and ``row_outer`` (per kept row: its index in ``outer``, 0 for inner rows).
+    therefore outer if and only if no region has its reverse (within ``_MATCH_TOL``, see
+    :func:`~tiltgen.partition.reverse_row_pairs`). Returns ``outer`` = ``[a | b]`` rows,
+    ``outer[0] = [0 | -1]`` being never satisfied, and ``row_outer`` (per kept row: its index
+    in ``outer``, 0 for inner rows).
     """
     nth = partition.theta_lb.shape[0]
     scale = max(1.0, float(np.max(np.abs(np.r_[partition.theta_lb, partition.theta_ub]))))
     unit = np.append(np.ones(nth), scale)
     rows = np.hstack([partition.A, partition.b[:, None]])[keep] / unit
-    gap, _ = scipy.spatial.cKDTree(rows).query(-rows) if len(rows) else (np.zeros(0), None)
-    outer = gap > _MATCH_TOL
+    outer = np.ones(len(rows), dtype=bool)
+    outer[reverse_row_pairs(rows, _MATCH_TOL)[0]] = False
     key = np.round(rows[outer], _HYPERPLANE_DECIMALS)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     row_outer = np.zeros(len(rows), dtype=np.int64)

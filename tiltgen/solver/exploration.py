@@ -14,7 +14,11 @@ their subsets one exchange deep are explored; degenerate ties are broken lexicog
 Completeness is checked, not assumed: every witness must end up inside a region unless the QP
 is infeasible there, and so must a fixed number of seeded random parameters; points that are
 not covered seed further exploration (repair rounds), and what stays uncovered is reported in
-the partition's ``meta``.
+the partition's ``meta``. A sample outside every region that a witness beyond the feasible set
+shows infeasible needs no QP (:meth:`_Explorer.infeasible_beyond`).
+
+The adjacency of the output is exact (:mod:`.adjacency`): regions sharing a piece of facet,
+whatever the witnesses found.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from tqdm import tqdm
 
 from tiltgen.mpqp import MPQP, MPQPError
 from tiltgen.partition import Partition, contains_matrix
+from tiltgen.solver.adjacency import facet_adjacency
 from tiltgen.solver.ldp import LDPForm, to_ldp
 from tiltgen.solver.subproblems import DUAL, INF, PRIMAL, Candidate, Status, Subproblems, Tolerances
 
@@ -37,6 +42,8 @@ from tiltgen.solver.subproblems import DUAL, INF, PRIMAL, Candidate, Status, Sub
 _CONTAINMENT_ROWS = 5000
 # Matrix products up to this many multiply-adds run on one thread in OpenBLAS.
 _BLAS_SERIAL_FLOPS = 1 << 18
+# From this many points on, containment is tested region by region (see first_region).
+_REGION_BY_REGION = 64
 
 
 @dataclass(frozen=True)
@@ -48,9 +55,12 @@ class SolverSettings:
     repair_rounds: int = 4  # rounds of re-seeding from uncovered points
     max_regions: int = 2_000_000
     seed: int = 0
+    # Exact adjacency in Partition.adjacency (see .adjacency); off leaves it empty. It adds a few
+    # per cent to small problems' solves, about a fifth to the 3-mass and tiltrotor mp-QPs.
+    adjacency: bool = True
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)
 class _Region:
     active: tuple[int, ...]  # LDP rows
     A: np.ndarray  # facets in t
@@ -59,7 +69,7 @@ class _Region:
     center: np.ndarray
 
 
-@dataclass
+@dataclass(slots=True)
 class _Probe:
     """A witness point beyond a facet of region ``source``.
 
@@ -70,6 +80,8 @@ class _Probe:
     source: int
     point: np.ndarray
     near: tuple[int, ...]
+    facet: int = -1  # the facet's row in the source region
+    on: np.ndarray | None = None  # the point the witness was taken from (on the facet)
     solved: bool = False
     found_in: int = -1  # region containing the point
 
@@ -87,6 +99,11 @@ class _Explorer:
         # Regions whose active set is the key plus one constraint: (that constraint, region).
         self.by_subset: dict[tuple[int, ...], list[tuple[int, int]]] = {}
         self.probes: list[_Probe] = []
+        # Witnesses where the QP is infeasible, and the cuts made of them (infeasible_beyond).
+        self.infeasible_probes: list[_Probe] = []
+        self.n_cut_probes = 0
+        nf = ldp.nf
+        self.cuts = (np.zeros((0, nf)), np.zeros(0), np.zeros((0, nf)), np.zeros(0), np.zeros(0))
         self.status_counts = {s.value: 0 for s in Status}
         self.bar = bar
         # Regions thinner than ``lowdim`` are dropped, which leaves slivers of that width between
@@ -131,24 +148,26 @@ class _Explorer:
                     self.push(tuple(x for x in active if x != j), hint)
 
     def _add_region(self, cand: Candidate) -> None:
-        rows, witnesses, center = self.sub.facets(cand)
+        rows, witnesses, on, center = self.sub.facets(cand)
         index = len(self.regions)
         self.regions.append(_Region(cand.active, cand.A[rows], cand.b[rows], cand.law, center))
         self.by_active[cand.active] = index
-        for k, i in enumerate(cand.active):
-            subset = cand.active[:k] + cand.active[k + 1 :]
+        active = cand.active
+        for k, i in enumerate(active):
+            subset = active[:k] + active[k + 1 :]
             self.by_subset.setdefault(subset, []).append((i, index))
         # Beyond each facet the set differing by the facet's constraint; the witness is checked
         # against it later, and only where it is not inside that region is the QP solved there.
-        for r, witness in zip(rows, witnesses, strict=True):
-            kind, i = cand.kinds[r], int(cand.index[r])
+        kinds, indices = cand.kinds[rows].tolist(), cand.index[rows].tolist()
+        for facet, (kind, i) in enumerate(zip(kinds, indices, strict=True)):
             if kind == PRIMAL:
-                neighbour = tuple(sorted((*cand.active, i)))
+                neighbour = tuple(sorted((*active, i)))
             elif kind == DUAL:
-                neighbour = tuple(x for x in cand.active if x != i)
+                neighbour = tuple(x for x in active if x != i)
             else:
                 continue
-            self.probes.append(_Probe(index, witness, neighbour))
+            witness = witnesses[facet]
+            self.probes.append(_Probe(index, witness, neighbour, facet=facet, on=on[facet]))
             self.push(neighbour, witness)
         self.bar.update(1)
         if index % 64 == 0:
@@ -172,9 +191,26 @@ class _Explorer:
         )
 
     def first_region(self, points: np.ndarray) -> np.ndarray:
-        """Per point (rows), the lowest-index region containing it, or -1."""
+        """Per point (rows), the lowest-index region containing it, or -1.
+
+        Many points are tested region by region in order, each point dropped once found (fewer
+        products than all rows times all points); a few against all regions' rows at once.
+        """
         if points.shape[0] == 0:
             return np.zeros(0, dtype=np.intp)
+        if points.shape[0] >= _REGION_BY_REGION:
+            out = np.full(points.shape[0], -1, dtype=np.intp)
+            rest = np.arange(points.shape[0])
+            PT = points.T.copy()
+            for j, region in enumerate(self.regions):
+                inside = (region.A @ PT - region.b[:, None] <= self.cover_tol).all(axis=0)
+                if inside.any():
+                    out[rest[inside]] = j
+                    outside = ~inside
+                    rest, PT = rest[outside], PT[:, outside]
+                    if not rest.size:
+                        break
+            return out
         A, b, offsets = self.stacked()
         # Points in chunks that keep each product below OpenBLAS's threading threshold: on a
         # loaded machine a threaded product leaves a worker spinning for ~10 ms.
@@ -227,6 +263,7 @@ class _Explorer:
             if probe.found_in < 0 and not probe.solved:
                 active = self.sub.active_set_at(probe.point)
                 if active is None:
+                    self.infeasible_probes.append(probe)
                     continue
                 probe.near, probe.solved = active, True
                 if self.push(active, probe.point):
@@ -252,6 +289,9 @@ class _Explorer:
         """
         n_rows = sum(r.b.size for r in self.regions)
         if n_rows <= _CONTAINMENT_ROWS:
+            # Points shown infeasible by a witness beyond the feasible set are in no region
+            # either (they are ~1e-5 or more outside it, see infeasible_beyond).
+            points = points[~self.infeasible_beyond(points)]
             rest = points[self.first_region(points) < 0]
             feasible = [self.sub.active_set_at(t) is not None for t in rest]
             return rest[np.asarray(feasible, dtype=bool)]
@@ -260,6 +300,72 @@ class _Explorer:
         near = [self.locate(points[i], actives[i]) >= 0 for i in feasible]
         rest = points[[i for i, hit in zip(feasible, near, strict=True) if not hit]]
         return rest[self.first_region(rest) < 0]
+
+    def infeasible_beyond(self, points: np.ndarray) -> np.ndarray:
+        """Per point (rows), whether it is shown infeasible by a witness where the QP is.
+
+        Such a witness ``w = p + s a`` lies beyond the facet ``a't = beta`` of a region ``R``
+        (``a`` unit, ``p`` on the facet) and outside the feasible set ``F``, which is convex and
+        contains ``R``. So the segment from ``p`` to ``w`` leaves ``F`` at some
+        ``q = p + s' a``, ``s' <= s``, where ``F`` has a supporting hyperplane ``g't <= g'q``
+        (``g`` unit). ``R``'s facet contains the ball of radius ``rho`` about ``p`` in its
+        hyperplane, so ``g = alpha a + h`` with ``h`` orthogonal to ``a`` and
+        ``rho |h| <= alpha s'`` (then ``alpha > 0``). For any ``t``,
+        ``g'(t - q) >= alpha (a'(t - p) - s' - (s' / rho) |t - p|)``, so ``t`` is outside ``F``
+        when ``a't - beta > s (1 + |t - p| / rho)``; twice that plus 1e-9 is required, against
+        round-off. This is as sound as the QP verdict at ``w`` it rests on, and it saves the QPs
+        that would show most random samples beyond the feasible set infeasible.
+        """
+        out = np.zeros(points.shape[0], dtype=bool)
+        self._update_cuts()
+        a, beta, p, s, rho = self.cuts
+        if not beta.size or not points.shape[0]:
+            return out
+        margin = a @ points.T - beta[:, None]  # (cuts, points)
+        candidates = (margin > 0.0).any(axis=0).nonzero()[0]
+        if not candidates.size:
+            return out
+        P = points[candidates]
+        dist = np.sqrt(((P[None, :, :] - p[:, None, :]) ** 2).sum(axis=2))
+        need = 2.0 * s[:, None] * (1.0 + dist / rho[:, None]) + 1e-9
+        out[candidates] = (margin[:, candidates] > need).any(axis=0)
+        return out
+
+    def _update_cuts(self) -> None:
+        """Turn the witnesses found infeasible since the last call into the cuts of
+        :meth:`infeasible_beyond`: ``(a, beta, p, s, rho)`` as arrays, one row per cut."""
+        new = self.infeasible_probes[self.n_cut_probes :]
+        self.n_cut_probes = len(self.infeasible_probes)
+        rows = []
+        for probe in new:
+            region = self.regions[probe.source]
+            a, beta = region.A[probe.facet], region.b[probe.facet]
+            p = probe.on - (a @ probe.on - beta) * a  # onto the facet's hyperplane
+            s = float(a @ probe.point - beta)
+            # The witness must lie on the normal through p (not clipped to the box).
+            if not (s > 0.0 and np.abs(probe.point - p - s * a).max() <= 1e-12):
+                continue
+            others = np.ones(region.b.size, dtype=bool)
+            others[probe.facet] = False
+            A, b = region.A[others], region.b[others]
+            slack = b - A @ p
+            across = np.sqrt(np.maximum(1.0 - (A @ a) ** 2, 0.0))  # |a_i projected on the facet|
+            if slack.min(initial=np.inf) <= 0.0:
+                continue
+            with np.errstate(divide="ignore"):
+                rho = float(np.min(np.where(across > 1e-9, slack / across, np.inf)))
+            if np.isfinite(rho) and rho > 0.0:
+                rows.append((a, beta, p, s, rho))
+        if rows:
+            a, beta, p, s, rho = zip(*rows, strict=True)
+            old = self.cuts
+            self.cuts = (
+                np.vstack([old[0], *a]),
+                np.concatenate([old[1], beta]),
+                np.vstack([old[2], *p]),
+                np.concatenate([old[3], s]),
+                np.concatenate([old[4], rho]),
+            )
 
     def repair(self, probes: list[_Probe], points: np.ndarray, rng: np.random.Generator) -> bool:
         """Seed exploration around uncovered points: QPs at nearby points, all +-1 sets of the
@@ -287,9 +393,11 @@ def solve(
     Returns a :class:`~tiltgen.partition.Partition` whose regions are full-dimensional, in
     minimal H-representation, cover the feasible parameters and do not overlap; lower-
     dimensional regions are dropped. The regions come in a deterministic order (breadth-first
-    from the active set at the box centre). ``progress=None`` shows a progress bar only when
-    stderr is a terminal. Raises :class:`~tiltgen.mpqp.MPQPError` if the QP is infeasible for
-    every parameter in the box.
+    from the active set at the box centre), with exact adjacency. ``progress=None`` shows a
+    progress bar only when stderr is a terminal. Raises :class:`~tiltgen.mpqp.MPQPError` if the
+    QP is infeasible for every parameter in the box. ``meta["seconds_total"]`` covers the
+    whole solve: exploration, coverage checks, assembly and the adjacency
+    (``meta["seconds_adjacency"]``).
     """
     settings = settings or SolverSettings()
     if progress is None:
@@ -376,34 +484,76 @@ def _start_point(ldp: LDPForm, sub: Subproblems) -> np.ndarray:
 
 
 def _assemble(ex: _Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
-    """The partition in the original parameters, with symmetric adjacency from the witnesses."""
+    """The partition in the original parameters, with its exact adjacency.
+
+    The regions' rows and laws are mapped to ``theta`` all at once (as
+    :meth:`~tiltgen.solver.ldp.LDPForm.halfspaces_to_theta` and ``law_to_theta`` do region by
+    region), except for the matrix-vector products, which stay one per region: their round-off
+    depends on the matrix's shape, and the output does not change with this batching.
+    """
+    t_start = time.perf_counter()
     nr = len(ex.regions)
-    neighbours: list[set[int]] = [set() for _ in range(nr)]
-    for probe in ex.probes:
-        if probe.found_in >= 0 and probe.found_in != probe.source:
-            neighbours[probe.source].add(probe.found_in)
-            neighbours[probe.found_in].add(probe.source)
-    A_blocks, b_blocks, K, c, actives = [], [], [], [], []
-    for r in ex.regions:
-        A_th, b_th = ldp.halfspaces_to_theta(r.A, r.b)
-        A_blocks.append(A_th)
-        b_blocks.append(b_th)
-        Kr, cr = ldp.law_to_theta(r.law)
-        K.append(Kr)
-        c.append(cr)
-        actives.append(np.sort(ldp.rows[list(r.active)]))
+    nth, nz = mpqp.nth, mpqp.nz
+    free = ldp.free
+    s, center = ldp.scale[free], ldp.center[free]
+    sizes = [r.b.size for r in ex.regions]
+    row_offsets = _offsets(sizes)
+    if nr:
+        A_t = np.vstack([r.A for r in ex.regions]) / s
+        bounds = zip(ex.regions, row_offsets[:-1], row_offsets[1:], strict=True)
+        b_t = np.concatenate([r.b + A_t[lo:hi] @ center for r, lo, hi in bounds])
+        full = np.zeros((A_t.shape[0], nth))
+        full[:, free] = A_t
+        norms = np.sqrt(np.add.reduce(full * full, axis=1))  # np.linalg.norm(full, axis=1)
+        A, b = full / norms[:, None], b_t / norms
+        laws = np.array([r.law for r in ex.regions])  # (nr, nz, nf + 1)
+        K_free = laws[:, :, :-1] / s
+        K = np.zeros((nr, nz, nth))
+        K[:, :, free] = K_free
+        c = np.array([law[:, -1] - Kf @ center for law, Kf in zip(laws, K_free, strict=True)])
+        rows = ldp.rows[np.concatenate([r.active for r in ex.regions]).astype(np.intp)]
+        actives = rows.astype(np.int64)
+    else:
+        A, b = np.zeros((0, nth)), np.zeros(0)
+        K, c = np.zeros((0, nz, nth)), np.zeros((0, nz))
+        actives = np.zeros(0, np.int64)
+    # Adjacency: the facets of constraints (primal and dual rows) may be shared, each with any
+    # number of regions; the points the facet witnesses were taken from certify most pairs.
+    t0 = time.perf_counter()
+    adjacency, adjacency_offsets = np.zeros(0, dtype=np.int64), np.zeros(nr + 1, dtype=np.int64)
+    if ex.settings.adjacency and nr:
+        probes = ex.probes + ex.infeasible_probes
+        shared = np.array([row_offsets[p.source] + p.facet for p in probes], dtype=np.intp)
+        candidates = np.zeros(b.size, dtype=bool)
+        candidates[shared] = True
+        hints = np.full((b.size, nth), np.nan)
+        if probes:
+            hints[shared] = ldp.theta(np.array([p.on for p in probes]))
+        adjacency, adjacency_offsets = facet_adjacency(
+            A,
+            b,
+            row_offsets,
+            mpqp.theta_lb,
+            mpqp.theta_ub,
+            candidates=candidates,
+            hints=hints,
+            laws=(K, c.reshape(nr, nz)),
+        )
+    meta["seconds_adjacency"] = time.perf_counter() - t0
+    meta["seconds_total"] += time.perf_counter() - t_start
     return Partition(
         theta_lb=mpqp.theta_lb,
         theta_ub=mpqp.theta_ub,
-        K=np.array(K).reshape(nr, mpqp.nz, mpqp.nth),
-        c=np.array(c).reshape(nr, mpqp.nz),
-        A=np.vstack(A_blocks) if nr else np.zeros((0, mpqp.nth)),
-        b=np.concatenate(b_blocks) if nr else np.zeros(0),
-        row_offsets=_offsets([blk.size for blk in b_blocks]),
-        active_sets=np.concatenate(actives).astype(np.int64) if nr else np.zeros(0, np.int64),
-        active_set_offsets=_offsets([a.size for a in actives]),
-        adjacency=np.array([j for s in neighbours for j in sorted(s)], dtype=np.int64),
-        adjacency_offsets=_offsets([len(s) for s in neighbours]),
+        K=K,
+        c=c.reshape(nr, nz),
+        A=A,
+        b=b,
+        row_offsets=row_offsets,
+        # LDP rows are in increasing constraint order and active sets sorted: no sort needed.
+        active_sets=actives,
+        active_set_offsets=_offsets([len(r.active) for r in ex.regions]),
+        adjacency=adjacency,
+        adjacency_offsets=adjacency_offsets,
         interior_points=ldp.theta(np.array([r.center for r in ex.regions]).reshape(nr, ldp.nf)),
         meta=meta,
     )

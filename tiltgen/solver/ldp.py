@@ -97,10 +97,10 @@ def to_ldp(mpqp: MPQP) -> LDPForm:
     free = mpqp.theta_ub > mpqp.theta_lb
     center = np.where(free, 0.5 * (mpqp.theta_lb + mpqp.theta_ub), mpqp.theta_lb)
     scale = np.where(free, 0.5 * (mpqp.theta_ub - mpqp.theta_lb), 0.0)
-    HF = scipy.linalg.cho_solve((L, True), mpqp.F)
+    HF = scipy.linalg.cho_solve((L, True), mpqp.F, check_finite=False)
     # z = L^-T u - H^-1 F theta turns the cost into 1/2 |u|^2 and the constraints into
     # M u <= w + (S + G H^-1 F) theta.
-    M = scipy.linalg.solve_triangular(L, mpqp.G.T, lower=True).T
+    M = scipy.linalg.solve_triangular(L, mpqp.G.T, lower=True, check_finite=False).T
     D = mpqp.S + mpqp.G @ HF
     E = np.hstack([D[:, free] * scale[free], (mpqp.w + D @ center)[:, None]])
     norms = np.linalg.norm(M, axis=1)
@@ -108,7 +108,7 @@ def to_ldp(mpqp: MPQP) -> LDPForm:
     M = M[involve] / norms[involve, None]
     Eldp = E[involve] / norms[involve, None]
     param_A, param_b = _parameter_rows(-E[~involve, :-1], E[~involve, -1])
-    LM = scipy.linalg.solve_triangular(L.T, M.T, lower=False)
+    LM = scipy.linalg.solve_triangular(L.T, M.T, lower=False, check_finite=False)
     K0 = -np.hstack([HF[:, free] * scale[free], (HF @ center)[:, None]])
     return LDPForm(
         M=M,

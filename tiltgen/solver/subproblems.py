@@ -28,6 +28,12 @@ from tiltgen.mpqp import ReferenceQP
 from tiltgen.solver.ldp import LDPForm
 
 INF = 1e30
+# A row whose dual bound (see _box_dual_bound) stays this far below its right-hand side is
+# redundant without an LDP. It is far above DAQP's tolerances, so that the LDP, whose margin
+# and tolerances are 1e-9 and below, would have found the row redundant too.
+_REDUNDANT_GAP = 1e-6
+_BOUND_WORK = 20_000  # at most this many entries in the dual-bound arrays of one region
+_BOUND_MIN_ROWS = 6  # rows left for LDPs from which the dual bound is tried
 _DAQP_OK = (1, 2)  # optimal, soft optimal
 _DAQP_INFEASIBLE = -1
 
@@ -85,6 +91,7 @@ class Candidate:
     t0: np.ndarray | None = None
     weak_add: tuple[int, ...] = ()
     weak_drop: tuple[int, ...] = ()
+    l1: np.ndarray | None = None  # per row of A, |a|_1: the largest a't over the box
 
 
 class Subproblems:
@@ -106,6 +113,18 @@ class Subproblems:
         self.qp_lower = np.full(ldp.m, -INF)
         self.qp_sense = np.zeros(ldp.m, dtype=np.int32)
         self.scale = max(1.0, float(np.abs(ldp.E).max(initial=0.0)))
+        # Per-candidate constants: the fixed rows' l1 norms (the box bound of a row is its l1
+        # norm), whether a fixed row already fails the cheap rejection, the mask of all LDP rows,
+        # the rows of the empty set and the row kinds per active-set size.
+        self.fixed_l1 = np.abs(self.fixed_A).sum(axis=1)
+        self.fixed_reject = bool(np.any(self.fixed_l1 < tol.lowdim - self.fixed_b))
+        self.n_box = 2 * nf
+        self.all_rows = np.ones(ldp.m, dtype=bool)
+        self.arange_m = np.arange(ldp.m)
+        self.empty_rows = -ldp.E
+        self.no_T = np.zeros((0, ldp.E.shape[1]))
+        self._kinds: dict[int, np.ndarray] = {}
+        self._lowers: dict[int, np.ndarray] = {}
         # Statistics: feasibility/facet problems solved, and DAQP failures that fell back to an
         # LP (feasibility) or to the reference QP solver (active set at a parameter).
         self.n_ldp = 0
@@ -119,72 +138,149 @@ class Subproblems:
 
         ``hint`` is a parameter near which the region is expected; the interior point returned
         is the point of the region shrunk by ``lowdim`` closest to it.
+
+        This runs once per candidate: written for few numpy calls (a small problem spends most
+        of its time here and in :meth:`facets`), with the arithmetic of every value that ends up
+        in a region kept as is (matrix products of the same shapes).
         """
         ldp, tol = self.ldp, self.tol
         k = len(active)
         if k > ldp.nz:
             return Candidate(active, Status.LICQ_BROKEN)
-        act = np.asarray(active, dtype=np.intp)
-        chol = np.zeros((0, 0))
+        act = np.array(active, dtype=np.intp)
+        chol = self.no_T
         if k:
-            MMA = ldp.MM[np.ix_(act, act)]
+            MMA = ldp.MM[act[:, None], act]
             # Cholesky pivots can stay large on a numerically singular M_A M_A', so test the
-            # smallest singular value of M_A (unit rows) itself.
-            if np.linalg.eigvalsh(MMA)[0] < tol.licq**2:
+            # smallest singular value of M_A (unit rows) itself; one row has MMA = [[1]].
+            if k > 1 and lapack.dsyevd(MMA, compute_v=0)[0][0] < tol.licq**2:
                 return Candidate(active, Status.LICQ_BROKEN)
             chol = np.linalg.cholesky(MMA)
             T = _cho_solve(chol, ldp.E[act])
             R = ldp.MM[:, act] @ T - ldp.E  # primal residual M_i u - E_i, zero on A
+            inactive = self.all_rows.copy()
+            inactive[act] = False
+            inact = inactive.nonzero()[0]
+            rows = np.concatenate((R[inact], T))
         else:
-            T = np.zeros((0, ldp.E.shape[1]))
-            R = -ldp.E
-        inactive = np.ones(ldp.m, dtype=bool)
-        inactive[act] = False
-        rows = np.vstack([R[inactive], T])
+            T, inact, rows = self.no_T, self.arange_m, self.empty_rows
         A_raw, b_raw = rows[:, :-1], -rows[:, -1]
-        kinds_raw = np.concatenate([np.full(ldp.m - k, PRIMAL), np.full(k, DUAL)])
-        index_raw = np.concatenate([np.flatnonzero(inactive), act])
-
-        norms = np.linalg.norm(A_raw, axis=1)
+        # np.linalg.norm(A_raw, axis=1), without its wrapper
+        norms = np.sqrt(np.add.reduce(A_raw * A_raw, axis=1))
         zero_tol = tol.zero * self.scale
         vanish = norms <= zero_tol
-        if np.any(b_raw[vanish] < -zero_tol):
-            return Candidate(active, Status.EMPTY)
-        keep = ~vanish
-        A = np.vstack([A_raw[keep] / norms[keep, None], self.fixed_A])
-        b = np.concatenate([b_raw[keep] / norms[keep], self.fixed_b])
+        if vanish.any():
+            return self._evaluate_vanishing(
+                active, hint, act, chol, T, inact, A_raw, b_raw, norms, vanish
+            )
+        A = np.concatenate((A_raw / norms[:, None], self.fixed_A))
+        b = np.concatenate((b_raw / norms, self.fixed_b))
         # Cheap rejection before the LDP: a row that no point of the box satisfies with margin.
-        if np.any(np.abs(A).sum(axis=1) < tol.lowdim - b):
+        l1 = np.abs(A[: ldp.m]).sum(axis=1)
+        if self.fixed_reject or (l1 < tol.lowdim - b[: ldp.m]).any():
             return Candidate(active, Status.EMPTY)
         t0 = self._interior_point(A, b, hint)
         if t0 is None:
             return Candidate(active, Status.EMPTY)
-
-        weak = np.flatnonzero(vanish & (np.abs(b_raw) <= zero_tol))
-        if weak.size:
-            wrong = [
-                i
-                for i in weak
-                if not _lex_positive(self._eps_coefficients(kinds_raw[i], index_raw[i], act, chol))
-            ]
-            if wrong:
-                return Candidate(
-                    active,
-                    Status.LEX_REJECTED,
-                    weak_add=tuple(int(index_raw[i]) for i in wrong if kinds_raw[i] == PRIMAL),
-                    weak_drop=tuple(int(index_raw[i]) for i in wrong if kinds_raw[i] == DUAL),
-                )
         law = ldp.LM[:, act] @ T + ldp.K0
         return Candidate(
             active,
             Status.REGION,
             A=A,
             b=b,
-            kinds=np.concatenate([kinds_raw[keep], self.fixed_kinds]),
-            index=np.concatenate([index_raw[keep], self.fixed_index]),
+            kinds=self._row_kinds(k),
+            index=np.concatenate((inact, act, self.fixed_index)),
             law=law,
             t0=t0,
+            l1=np.concatenate((l1, self.fixed_l1)),
         )
+
+    def _evaluate_vanishing(
+        self,
+        active: tuple[int, ...],
+        hint: np.ndarray,
+        act: np.ndarray,
+        chol: np.ndarray,
+        T: np.ndarray,
+        inact: np.ndarray,
+        A_raw: np.ndarray,
+        b_raw: np.ndarray,
+        norms: np.ndarray,
+        vanish: np.ndarray,
+    ) -> Candidate:
+        """:meth:`evaluate` for a set with rows that vanish identically (the opposite bound of an
+        active constraint, parallel or duplicated rows): they are dropped, an infeasible one
+        empties the set, and a zero one decides lexicographic optimality."""
+        ldp, tol = self.ldp, self.tol
+        k = act.size
+        zero_tol = tol.zero * self.scale
+        b_vanish = b_raw[vanish]
+        if (b_vanish < -zero_tol).any():
+            return Candidate(active, Status.EMPTY)
+        kept = (~vanish).nonzero()[0]
+        n_kept = kept.size
+        kept_norms = norms[kept]
+        A = np.concatenate((A_raw[kept] / kept_norms[:, None], self.fixed_A))
+        b = np.concatenate((b_raw[kept] / kept_norms, self.fixed_b))
+        l1 = np.abs(A[:n_kept]).sum(axis=1)
+        if self.fixed_reject or (l1 < tol.lowdim - b[:n_kept]).any():
+            return Candidate(active, Status.EMPTY)
+        t0 = self._interior_point(A, b, hint)
+        if t0 is None:
+            return Candidate(active, Status.EMPTY)
+
+        # Raw row i is primal (constraint inact[i]) for i < m - k, else dual (act[i - m + k]).
+        index_raw = np.concatenate((inact, act))
+        n_primal = ldp.m - k
+        weak = vanish.nonzero()[0][np.abs(b_vanish) <= zero_tol].tolist()
+        if weak:
+            wrong = [
+                i
+                for i in weak
+                if not _lex_positive(
+                    self._eps_coefficients(
+                        PRIMAL if i < n_primal else DUAL, index_raw[i], act, chol
+                    )
+                )
+            ]
+            if wrong:
+                return Candidate(
+                    active,
+                    Status.LEX_REJECTED,
+                    weak_add=tuple(int(index_raw[i]) for i in wrong if i < n_primal),
+                    weak_drop=tuple(int(index_raw[i]) for i in wrong if i >= n_primal),
+                )
+        law = ldp.LM[:, act] @ T + ldp.K0
+        kept_primal = int(np.searchsorted(kept, n_primal))
+        kinds = np.concatenate(
+            (
+                np.full(kept_primal, PRIMAL),
+                np.full(n_kept - kept_primal, DUAL),
+                self.fixed_kinds,
+            )
+        )
+        return Candidate(
+            active,
+            Status.REGION,
+            A=A,
+            b=b,
+            kinds=kinds,
+            index=np.concatenate((index_raw[kept], self.fixed_index)),
+            law=law,
+            t0=t0,
+            l1=np.concatenate((l1, self.fixed_l1)),
+        )
+
+    def _row_kinds(self, k: int) -> np.ndarray:
+        """Row kinds of a candidate with ``k`` active rows and none vanishing (cached, read
+        only)."""
+        kinds = self._kinds.get(k)
+        if kinds is None:
+            m = self.ldp.m
+            kinds = np.concatenate([np.full(m - k, PRIMAL), np.full(k, DUAL), self.fixed_kinds])
+            kinds.setflags(write=False)
+            self._kinds[k] = kinds
+        return kinds
 
     def _eps_coefficients(
         self, kind: int, index: int, act: np.ndarray, chol: np.ndarray
@@ -229,21 +325,30 @@ class Subproblems:
         self, A: np.ndarray, b: np.ndarray, target: np.ndarray
     ) -> np.ndarray | None:
         """The point of ``{A t <= b}`` closest to ``target``, or None if it is empty (one LDP)."""
-        return self._closest(target, A, b, np.full(b.size, -INF))
+        return self._closest(target, A, b, self._no_lower(b.size), one_sided=True)
 
     def _closest(
-        self, target: np.ndarray, A: np.ndarray, upper: np.ndarray, lower: np.ndarray
+        self,
+        target: np.ndarray,
+        A: np.ndarray,
+        upper: np.ndarray,
+        lower: np.ndarray,
+        *,
+        one_sided: bool = False,
+        lower_row: int = -1,
+        f: np.ndarray | None = None,
     ) -> np.ndarray | None:
         """A point of ``{lower <= A t <= upper}`` (the closest to ``target``), None if empty.
 
         DAQP's answer is checked, not trusted: on nearly empty, badly conditioned sets it can
         report optimality at a point that violates a row by O(1), or cycle. Then the set is
-        decided by an LP instead (counted in ``n_fallback``).
+        decided by an LP instead (counted in ``n_fallback``). ``one_sided`` (no finite lower
+        bound) and ``lower_row`` (the only one) only shorten that check; ``f`` is ``-target``.
         """
         self.n_ldp += 1
         x, _, flag, _ = daqp.solve(
             self.eye_nf,
-            -target,
+            -target if f is None else f,
             A,
             upper,
             lower,
@@ -255,10 +360,25 @@ class Subproblems:
             return None
         if flag in _DAQP_OK:
             x = np.asarray(x)
-            if _violation(A, upper, lower, x) <= self.tol.feasible:
+            if one_sided or lower_row >= 0:
+                Ax = A @ x
+                excess = (Ax - upper).max(initial=0.0)
+                if lower_row >= 0:
+                    excess = max(excess, lower[lower_row] - Ax[lower_row])
+                ok = excess <= self.tol.feasible
+            else:
+                ok = _violation(A, upper, lower, x) <= self.tol.feasible
+            if ok:
                 return x
         self.n_fallback += 1
         return self._lp_point(A, upper, lower)
+
+    def _no_lower(self, m: int) -> np.ndarray:
+        """``m`` lower bounds of -INF (cached, never written)."""
+        lower = self._lowers.get(m)
+        if lower is None:
+            lower = self._lowers[m] = np.full(m, -INF)
+        return lower
 
     def _sense(self, m: int) -> np.ndarray:
         """DAQP's constraint types for ``m`` plain inequalities (cached, never written)."""
@@ -301,41 +421,72 @@ class Subproblems:
 
     # -- minimal representation and facet witnesses ----------------------------------------
 
-    def facets(self, cand: Candidate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def facets(self, cand: Candidate) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Minimal H-representation of a REGION candidate and a witness beyond each facet.
 
         Returns the facet row indices (into ``cand.A``), per facet a point in the box just beyond
-        it (NaN for box facets), and a central interior point. Rows that cannot bind anywhere in
-        the box are dropped without an LDP, and so are rows that :func:`_projection_witnesses`
-        certifies as facets. Every other row gets one feasibility LDP "is there a point of the
-        region without this row that violates it by ``facet``?", tested in order and removed as
-        soon as found redundant (so duplicated rows keep exactly one copy).
+        it (NaN for box facets) and the point of the region's closure on it the witness was
+        taken from (just beyond the facet, by ``facet``), and a central interior point. Rows
+        that cannot bind anywhere in the box are dropped without an LDP, and so are rows that
+        :func:`_projection_witnesses` certifies as facets. Every other row gets one feasibility
+        LDP "is there a point of the region without this row that violates it by ``facet``?",
+        tested in order and removed as soon as found redundant (so duplicated rows keep exactly
+        one copy).
         """
         tol = self.tol
-        A, b, kinds = cand.A, cand.b, cand.kinds
-        is_box = kinds == BOX
-        can_bind = is_box | (np.abs(A).sum(axis=1) > b)
+        A, b = cand.A, cand.b
+        n = b.size
+        n_box = self.n_box
+        # The box rows are the last ones; the box bound of a row is its l1 norm.
+        can_bind = np.empty(n, dtype=bool)
+        np.greater(cand.l1[: n - n_box], b[: n - n_box], out=can_bind[: n - n_box])
+        can_bind[n - n_box :] = True
         t0 = self._center(cand.t0, A, b)
-        binding = np.flatnonzero(can_bind)
+        binding = can_bind.nonzero()[0]
         certified, beyond = _projection_witnesses(A[binding], b[binding], t0, tol.facet)
+        facet_rows = binding[certified]
+        open_rows = binding[~certified]
         points = np.full(A.shape, np.nan)
-        points[binding[certified]] = beyond[certified]
-        is_facet = np.zeros(b.size, dtype=bool)
-        is_facet[binding[certified]] = True
+        points[facet_rows] = beyond[certified]
+        is_facet = np.zeros(n, dtype=bool)
+        is_facet[facet_rows] = True
         upper = np.where(can_bind, b, INF)
-        lower = np.full(b.size, -INF)
-        for r in binding[~certified]:
-            upper[r], lower[r] = INF, b[r] + tol.facet
-            x = self._closest(t0, A, upper, lower)
-            lower[r] = -INF
-            if x is not None:
-                upper[r] = b[r]
-                is_facet[r] = True
-                points[r] = x
-        rows = np.flatnonzero(is_facet)
-        witnesses = np.clip(points[rows] + tol.witness * A[rows], -1.0, 1.0)
-        witnesses[is_box[rows]] = np.nan
-        return rows, witnesses, t0
+        # Rows that a dual bound over the box and the certified facets shows to stay below their
+        # bound by ``_REDUNDANT_GAP`` on the region are redundant: their LDP would find nothing
+        # (see _box_dual_bound), so it is skipped, and they are dropped when their turn comes, as
+        # the LDP would drop them (the rows tested before them are tested with them, as always).
+        # The bound costs about two LDPs, so it is tried where it can save more.
+        skip: set[int] = set()
+        inner = open_rows[open_rows < n - n_box]
+        inner_facets = facet_rows[facet_rows < n - n_box]
+        if (
+            inner.size >= _BOUND_MIN_ROWS
+            and inner_facets.size
+            and inner.size * inner_facets.size * A.shape[1] ** 2 <= _BOUND_WORK
+        ):
+            bound = _box_dual_bound(A[inner], A[inner_facets], b[inner_facets])
+            skip = set(inner[bound < b[inner] - _REDUNDANT_GAP].tolist())
+        if open_rows.size:
+            lower = np.full(n, -INF)
+            f, margin = -t0, tol.facet
+            for r in open_rows.tolist():
+                if r in skip:
+                    upper[r] = INF
+                    continue
+                br = b[r]
+                upper[r], lower[r] = INF, br + margin
+                x = self._closest(t0, A, upper, lower, lower_row=r, f=f)
+                lower[r] = -INF
+                if x is not None:
+                    upper[r] = br
+                    is_facet[r] = True
+                    points[r] = x
+        rows = is_facet.nonzero()[0]
+        on = points[rows]
+        witnesses = on + tol.witness * A[rows]
+        np.minimum(np.maximum(witnesses, -1.0, out=witnesses), 1.0, out=witnesses)  # np.clip
+        witnesses[rows >= n - n_box] = np.nan
+        return rows, witnesses, on, t0
 
     def _center(self, t: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Move ``t`` towards the middle of the region by chord midpoints along the axes.
@@ -344,16 +495,18 @@ class Subproblems:
         the middle of their facets rather than on ridges.
         """
         t = t.copy()
-        # Per axis, the rows bounding the chord upwards and downwards and their coefficients.
+        # Per axis the chord's ends: the least slack / coefficient over the rows with a positive
+        # coefficient (upwards) and with a negative one (downwards, as -max). Rows without the
+        # axis divide by one and are masked out.
         cols = A.T
-        ups = [(col > 0, col[col > 0]) for col in cols]
-        downs = [(col < 0, -col[col < 0]) for col in cols]
+        up_rows, down_rows = cols > 0, cols < 0
+        safe = np.where(up_rows | down_rows, cols, 1.0)
+        least, most = np.minimum.reduce, np.maximum.reduce
         for _ in range(2):
             for j in range(t.size):
-                slack = b - A @ t
-                (up_rows, up_coef), (down_rows, down_coef) = ups[j], downs[j]
-                up = (slack[up_rows] / up_coef).min(initial=INF)
-                down = (slack[down_rows] / down_coef).min(initial=INF)
+                ratio = (b - A @ t) / safe[j]
+                up = least(ratio, where=up_rows[j], initial=INF)
+                down = -most(ratio, where=down_rows[j], initial=-INF)
                 t[j] += 0.5 * (up - down)
         return t
 
@@ -428,8 +581,26 @@ def _projection_witnesses(
     """
     points = t + (b - A @ t + margin)[:, None] * A
     slack = b[None, :] - points @ A.T
-    np.fill_diagonal(slack, 0.0)
+    slack.ravel()[:: b.size + 1] = 0.0  # the diagonal (np.fill_diagonal without its wrapper)
     return (slack >= 0.0).all(axis=1), points
+
+
+def _box_dual_bound(Ar: np.ndarray, AF: np.ndarray, bF: np.ndarray) -> np.ndarray:
+    """Per row ``a`` of ``Ar``, an upper bound of ``a't`` over ``{AF t <= bF} ∩ [-1, 1]^nf``.
+
+    Weak duality: for ``y >= 0`` and ``t`` in the set, ``a't = y'AF t + (a - AF'y)'t <=
+    y'bF + |a - AF'y|_1``. The bound is the least of these over the ``y`` on one row ``p`` of
+    ``AF`` at the breakpoints ``y_p = a_j / AF_pj >= 0`` of this piecewise-linear function (the
+    exact maximum wherever it is attained on the box and at most one row of ``AF``). It is
+    sound for any ``y >= 0`` whatever the rounding in choosing it, so it only ever errs towards
+    "not shown redundant".
+    """
+    nu = Ar.shape[0]
+    # y_p = a_j / AF_pj: 0 where AF_pj = 0 (that candidate is y = 0, the l1 bound itself)
+    mu = Ar[:, None, :] / np.where(AF == 0.0, np.inf, AF)
+    value = np.abs(Ar[:, None, None, :] - mu[..., None] * AF[:, None, :]).sum(axis=3)
+    value += mu * bF[:, None]
+    return np.where(mu >= 0.0, value, np.inf).reshape(nu, -1).min(axis=1)
 
 
 def _lex_positive(coef: dict[int, float], tol: float = 1e-9) -> bool:

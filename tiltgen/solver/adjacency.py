@@ -1,0 +1,376 @@
+"""Exact adjacency of the regions of a partition: which closures meet in a shared piece of facet.
+
+Regions ``i`` and ``j`` are adjacent when their closures meet in an ``(nth-1)``-dimensional set.
+That set lies in a hyperplane carrying a facet of each, with opposite normals, so the candidate
+pairs are the pairs of facet rows ``[a | b]`` that are opposite (found by
+:func:`~tiltgen.partition.reverse_row_pairs`, box faces excluded). A facet may have any number of
+them: one region's facet can be shared by several regions on the other side, and rows of regions
+far apart can lie on one hyperplane too. A candidate pair is adjacent when the two facets contain
+one ball of radius ``ADJACENCY_MIN_RADIUS`` within the common hyperplane; that is decided exactly
+(intervals) for one and two free parameters, and beyond by a containment test at cheap points
+(facet witnesses from the solver), then, where that does not decide, by one least-distance
+problem on the hyperplane per pair (DAQP, answers checked, an LP where they cannot be trusted).
+
+Everything is measured in the parameter box normalised to ``[-1, 1]`` per free parameter, with
+unit rows, as in the solver.
+"""
+
+from __future__ import annotations
+
+import daqp
+import numpy as np
+import scipy.optimize
+
+from tiltgen.partition import reverse_row_pairs
+
+__all__ = ["ADJACENCY_MATCH_TOL", "ADJACENCY_MIN_RADIUS", "facet_adjacency"]
+
+# Facet rows [a | b] of two regions within this of each other's negative are candidates.
+ADJACENCY_MATCH_TOL = 1e-6
+# A shared piece must contain a ball of this radius within the hyperplane: regions touching
+# along a ridge (a lower-dimensional set) have none, and neither have slivers thinner than the
+# solver's own tolerance for full-dimensional regions.
+ADJACENCY_MIN_RADIUS = 1e-7
+# Laws that differ by more than this (relative to the largest |z| over the box) somewhere on a
+# common hyperplane cannot belong to adjacent regions of a continuous solution.
+_LAW_CONTINUITY_RTOL = 1e-6
+# A row whose part within the hyperplane is shorter than this is parallel to it.
+_PARALLEL = 1e-9
+_FEASIBLE = 1e-9  # largest row violation accepted from DAQP
+_INF = 1e30
+# HiGHS on the small LPs behind DAQP: no presolve (it costs more than it saves there), and
+# tolerances well below the radius the verdicts turn on.
+_LP_OPTIONS = {
+    "presolve": False,
+    "primal_feasibility_tolerance": 1e-10,
+    "dual_feasibility_tolerance": 1e-10,
+}
+_ENTRIES = 1 << 18  # (pair, row) entries per vectorised containment test
+_GROUPED = 1 << 21  # beyond this many (pair, row) entries containment is tested by region
+
+
+def facet_adjacency(
+    A: np.ndarray,
+    b: np.ndarray,
+    row_offsets: np.ndarray,
+    theta_lb: np.ndarray,
+    theta_ub: np.ndarray,
+    *,
+    candidates: np.ndarray | None = None,
+    hints: np.ndarray | None = None,
+    laws: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact adjacency of the regions ``A[r] theta <= b[r]`` (rows of region ``i`` in
+    ``row_offsets[i]:row_offsets[i+1]``, minimal H-representations): ``(adjacency, offsets)``
+    in the convention of :class:`~tiltgen.partition.Partition` (sorted, symmetric).
+
+    ``candidates`` (a mask of rows) restricts the rows that may be shared (default: all rows but
+    the box faces). ``hints`` (rows x nth, NaN where unknown) are points on each row's facet,
+    tried first (both rows' of a pair and their midpoint). ``laws = (K, c)`` of a continuous
+    solution (an mp-QP's) rule out pairs whose laws differ on the common hyperplane (on a shared
+    piece they are equal, and so on its whole hyperplane).
+    """
+    row_offsets = np.asarray(row_offsets, dtype=np.int64)
+    theta_lb, theta_ub = np.asarray(theta_lb, float), np.asarray(theta_ub, float)
+    nr = row_offsets.size - 1
+    region = np.repeat(np.arange(nr), np.diff(row_offsets))
+    At, bt, center, half, free = _normalised_rows(np.asarray(A, float), np.asarray(b, float),
+                                                  theta_lb, theta_ub)  # fmt: skip
+    nf = At.shape[1]
+    rows = np.einsum("ij,ij->i", At, At) > 0.5  # rows on fixed parameters only have a = 0
+    rows &= ~((np.abs(At).max(axis=1, initial=0.0) >= 1.0 - 1e-12) & (np.abs(bt - 1.0) <= 1e-9))
+    if candidates is not None:
+        rows &= np.asarray(candidates, dtype=bool)
+    idx = rows.nonzero()[0]
+    u, v = reverse_row_pairs(np.hstack([At[idx], bt[idx, None]]), ADJACENCY_MATCH_TOL)
+    u, v = idx[u], idx[v]
+    once = region[u] < region[v]  # each pair once, and never a region with itself
+    u, v = u[once], v[once]
+    if laws is not None and u.size:
+        keep = _laws_agree(u, region[u], region[v], At, bt, laws, center, half, free)
+        u, v = u[keep], v[keep]
+    facets = _Facets(At, bt, region, row_offsets)
+    if nf <= 2:
+        adjacent = facets.overlap_on_line(u, v)
+    else:
+        adjacent = np.zeros(u.size, dtype=bool)
+        ht = None
+        if hints is not None:
+            with np.errstate(invalid="ignore"):
+                ht = ((np.asarray(hints, float) - center) / np.where(free, half, 1.0))[:, free]
+        if ht is not None and u.size:
+            # Both rows' points and their midpoint, in one pass (NaN points certify nothing).
+            points = np.concatenate((ht[u], ht[v], 0.5 * (ht[u] + ht[v])))
+            uuu, vvv = np.concatenate((u, u, u)), np.concatenate((v, v, v))
+            adjacent = facets.ball_at(points, uuu, vvv).reshape(3, u.size).any(axis=0)
+        todo = (~adjacent).nonzero()[0]
+        if todo.size:
+            targets = None if ht is None else ht[u[todo]]
+            adjacent[todo] = facets.shared_by_ldp(u[todo], v[todo], targets)
+    neighbours: list[set[int]] = [set() for _ in range(nr)]
+    for i, j in zip(region[u[adjacent]].tolist(), region[v[adjacent]].tolist(), strict=True):
+        neighbours[i].add(j)
+        neighbours[j].add(i)
+    offsets = np.zeros(nr + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(n) for n in neighbours])
+    flat = np.array([j for n in neighbours for j in sorted(n)], dtype=np.int64)
+    return flat, offsets
+
+
+def _normalised_rows(
+    A: np.ndarray, b: np.ndarray, theta_lb: np.ndarray, theta_ub: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows ``a't <= b`` in the free parameters ``t`` of ``theta = center + half * t``, unit norm
+    (zero rows left zero), and ``center``, ``half`` and the mask of free parameters."""
+    free = theta_ub > theta_lb
+    center = np.where(free, 0.5 * (theta_lb + theta_ub), theta_lb)
+    half = np.where(free, 0.5 * (theta_ub - theta_lb), 0.0)
+    At = (A * half)[:, free]
+    bt = b - A @ center
+    norms = np.sqrt(np.einsum("ij,ij->i", At, At))
+    scale = np.where(norms > 0.0, norms, 1.0)
+    return At / scale[:, None], bt / scale, center, half, free
+
+
+def _laws_agree(
+    u: np.ndarray,
+    i: np.ndarray,
+    j: np.ndarray,
+    At: np.ndarray,
+    bt: np.ndarray,
+    laws: tuple[np.ndarray, np.ndarray],
+    center: np.ndarray,
+    half: np.ndarray,
+    free: np.ndarray,
+) -> np.ndarray:
+    """Per candidate pair (row ``u`` of region ``i``, a row of region ``j``): whether the laws
+    agree on row ``u``'s hyperplane ``a't = b``. In ``t``, ``z = Kt t + ct``; with
+    ``D = Kt_i - Kt_j`` and ``d = ct_i - ct_j`` the difference on the hyperplane is
+    ``(D - (D a) a') t + (D a) b + d``, bounded over the box by the row sums of the first term
+    plus the second."""
+    K, c = (np.asarray(x, dtype=float) for x in laws)
+    Kt = (K * half)[:, :, free]
+    ct = c + K @ center
+    scale = np.abs(ct).max(axis=1, initial=0.0) + np.abs(Kt).sum(axis=2).max(axis=1, initial=0.0)
+    tol = _LAW_CONTINUITY_RTOL * max(1.0, float(scale.max(initial=0.0)))
+    keep = np.zeros(u.size, dtype=bool)
+    step = 1 << 14
+    for lo in range(0, u.size, step):
+        uu, ii, jj = u[lo : lo + step], i[lo : lo + step], j[lo : lo + step]
+        D, d = Kt[ii] - Kt[jj], ct[ii] - ct[jj]
+        a = At[uu]
+        Da = np.einsum("pzf,pf->pz", D, a)
+        rest = D - Da[:, :, None] * a[:, None, :]
+        gap = np.abs(rest).sum(axis=2) + np.abs(Da * bt[uu][:, None] + d)
+        keep[lo : lo + uu.size] = gap.max(axis=1, initial=0.0) <= tol
+    return keep
+
+
+class _Facets:
+    """The normalised rows of all regions, and the tests whether two facets share a ball."""
+
+    def __init__(
+        self, At: np.ndarray, bt: np.ndarray, region: np.ndarray, row_offsets: np.ndarray
+    ) -> None:
+        self.At, self.bt, self.region, self.row_offsets = At, bt, region, row_offsets
+        self.nf = At.shape[1]
+        self.eye = np.eye(max(self.nf - 1, 1))
+        # A point of the box on a hyperplane that meets it is within 2 sqrt(nf) of the foot of
+        # the origin on it: a bound on the LPs' coordinates on the hyperplane.
+        self.reach = 2.0 * np.sqrt(self.nf) + 1.0
+        self._bounds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _entries(self, u: np.ndarray, v: np.ndarray):
+        """Chunks of pairs as (pair slice, per entry: row and pair, segment starts): the rows of
+        ``u``'s region but ``u`` and of ``v``'s region but ``v``, pair after pair."""
+        region, offsets = self.region, self.row_offsets
+        i, j = region[u], region[v]
+        lens = (offsets[i + 1] - offsets[i]) + (offsets[j + 1] - offsets[j])
+        ends = np.cumsum(lens)
+        lo = 0
+        while lo < u.size:
+            base = ends[lo - 1] if lo else 0
+            hi = max(lo + 1, int(np.searchsorted(ends, base + _ENTRIES, side="right")))
+            seg_i = offsets[i[lo:hi] + 1] - offsets[i[lo:hi]]
+            seg_j = offsets[j[lo:hi] + 1] - offsets[j[lo:hi]]
+            starts = np.column_stack([offsets[i[lo:hi]], offsets[j[lo:hi]]]).ravel()
+            seg = np.column_stack([seg_i, seg_j]).ravel()
+            first = np.cumsum(seg) - seg
+            q = np.repeat(starts - first, seg) + np.arange(int(seg.sum()))
+            pair = np.repeat(np.arange(lo, hi), seg_i + seg_j)
+            own = (q == u[pair]) | (q == v[pair])
+            bounds = np.cumsum(seg_i + seg_j) - (seg_i + seg_j)
+            yield slice(lo, hi), q[~own], pair[~own], bounds - np.cumsum(np.r_[0, own])[bounds]
+            lo = hi
+
+    def ball_at(self, points: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Per pair: whether ``points`` (projected onto row ``u``'s hyperplane) has slack at least
+        ``ADJACENCY_MIN_RADIUS`` in every row of both facets (the rows of ``u``'s region but
+        ``u`` and of ``v``'s but ``v``): then the ball of that radius about it within the
+        hyperplane lies in both (a row's part within the hyperplane is at most unit)."""
+        At, bt = self.At, self.bt
+        a = At[u]
+        x = points - (np.einsum("ij,ij->i", a, points) - bt[u])[:, None] * a
+        sizes = np.diff(self.row_offsets)
+        if int(sizes[self.region[u]].sum() + sizes[self.region[v]].sum()) <= _GROUPED:
+            out = np.zeros(u.size, dtype=bool)
+            for pairs, q, pair, bounds in self._entries(u, v):
+                slack = bt[q] - np.einsum("ij,ij->i", At[q], x[pair])
+                out[pairs] = _segment_min(slack, bounds, pair.size) >= ADJACENCY_MIN_RADIUS
+            return out
+        # Many pairs: region by region, one matrix product for all points on its facets.
+        out = np.ones(u.size, dtype=bool)
+        offsets = self.row_offsets
+        for rows in (u, v):
+            side = self.region[rows]
+            order = np.argsort(side, kind="stable")
+            first = np.flatnonzero(np.r_[True, side[order][1:] != side[order][:-1]])
+            for lo, hi in zip(first.tolist(), np.r_[first[1:], order.size].tolist(), strict=True):
+                P = order[lo:hi]
+                r0, r1 = offsets[side[P[0]]], offsets[side[P[0]] + 1]
+                slack = bt[r0:r1, None] - At[r0:r1] @ x[P].T
+                slack[rows[P] - r0, np.arange(P.size)] = np.inf
+                out[P] &= slack.min(axis=0) >= ADJACENCY_MIN_RADIUS
+        return out
+
+    def overlap_on_line(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Per pair, exactly for one or two free parameters: whether the facets (intervals of
+        the line ``a't = b``, or its point) share an interval of length ``2 ADJACENCY_MIN_RADIUS``
+        (for one parameter: whether the point satisfies both regions' other rows)."""
+        At, bt, nf = self.At, self.bt, self.nf
+        out = np.zeros(u.size, dtype=bool)
+        if not u.size:
+            return out
+        a = At[u]
+        x0 = bt[u][:, None] * a  # the foot of the origin on the hyperplane
+        d = np.column_stack([-a[:, 1], a[:, 0]]) if nf == 2 else np.zeros((u.size, 1))
+        for pairs, q, pair, bounds in self._entries(u, v):
+            Aq = At[q]
+            slope = np.einsum("ij,ij->i", Aq, d[pair])  # row q along the line: slope s <= room
+            room = bt[q] - np.einsum("ij,ij->i", Aq, x0[pair])
+            parallel = np.abs(slope) <= _PARALLEL
+            blocked = parallel & (room < -_FEASIBLE)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                limit = room / slope
+            top = np.where(~parallel & (slope > 0.0), limit, np.inf)
+            bottom = np.where(~parallel & (slope < 0.0), limit, -np.inf)
+            n = pair.size
+            hi = _segment_min(top, bounds, n)
+            lo = -_segment_min(-bottom, bounds, n)
+            empty = -_segment_min(-blocked.astype(float), bounds, n) > 0.0
+            length = 2.0 * ADJACENCY_MIN_RADIUS if nf == 2 else 0.0
+            out[pairs] = ~empty & (hi - lo >= length)
+        return out
+
+    def shared_by_ldp(self, u: np.ndarray, v: np.ndarray, targets: np.ndarray | None) -> np.ndarray:
+        """Per pair: whether the facets of rows ``u`` and ``v`` share a ball of radius
+        ``ADJACENCY_MIN_RADIUS`` within row ``u``'s hyperplane.
+
+        On the hyperplane, ``t = x0 + N y`` (``x0`` the foot of the origin, ``N`` an orthonormal
+        basis of ``a``'s complement from the Householder reflection ``H = I - 2 w w' / w'w``,
+        ``w = a + sign(a_0) e_0``, which maps ``a`` to ``-sign(a_0) e_0``), the other rows become
+        ``(A_q N) y <= b_q - A_q x0`` and are scaled to unit norm, so the ball is the set shrunk
+        by the radius: the feasibility LDPs of the solver's own candidates, with its checks (a
+        set found empty is tested again unshrunk, and from a point of it; an LP decides what DAQP
+        leaves open). The rows of all pairs are transformed at once (rows parallel to the
+        hyperplane are constants: they empty the set or drop out), then one pair after the
+        other is tested (one LDP for most).
+        """
+        At, bt = self.At, self.bt
+        out = np.zeros(u.size, dtype=bool)
+        a = At[u]
+        x0 = bt[u][:, None] * a
+        w = a.copy()
+        w[:, 0] += np.where(a[:, 0] >= 0.0, 1.0, -1.0)
+        scale = 1.0 / (1.0 + np.abs(a[:, 0]))  # 2 / w'w for unit a
+        starts = np.zeros((u.size, self.nf - 1))
+        if targets is not None:
+            z = np.where(np.isfinite(targets), targets, x0) - x0  # (H z)[1:] on the hyperplane
+            starts = z[:, 1:] - (scale * np.einsum("ij,ij->i", z, w))[:, None] * w[:, 1:]
+        for pairs, q, pair, bounds in self._entries(u, v):
+            Aq = At[q]
+            C = (
+                Aq[:, 1:]
+                - (np.einsum("ij,ij->i", Aq, w[pair]) * scale[pair])[:, None] * w[pair, 1:]
+            )
+            norms = np.sqrt(np.einsum("ij,ij->i", C, C))
+            room = bt[q] - np.einsum("ij,ij->i", Aq, x0[pair])
+            parallel = norms <= _PARALLEL
+            blocked = -_segment_min(-(parallel & (room < -_FEASIBLE)).astype(float), bounds, q.size)
+            keep = ~parallel
+            C = C[keep] / norms[keep, None]
+            room = room[keep] / norms[keep]
+            kept = np.r_[0, np.cumsum(keep)]  # the pairs' segments once parallel rows are out
+            first, ends = kept[bounds], kept[np.r_[bounds[1:], q.size]]
+            for k, lo, hi in zip(
+                range(pairs.start, pairs.stop), first.tolist(), ends.tolist(), strict=True
+            ):
+                if blocked[k - pairs.start] > 0.0:
+                    continue
+                out[k] = hi == lo or self._shared(C[lo:hi], room[lo:hi], starts[k])
+        return out
+
+    def _shared(self, C: np.ndarray, room: np.ndarray, start: np.ndarray) -> bool:
+        """Whether ``{C y <= room - ADJACENCY_MIN_RADIUS}`` (unit rows) is non-empty."""
+        shrunk = room - ADJACENCY_MIN_RADIUS
+        if self._closest(C, shrunk, start) is not None:
+            return True
+        near = self._closest(C, room, start)
+        if near is None:
+            return False
+        if self._closest(C, shrunk, near) is not None:
+            return True
+        # Touching along a ridge: two rows that are nearly opposite, c_q = -c_p + e, hold the set
+        # to a slab of width room_p + room_q + |e| reach (|y| <= reach), too thin for the ball.
+        gap = np.sqrt(np.maximum(2.0 + 2.0 * (C @ C.T), 0.0))  # |c_p + c_q|
+        if (room[:, None] + room[None, :] + gap * self.reach).min() < 2.0 * ADJACENCY_MIN_RADIUS:
+            return False
+        # max r  s.t.  C y + r <= room  (unit rows: r is the radius within the hyperplane)
+        res = scipy.optimize.linprog(
+            np.append(np.zeros(C.shape[1]), -1.0),
+            A_ub=np.hstack([C, np.ones((C.shape[0], 1))]),
+            b_ub=room,
+            bounds=[(-self.reach, self.reach)] * C.shape[1] + [(None, 1.0)],
+            method="highs",
+            options=_LP_OPTIONS,
+        )
+        return bool(res.status == 0 and -res.fun >= ADJACENCY_MIN_RADIUS * (1.0 - 1e-6))
+
+    def _closest(self, C: np.ndarray, upper: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+        """The point of ``{C y <= upper}`` closest to ``target`` by DAQP, None if DAQP finds the
+        set empty; an answer that violates a row gets the LP of :meth:`shared_by_ldp` instead
+        (returned as None here only if that LP finds no point)."""
+        m = upper.size
+        if m not in self._bounds:
+            self._bounds[m] = (np.full(m, -_INF), np.zeros(m, dtype=np.int32))  # never written
+        lower, sense = self._bounds[m]
+        x, _, flag, _ = daqp.solve(
+            self.eye, -target, C, upper, lower, sense, primal_tol=1e-11, sing_tol=1e-14
+        )
+        if flag == -1:
+            return None
+        if flag in (1, 2):
+            x = np.asarray(x)
+            if (C @ x - upper).max(initial=0.0) <= _FEASIBLE:
+                return x
+        res = scipy.optimize.linprog(
+            np.append(np.zeros(C.shape[1]), 1.0),
+            A_ub=np.hstack([C, -np.ones((C.shape[0], 1))]),
+            b_ub=upper,
+            bounds=[(-self.reach, self.reach)] * C.shape[1] + [(0.0, None)],
+            method="highs",
+            options=_LP_OPTIONS,
+        )
+        if res.status == 0 and res.fun <= _FEASIBLE:
+            return np.asarray(res.x[:-1])
+        return None
+
+
+def _segment_min(values: np.ndarray, bounds: np.ndarray, n: int) -> np.ndarray:
+    """The minimum of ``values`` over each segment starting at ``bounds`` (+inf if empty)."""
+    out = np.full(bounds.size, np.inf)
+    if not n:
+        return out
+    nonempty = np.r_[bounds[1:], n] > bounds
+    out[nonempty] = np.minimum.reduceat(values, bounds[nonempty])
+    return out
