@@ -205,7 +205,7 @@ def active_set_tables(mpqp: MPQP, partition: Partition, nu: int | None = None) -
     # A row on theta alone carries no multiplier: it is not part of the search's active set.
     raw = np.array(
         [
-            _mask(_kept(position[representative[list(partition.active_set(i))]]), n_words)
+            _mask(_search_rows(position[representative[list(partition.active_set(i))]]), n_words)
             for i in range(partition.n_regions)
         ],
         dtype=np.uint64,
@@ -254,7 +254,7 @@ def _pair_rows(mpqp: MPQP, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.array(ordered, dtype=np.int64), np.array([i for _, i in pairs], dtype=np.int64)
 
 
-def _kept(rows: np.ndarray) -> np.ndarray:
+def _search_rows(rows: np.ndarray) -> np.ndarray:
     """The search rows among ``rows`` (table positions; -1 marks a row on theta alone)."""
     return rows[rows >= 0]
 
@@ -304,10 +304,9 @@ def locate(
     while True:
         distance = t.violations(z, s)  # unit rows: the distance in the H metric
         distance[active] = 0.0
-        # The farthest in the H metric; the lowest index among equals, as in C.
-        p = int(np.argmax(distance)) if distance.size else 0
-        if distance.size == 0 or distance[p] <= distance_eps:
+        if distance.max(initial=0.0) <= distance_eps:
             break
+        p = int(np.argmax(distance))  # the farthest; the lowest index among equals, as in C
         while True:
             steps += 1
             if steps > t.max_steps:

@@ -484,33 +484,16 @@ def _start_point(ldp: LDPForm, sub: Subproblems) -> np.ndarray:
 
 
 def _assemble(ex: _Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
-    """The partition in the original parameters, with its exact adjacency.
-
-    The regions' rows and laws are mapped to ``theta`` all at once (as
-    :meth:`~tiltgen.solver.ldp.LDPForm.halfspaces_to_theta` and ``law_to_theta`` do region by
-    region), except for the matrix-vector products, which stay one per region: their round-off
-    depends on the matrix's shape, and the output does not change with this batching.
-    """
+    """The partition in the original parameters, with its exact adjacency."""
     t_start = time.perf_counter()
     nr = len(ex.regions)
     nth, nz = mpqp.nth, mpqp.nz
-    free = ldp.free
-    s, center = ldp.scale[free], ldp.center[free]
-    sizes = [r.b.size for r in ex.regions]
-    row_offsets = _offsets(sizes)
+    row_offsets = _offsets([r.b.size for r in ex.regions])
     if nr:
-        A_t = np.vstack([r.A for r in ex.regions]) / s
-        bounds = zip(ex.regions, row_offsets[:-1], row_offsets[1:], strict=True)
-        b_t = np.concatenate([r.b + A_t[lo:hi] @ center for r, lo, hi in bounds])
-        full = np.zeros((A_t.shape[0], nth))
-        full[:, free] = A_t
-        norms = np.sqrt(np.add.reduce(full * full, axis=1))  # np.linalg.norm(full, axis=1)
-        A, b = full / norms[:, None], b_t / norms
-        laws = np.array([r.law for r in ex.regions])  # (nr, nz, nf + 1)
-        K_free = laws[:, :, :-1] / s
-        K = np.zeros((nr, nz, nth))
-        K[:, :, free] = K_free
-        c = np.array([law[:, -1] - Kf @ center for law, Kf in zip(laws, K_free, strict=True)])
+        A_ldp = np.vstack([r.A for r in ex.regions])
+        b_ldp = np.concatenate([r.b for r in ex.regions])
+        A, b = ldp.halfspaces_to_theta(A_ldp, b_ldp, row_offsets)
+        K, c = ldp.law_to_theta(np.array([r.law for r in ex.regions]))
         rows = ldp.rows[np.concatenate([r.active for r in ex.regions]).astype(np.intp)]
         actives = rows.astype(np.int64)
     else:
@@ -537,7 +520,7 @@ def _assemble(ex: _Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
             mpqp.theta_ub,
             candidates=candidates,
             hints=hints,
-            laws=(K, c.reshape(nr, nz)),
+            laws=(K, c),
         )
     meta["seconds_adjacency"] = time.perf_counter() - t0
     meta["seconds_total"] += time.perf_counter() - t_start
@@ -545,7 +528,7 @@ def _assemble(ex: _Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
         theta_lb=mpqp.theta_lb,
         theta_ub=mpqp.theta_ub,
         K=K,
-        c=c.reshape(nr, nz),
+        c=c,
         A=A,
         b=b,
         row_offsets=row_offsets,

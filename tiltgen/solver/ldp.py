@@ -11,6 +11,7 @@ Constraints whose ``M`` row vanishes do not involve ``z``: they are parameter co
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 import scipy.linalg
@@ -72,23 +73,30 @@ class LDPForm:
         out[..., self.free] += t * self.scale[self.free]
         return out
 
-    def halfspaces_to_theta(self, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rows ``A t <= b`` as unit-norm rows in ``theta`` (zero columns for fixed ones)."""
-        s = self.scale[self.free]
+    def halfspaces_to_theta(
+        self, A: np.ndarray, b: np.ndarray, offsets: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Regions' rows ``A t <= b`` (stacked, region ``i`` owning ``offsets[i]:offsets[i+1]``)
+        as unit-norm rows in ``theta`` (zero columns for fixed ones). The offsets ``b`` get are
+        computed region by region: a product's round-off depends on its shape, and a region's
+        rows must not depend on how many regions are mapped with it."""
+        s, center = self.scale[self.free], self.center[self.free]
         At = A / s
-        bt = b + At @ self.center[self.free]
+        bt = np.concatenate([b[lo:hi] + At[lo:hi] @ center for lo, hi in pairwise(offsets)])
         full = np.zeros((A.shape[0], self.center.size))
         full[:, self.free] = At
-        norms = np.linalg.norm(full, axis=1)
+        norms = np.sqrt(np.add.reduce(full * full, axis=1))  # np.linalg.norm(full, axis=1)
         return full / norms[:, None], bt / norms
 
-    def law_to_theta(self, Kt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """An affine law ``z = Kt (t; 1)`` as ``(K, c)`` with ``z = K theta + c``."""
-        s = self.scale[self.free]
-        K = np.zeros((Kt.shape[0], self.center.size))
-        K[:, self.free] = Kt[:, :-1] / s
-        c = Kt[:, -1] - K[:, self.free] @ self.center[self.free]
-        return K, c
+    def law_to_theta(self, laws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Affine laws ``z = Kt (t; 1)`` (``laws[i]`` is region ``i``'s ``Kt``) as ``(K, c)``
+        with ``z = K[i] theta + c[i]``."""
+        s, center = self.scale[self.free], self.center[self.free]
+        K_free = laws[:, :, :-1] / s
+        K = np.zeros((*laws.shape[:2], self.center.size))
+        K[:, :, self.free] = K_free
+        c = np.array([law[:, -1] - Kf @ center for law, Kf in zip(laws, K_free, strict=True)])
+        return K, c.reshape(laws.shape[:2])
 
 
 def to_ldp(mpqp: MPQP) -> LDPForm:
