@@ -6,9 +6,10 @@ a benchmark-only dependency). Each PPOPT algorithm runs in a subprocess with a t
 slow or hanging one cannot stall the benchmark. PPOPT's form ``min 1/2 x'Qx + theta'H'x s.t.
 Ax <= b + F theta, A_t theta <= b_t`` maps one to one onto ours (Q = H, H = F, F = S).
 
-Both sides are timed the same way: the solve alone (PPOPT's imports and our first-call set-up
-excluded: one warm-up solve runs first), best of ``REPEATS`` runs for runs under
-``REPEAT_BELOW`` seconds, so that a busy second core does not decide a ratio.
+Both sides are timed the same way, in one process each: a warm-up solve of a small problem first
+(imports, lazy set-up, caches), then the solve alone, repeated while the runs so far took less
+than ``REPEAT_BUDGET`` seconds (at most ``REPEATS`` runs), and the fastest run kept, so that a
+busy second core does not decide a ratio.
 """
 
 from __future__ import annotations
@@ -33,9 +34,10 @@ from tiltgen.partition import verify
 from tiltgen.solver import solve
 
 ALGORITHMS = ("geometric", "graph", "combinatorial_graph")
-REPEATS = 3
-REPEAT_BELOW = 10.0  # seconds
+REPEATS = 20
+REPEAT_BUDGET = 2.0  # seconds
 
+WARM_UP = partial(examples.double_integrator, 3)
 PROBLEMS: dict[str, Callable[[], MPQP]] = {
     "double_integrator_N5": lambda: examples.double_integrator(5),
     "double_integrator_N10": lambda: examples.double_integrator(10),
@@ -63,35 +65,38 @@ def ppopt_child(mpqp_path: str, algorithm: str) -> None:
     from ppopt.mp_solvers.solve_mpqp import mpqp_algorithm, solve_mpqp
     from ppopt.mpqp_program import MPQP_Program
 
+    def program(p: MPQP) -> MPQP_Program:
+        eye = np.eye(p.nth)
+        return MPQP_Program(
+            A=np.array(p.G),
+            b=p.w.reshape(-1, 1),
+            c=np.zeros((p.nz, 1)),
+            H=np.array(p.F),
+            Q=np.array(p.H),
+            A_t=np.vstack([eye, -eye]),
+            b_t=np.concatenate([p.theta_ub, -p.theta_lb]).reshape(-1, 1),
+            F=np.array(p.S),
+        )
+
+    algo = getattr(mpqp_algorithm, algorithm)
+    solve_mpqp(program(WARM_UP()), algo)
     p = load_mpqp(mpqp_path)
-    eye = np.eye(p.nth)
-    prog = MPQP_Program(
-        A=np.array(p.G),
-        b=p.w.reshape(-1, 1),
-        c=np.zeros((p.nz, 1)),
-        H=np.array(p.F),
-        Q=np.array(p.H),
-        A_t=np.vstack([eye, -eye]),
-        b_t=np.concatenate([p.theta_ub, -p.theta_lb]).reshape(-1, 1),
-        F=np.array(p.S),
-    )
-    t0 = time.perf_counter()
-    sol = solve_mpqp(prog, getattr(mpqp_algorithm, algorithm))
-    seconds = time.perf_counter() - t0
-    print(json.dumps({"regions": len(sol.critical_regions), "seconds": seconds}))
+    result = fastest(lambda: len(solve_mpqp(program(p), algo).critical_regions))
+    print(json.dumps({"regions": result[0], "seconds": result[1]}))
 
 
-def best_of(run: Callable[[], dict]) -> dict:
-    """``run()`` (a dict with ``seconds`` when it succeeded) repeated while it is short: the
-    result with the fewest seconds."""
-    results = [run()]
-    while (
-        len(results) < REPEATS
-        and "seconds" in results[-1]
-        and results[-1]["seconds"] < REPEAT_BELOW
-    ):
-        results.append(run())
-    return min(results, key=lambda r: r.get("seconds", np.inf))
+def fastest(run: Callable[[], object]) -> tuple[object, float]:
+    """``run()`` repeated while the runs so far took under ``REPEAT_BUDGET`` seconds (at most
+    ``REPEATS`` times): the result of the fastest run and its seconds."""
+    best, spent, runs = (None, np.inf), 0.0, 0
+    while runs < REPEATS and spent < REPEAT_BUDGET:
+        t0 = time.perf_counter()
+        out = run()
+        seconds = time.perf_counter() - t0
+        spent, runs = spent + seconds, runs + 1
+        if seconds < best[1]:
+            best = (out, seconds)
+    return best
 
 
 def run_ppopt(mpqp_path: Path, algorithm: str, timeout: float) -> dict:
@@ -126,47 +131,36 @@ def main(argv: list[str] | None = None) -> None:
         ppopt_child(*args.ppopt_child)
         return
     have_ppopt = ensure_ppopt()
-    head = f"{'problem':24} {'nz':>3} {'nth':>3} {'nc':>4} | {'ours':>6} {'s':>7} {'verify':>8}"
-    head += "".join(f" | {a[:12]:>12} {'s':>7}" for a in ALGORITHMS) + " | ratio"
+    head = f"{'problem':24} {'nz':>3} {'nth':>3} {'nc':>4} | {'ours':>6} {'s':>8} {'verify':>8}"
+    head += "".join(f" | {a[:12]:>12} {'s':>8}" for a in ALGORITHMS) + " | ratio"
     print(head)
     print("-" * len(head))
-    solve(examples.double_integrator(3), progress=False)  # warm-up: lazy imports, caches
+    solve(WARM_UP(), progress=False)
     with tempfile.TemporaryDirectory() as tmp:
         files = {Path(f).stem: partial(load_mpqp, f) for f in args.mpqp_file}
         for name, make in [(n, PROBLEMS[n]) for n in args.problems] + list(files.items()):
             p = make()
             path = Path(tmp) / f"{name}.npz"
             save_mpqp(p, path)
-            mine = best_of(partial(_timed_solve, p))
-            part, ours = mine["partition"], mine["seconds"]
+            part, ours = fastest(partial(solve, p, progress=False))
             report = verify(part, p, samples=args.verify_samples)
-            row = f"{name:24} {p.nz:>3} {p.nth:>3} {p.nc:>4} | {part.n_regions:>6} {ours:>7.2f}"
+            row = f"{name:24} {p.nz:>3} {p.nth:>3} {p.nc:>4} | {part.n_regions:>6} {ours:>8.4f}"
             row += f" {'ok' if report.passed else 'FAIL':>4} {report.max_abs_error:.0e}"
             same = []
             for algo in ALGORITHMS:
-                res = (
-                    best_of(partial(run_ppopt, path, algo, args.timeout))
-                    if have_ppopt
-                    else {"status": "n/a"}
-                )
+                res = run_ppopt(path, algo, args.timeout) if have_ppopt else {"status": "n/a"}
                 if res["status"] == "ok":
-                    row += f" | {res['regions']:>12} {res['seconds']:>7.2f}"
+                    row += f" | {res['regions']:>12} {res['seconds']:>8.4f}"
                     if res["regions"] == part.n_regions:
                         same.append(res["seconds"])
                 else:
-                    row += f" | {res['status']:>12} {'':>7}"
+                    row += f" | {res['status']:>12} {'':>8}"
             row += f" | {ours / min(same):.3f}" if same else " |   -"
             print(row, flush=True)
     print(
         "ratio: our seconds / fastest PPOPT algorithm with the same region count (each the "
-        f"best of {REPEATS} runs when under {REPEAT_BELOW:g} s)"
+        f"fastest of up to {REPEATS} runs within {REPEAT_BUDGET:g} s, after a warm-up solve)"
     )
-
-
-def _timed_solve(mpqp: MPQP) -> dict:
-    t0 = time.perf_counter()
-    partition = solve(mpqp, progress=False)
-    return {"partition": partition, "seconds": time.perf_counter() - t0}
 
 
 if __name__ == "__main__":

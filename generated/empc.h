@@ -47,10 +47,10 @@ typedef double empc_real;
 #define EMPC_NU 4                 /* outputs (u, the first move) */
 #define EMPC_N_REGIONS 4351
 #define EMPC_N_LAWS 4351         /* distinct affine laws, each stored once */
-#define EMPC_N_ROWS 80221         /* inequality rows of all regions, box rows dropped */
+#define EMPC_N_ROWS 80223         /* inequality rows of all regions, box rows dropped */
 #define EMPC_HAS_BST 0
 /* Define EMPC_OMIT_SEQUENTIAL (e.g. -DEMPC_OMIT_SEQUENTIAL) to build without the
- * sequential search and its tables (19551110 bytes): the firmware image then holds the
+ * sequential search and its tables (19551510 bytes): the firmware image then holds the
  * active-set search alone. */
 #ifndef EMPC_OMIT_SEQUENTIAL
 #define EMPC_HAS_SEQUENTIAL 1

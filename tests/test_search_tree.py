@@ -100,10 +100,11 @@ def test_single_law_gives_a_single_leaf() -> None:
 
 
 def test_saturated_laws_are_shared() -> None:
-    # The double integrator's saturated regions (u = +-1) collapse onto two laws.
+    # The double integrator's saturated regions (u = +-1) collapse onto two laws; their gains are
+    # zero up to the round-off of z = K theta + c (~1e-16).
     p = solve(examples.double_integrator(5))
     t = compact_partition(p, nu=1)
-    constant = np.all(t.laws[:, 0, :-1] == 0, axis=1)
+    constant = np.all(np.abs(t.laws[:, 0, :-1]) <= 1e-12, axis=1)
     assert sorted(t.laws[constant, 0, -1]) == pytest.approx([-1.0, 1.0])
     assert np.count_nonzero(np.isin(t.region_law, np.flatnonzero(constant))) > 2
 

@@ -422,3 +422,66 @@ def test_adjacency_can_be_left_out():
         np.testing.assert_array_equal(getattr(bare, name), getattr(full, name))
     assert bare.adjacency.size == 0 and not bare.adjacency_offsets.any()
     assert full.adjacency.size > 0 and bare.meta["settings"]["adjacency"] is False
+
+
+def test_batched_subproblems_match_one_by_one():
+    """Active sets tested as one stacked batch give the candidates, facets and witnesses of
+    testing them one at a time (the batch only shares numpy calls)."""
+    p = examples.random_system(4, 2, 3, seed=2, unstable=True)
+    part = solve(p, progress=False)
+    ldp = to_ldp(p)
+    rows = {int(r): i for i, r in enumerate(ldp.rows)}
+    actives = set()
+    for i in range(part.n_regions):
+        active = tuple(rows[r] for r in part.active_set(i))
+        actives.add(active)
+        actives.update(active[:k] + active[k + 1 :] for k in range(len(active)))
+        actives.update(tuple(sorted((*active, j))) for j in range(ldp.m) if j not in active)
+    actives = sorted(actives)
+    hints = list(np.random.default_rng(0).uniform(-1.0, 1.0, size=(len(actives), ldp.nf)))
+    batch = subproblems.Subproblems(ldp, subproblems.Tolerances())
+    single = subproblems.Subproblems(ldp, subproblems.Tolerances())
+    together = batch.evaluate_batch(actives, hints)
+    alone = [single.evaluate(a, h) for a, h in zip(actives, hints, strict=True)]
+    statuses = {c.status for c in together}
+    assert {subproblems.Status.REGION, subproblems.Status.LICQ_BROKEN} <= statuses
+    assert subproblems.Status.EMPTY in statuses
+    for c, d in zip(together, alone, strict=True):
+        assert (c.active, c.status, c.weak_add, c.weak_drop) == (
+            d.active, d.status, d.weak_add, d.weak_drop
+        )  # fmt: skip
+        if c.status is subproblems.Status.REGION:
+            for name in ("A", "b", "law", "t0", "l1"):
+                np.testing.assert_allclose(getattr(c, name), getattr(d, name), atol=1e-12)
+            np.testing.assert_array_equal(c.index, d.index)
+    regions = [c for c in together if c.status is subproblems.Status.REGION]
+    assert len(regions) > 50
+    for (rows_b, wit_b, on_b, t_b), c in zip(batch.facets_batch(regions), regions, strict=True):
+        rows_s, wit_s, on_s, t_s = single.facets_batch([c])[0]
+        np.testing.assert_array_equal(rows_b, rows_s)
+        np.testing.assert_allclose(t_b, t_s, atol=1e-12)
+        np.testing.assert_allclose(on_b, on_s, atol=1e-9)
+        np.testing.assert_allclose(wit_b, wit_s, atol=1e-9)
+
+
+def test_box_dual_bound_is_an_upper_bound():
+    """The dual bound that drops rows without an LDP never undercuts the true maximum over the
+    facets and the box (an LP), and is exact where one facet decides it."""
+    rng = np.random.default_rng(3)
+    n, n_rows, n_facets, nf = 20, 12, 4, 3
+    Ar = rng.standard_normal((n, n_rows, nf))
+    AF = rng.standard_normal((n, n_facets, nf))
+    AF[:, -1] = 0.0  # padding facets: zero rows
+    bF = rng.uniform(0.1, 1.0, size=(n, n_facets))
+    bF[:, -1] = 0.0
+    bound = subproblems._box_dual_bound(Ar, AF, bF)
+    exact = 0
+    for i in range(n):
+        for r in range(n_rows):
+            res = scipy.optimize.linprog(
+                -Ar[i, r], A_ub=AF[i, :-1], b_ub=bF[i, :-1], bounds=[(-1.0, 1.0)] * nf
+            )
+            assert res.status == 0
+            assert bound[i, r] >= -res.fun - 1e-12, (i, r)
+            exact += bool(bound[i, r] <= -res.fun + 1e-9)
+    assert exact > n * n_rows // 4

@@ -10,6 +10,7 @@ independent solver (Clarabel's interior point, polished to the exact active-set 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -167,9 +168,7 @@ def reverse_row_pairs(rows: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndar
     n = rows.shape[0]
     if n == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
-    w = np.random.default_rng(12345).standard_normal((rows.shape[1], 2))
-    w /= np.linalg.norm(w, axis=0)
-    proj = rows @ w
+    proj = rows @ _sort_directions(rows.shape[1])
     order = np.argsort(proj[:, 0], kind="stable")
     sorted_proj = proj[order, 0]
     lo = np.searchsorted(sorted_proj, -proj[:, 0] - tol, side="left")
@@ -186,6 +185,16 @@ def reverse_row_pairs(rows: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndar
         gap = rows[u[k : k + step]] + rows[v[k : k + step]]
         close[k : k + step] = np.einsum("ij,ij->i", gap, gap) <= tol * tol
     return u[close], v[close]
+
+
+@functools.cache
+def _sort_directions(dim: int) -> np.ndarray:
+    """The two fixed (seeded) unit directions of :func:`reverse_row_pairs` in ``dim`` dimensions,
+    as columns (read-only: shared between calls)."""
+    w = np.random.default_rng(12345).standard_normal((dim, 2))
+    w /= np.linalg.norm(w, axis=0)
+    w.flags.writeable = False
+    return w
 
 
 def save_partition(partition: Partition, directory: str | Path) -> Path:

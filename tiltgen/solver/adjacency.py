@@ -173,6 +173,7 @@ class _Facets:
         self, At: np.ndarray, bt: np.ndarray, region: np.ndarray, row_offsets: np.ndarray
     ) -> None:
         self.At, self.bt, self.region, self.row_offsets = At, bt, region, row_offsets
+        self.sizes = np.diff(row_offsets)
         self.nf = At.shape[1]
         self.eye = np.eye(max(self.nf - 1, 1))
         # A point of the box on a hyperplane that meets it is within 2 sqrt(nf) of the foot of
@@ -182,25 +183,25 @@ class _Facets:
 
     def _entries(self, u: np.ndarray, v: np.ndarray):
         """Chunks of pairs as (pair slice, per entry: row and pair, segment starts): the rows of
-        ``u``'s region but ``u`` and of ``v``'s region but ``v``, pair after pair."""
-        region, offsets = self.region, self.row_offsets
-        i, j = region[u], region[v]
-        lens = (offsets[i + 1] - offsets[i]) + (offsets[j + 1] - offsets[j])
-        ends = np.cumsum(lens)
+        ``u``'s region but ``u`` and of ``v``'s region but ``v``, pair after pair (``u`` and ``v``
+        rows of two different regions)."""
+        offsets = self.row_offsets
+        i, j = self.region[u], self.region[v]
+        ends = np.cumsum(self.sizes[i] + self.sizes[j])
         lo = 0
         while lo < u.size:
             base = ends[lo - 1] if lo else 0
             hi = max(lo + 1, int(np.searchsorted(ends, base + _ENTRIES, side="right")))
-            seg_i = offsets[i[lo:hi] + 1] - offsets[i[lo:hi]]
-            seg_j = offsets[j[lo:hi] + 1] - offsets[j[lo:hi]]
-            starts = np.column_stack([offsets[i[lo:hi]], offsets[j[lo:hi]]]).ravel()
-            seg = np.column_stack([seg_i, seg_j]).ravel()
-            first = np.cumsum(seg) - seg
-            q = np.repeat(starts - first, seg) + np.arange(int(seg.sum()))
-            pair = np.repeat(np.arange(lo, hi), seg_i + seg_j)
-            own = (q == u[pair]) | (q == v[pair])
-            bounds = np.cumsum(seg_i + seg_j) - (seg_i + seg_j)
-            yield slice(lo, hi), q[~own], pair[~own], bounds - np.cumsum(np.r_[0, own])[bounds]
+            ii, jj = i[lo:hi], j[lo:hi]
+            # Per pair the two regions' row ranges, one after the other.
+            starts = np.stack((offsets[ii], offsets[jj]), axis=1).ravel()
+            seg = np.stack((self.sizes[ii], self.sizes[jj]), axis=1).ravel()
+            bounds = np.cumsum(seg) - seg
+            q = np.repeat(starts - bounds, seg) + np.arange(int(bounds[-1] + seg[-1]))
+            pair = np.repeat(np.arange(lo, hi), seg[0::2] + seg[1::2])
+            keep = (q != u[pair]) & (q != v[pair])
+            # Each pair's segment loses exactly its two own rows.
+            yield slice(lo, hi), q[keep], pair[keep], bounds[0::2] - 2 * np.arange(hi - lo)
             lo = hi
 
     def ball_at(self, points: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -224,8 +225,8 @@ class _Facets:
         for rows in (u, v):
             side = self.region[rows]
             order = np.argsort(side, kind="stable")
-            first = np.flatnonzero(np.r_[True, side[order][1:] != side[order][:-1]])
-            for lo, hi in zip(first.tolist(), np.r_[first[1:], order.size].tolist(), strict=True):
+            first = np.flatnonzero(np.diff(side[order], prepend=-1))
+            for lo, hi in zip(first.tolist(), [*first[1:].tolist(), order.size], strict=True):
                 P = order[lo:hi]
                 r0, r1 = offsets[side[P[0]]], offsets[side[P[0]] + 1]
                 slack = bt[r0:r1, None] - At[r0:r1] @ x[P].T
@@ -248,18 +249,20 @@ class _Facets:
             Aq = At[q]
             slope = np.einsum("ij,ij->i", Aq, d[pair])  # row q along the line: slope s <= room
             room = bt[q] - np.einsum("ij,ij->i", Aq, x0[pair])
-            parallel = np.abs(slope) <= _PARALLEL
-            blocked = parallel & (room < -_FEASIBLE)
             with np.errstate(divide="ignore", invalid="ignore"):
                 limit = room / slope
-            top = np.where(~parallel & (slope > 0.0), limit, np.inf)
-            bottom = np.where(~parallel & (slope < 0.0), limit, -np.inf)
-            n = pair.size
-            hi = _segment_min(top, bounds, n)
-            lo = -_segment_min(-bottom, bounds, n)
-            empty = -_segment_min(-blocked.astype(float), bounds, n) > 0.0
+            # Rows with |slope| <= _PARALLEL bound nothing, and block the line if room < 0;
+            # per pair the least upper bound, greatest lower bound and any blocking row.
+            bound = np.stack(
+                (
+                    np.where(slope > _PARALLEL, limit, np.inf),
+                    np.where(slope < -_PARALLEL, -limit, np.inf),
+                    np.where((np.abs(slope) <= _PARALLEL) & (room < -_FEASIBLE), -1.0, 0.0),
+                )
+            )
+            hi, minus_lo, blocked = _segment_min(bound, bounds, pair.size)
             length = 2.0 * ADJACENCY_MIN_RADIUS if nf == 2 else 0.0
-            out[pairs] = ~empty & (hi - lo >= length)
+            out[pairs] = (blocked >= 0.0) & (hi + minus_lo >= length)
         return out
 
     def shared_by_ldp(self, u: np.ndarray, v: np.ndarray, targets: np.ndarray | None) -> np.ndarray:
@@ -300,8 +303,9 @@ class _Facets:
             keep = ~parallel
             C = C[keep] / norms[keep, None]
             room = room[keep] / norms[keep]
-            kept = np.r_[0, np.cumsum(keep)]  # the pairs' segments once parallel rows are out
-            first, ends = kept[bounds], kept[np.r_[bounds[1:], q.size]]
+            # The pairs' segments once parallel rows are out.
+            kept = np.concatenate(([0], np.cumsum(keep)))
+            first, ends = kept[bounds], kept[np.append(bounds[1:], q.size)]
             for k, lo, hi in zip(
                 range(pairs.start, pairs.stop), first.tolist(), ends.tolist(), strict=True
             ):
@@ -367,10 +371,11 @@ class _Facets:
 
 
 def _segment_min(values: np.ndarray, bounds: np.ndarray, n: int) -> np.ndarray:
-    """The minimum of ``values`` over each segment starting at ``bounds`` (+inf if empty)."""
-    out = np.full(bounds.size, np.inf)
+    """The minimum of ``values`` (along the last axis, of length ``n``) over each segment
+    starting at ``bounds`` (+inf if empty)."""
+    out = np.full((*values.shape[:-1], bounds.size), np.inf)
     if not n:
         return out
-    nonempty = np.r_[bounds[1:], n] > bounds
-    out[nonempty] = np.minimum.reduceat(values, bounds[nonempty])
+    nonempty = np.append(bounds[1:], n) > bounds
+    out[..., nonempty] = np.minimum.reduceat(values, bounds[nonempty], axis=-1)
     return out

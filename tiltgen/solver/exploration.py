@@ -9,7 +9,9 @@ is queued, and a witness point just beyond the facet must lie in its region; whe
 (degenerate facets, thin regions stepped over), the QP is solved at the witness and its active
 set queued (the geometric step of Bemporad et al., 2002). Sets violating LICQ are not regions but
 their subsets one exchange deep are explored; degenerate ties are broken lexicographically (see
-:mod:`.subproblems`).
+:mod:`.subproblems`). The frontier is tested a whole breadth-first level at a time, as stacked
+arrays (the per-call overheads of numpy, not arithmetic, dominate small problems); the regions
+come out in the order of testing the sets one by one.
 
 Completeness is checked, not assumed: every witness must end up inside a region unless the QP
 is infeasible there, and so must a fixed number of seeded random parameters; points that are
@@ -33,7 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tiltgen.mpqp import MPQP, MPQPError
-from tiltgen.partition import Partition, contains_matrix
+from tiltgen.partition import Partition
 from tiltgen.solver.adjacency import facet_adjacency
 from tiltgen.solver.ldp import LDPForm, to_ldp
 from tiltgen.solver.subproblems import DUAL, INF, PRIMAL, Candidate, Status, Subproblems, Tolerances
@@ -42,8 +44,15 @@ from tiltgen.solver.subproblems import DUAL, INF, PRIMAL, Candidate, Status, Sub
 _CONTAINMENT_ROWS = 5000
 # Matrix products up to this many multiply-adds run on one thread in OpenBLAS.
 _BLAS_SERIAL_FLOPS = 1 << 18
-# From this many points on, containment is tested region by region (see first_region).
+# From this many points on, containment is tested region by region (see covered).
 _REGION_BY_REGION = 64
+# Below this many (point, region) pairs, they are tested one by one (see _mark_inside).
+_PAIRS_BATCHED = 8
+# Batched pairs go in chunks of at most this many gathered rows (bounded copies).
+_GATHERED_ROWS = 1 << 16
+# Beyond this many gathered row entries per region, batched pairs are tested region by region
+# (one product per region costs about as much as gathering 8000 entries).
+_GATHER_PER_REGION = 8000
 
 
 @dataclass(frozen=True)
@@ -83,7 +92,7 @@ class _Probe:
     facet: int = -1  # the facet's row in the source region
     on: np.ndarray | None = None  # the point the witness was taken from (on the facet)
     solved: bool = False
-    found_in: int = -1  # region containing the point
+    covered: bool = False  # a region contains the point
 
 
 class _Explorer:
@@ -109,6 +118,10 @@ class _Explorer:
         # Regions thinner than ``lowdim`` are dropped, which leaves slivers of that width between
         # regions: a point this close to a region counts as covered.
         self.cover_tol = 2.0 * settings.tolerances.lowdim
+        # All regions' rows [A | -b] stacked in region order (the first _row_offsets[-1] rows of
+        # a buffer that grows geometrically) and their offsets, see region_rows.
+        self._rows = np.zeros((0, nf + 1))
+        self._row_offsets = np.zeros(1, dtype=np.intp)
 
     def push(self, active: tuple[int, ...], hint: np.ndarray, expand: bool = True) -> bool:
         """Queue ``active`` unless it was queued before; whether it is new.
@@ -129,26 +142,43 @@ class _Explorer:
         return True
 
     def run(self) -> None:
-        """Test queued active sets until the frontier is empty."""
-        while self.queue:
-            if len(self.regions) >= self.settings.max_regions:
-                raise MPQPError(f"more than {self.settings.max_regions} regions: stopped")
-            active, hint, expand = self.queue.popleft()
-            cand = self.sub.evaluate(active, hint)
-            self.status_counts[cand.status.value] += 1
-            if cand.status is Status.REGION:
-                self._add_region(cand)
-            elif cand.status is Status.LICQ_BROKEN and expand:
-                for k in range(len(active)):
-                    self.push(active[:k] + active[k + 1 :], hint, expand=False)
-            elif cand.status is Status.LEX_REJECTED:
-                for i in cand.weak_add:
-                    self.push(tuple(sorted((*active, i))), hint)
-                for j in cand.weak_drop:
-                    self.push(tuple(x for x in active if x != j), hint)
+        """Test queued active sets until the frontier is empty.
 
-    def _add_region(self, cand: Candidate) -> None:
-        rows, witnesses, on, center = self.sub.facets(cand)
+        The queue is taken a whole frontier at a time and tested as one batch (see
+        :meth:`Subproblems.evaluate_batch`); what a set queues goes behind the frontier, so the
+        order of regions is the one of testing the sets one by one.
+        """
+        while self.queue:
+            batch = list(self.queue)
+            self.queue.clear()
+            cands = self.sub.evaluate_batch([a for a, _, _ in batch], [h for _, h, _ in batch])
+            regions = [c for c in cands if c.status is Status.REGION]
+            if len(self.regions) + len(regions) > self.settings.max_regions:
+                raise MPQPError(f"more than {self.settings.max_regions} regions: stopped")
+            facets = iter(self.sub.facets_batch(regions))
+            for (active, hint, expand), cand in zip(batch, cands, strict=True):
+                self.status_counts[cand.status.value] += 1
+                if cand.status is Status.REGION:
+                    self._add_region(cand, *next(facets))
+                elif cand.status is Status.LICQ_BROKEN and expand:
+                    for k in range(len(active)):
+                        self.push(active[:k] + active[k + 1 :], hint, expand=False)
+                elif cand.status is Status.LEX_REJECTED:
+                    for i in cand.weak_add:
+                        self.push(tuple(sorted((*active, i))), hint)
+                    for j in cand.weak_drop:
+                        self.push(tuple(x for x in active if x != j), hint)
+
+    def _add_region(
+        self,
+        cand: Candidate,
+        rows: np.ndarray,
+        witnesses: np.ndarray,
+        on: np.ndarray,
+        center: np.ndarray,
+    ) -> None:
+        """Record a region (``cand`` with the facets of :meth:`Subproblems.facets_batch`) and
+        queue the sets across its facets."""
         index = len(self.regions)
         self.regions.append(_Region(cand.active, cand.A[rows], cand.b[rows], cand.law, center))
         self.by_active[cand.active] = index
@@ -178,74 +208,131 @@ class _Explorer:
         active = self.sub.active_set_at(t)
         return active is not None and self.push(active, t)
 
-    def stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """All regions' facets as one row block with offsets."""
-        offsets = np.zeros(len(self.regions) + 1, dtype=np.int64)
-        offsets[1:] = np.cumsum([r.b.size for r in self.regions])
-        if not self.regions:
-            return np.zeros((0, self.ldp.nf)), np.zeros(0), offsets
-        return (
-            np.vstack([r.A for r in self.regions]),
-            np.concatenate([r.b for r in self.regions]),
-            offsets,
-        )
+    def region_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """All regions' rows as ``[A | -b]`` (``[A | -b] (t; 1) <= 0`` inside), stacked in region
+        order, and their offsets; regions added since the last call are appended."""
+        done, lo = self._row_offsets.size - 1, int(self._row_offsets[-1])
+        if done < len(self.regions):
+            new = self.regions[done:]
+            ends = np.cumsum([r.b.size for r in new]) + lo
+            hi = int(ends[-1])
+            if hi > self._rows.shape[0]:  # each row is copied O(1) times over all rounds
+                grown = np.empty((2 * hi, self.ldp.nf + 1))
+                grown[:lo] = self._rows[:lo]
+                self._rows = grown
+            self._rows[lo:hi, :-1] = np.vstack([r.A for r in new])
+            np.negative(np.concatenate([r.b for r in new]), out=self._rows[lo:hi, -1])
+            self._row_offsets = np.concatenate((self._row_offsets, ends))
+        return self._rows[: self._row_offsets[-1]], self._row_offsets
 
-    def first_region(self, points: np.ndarray) -> np.ndarray:
-        """Per point (rows), the lowest-index region containing it, or -1.
+    def covered(self, points: np.ndarray) -> np.ndarray:
+        """Per point (rows): whether a region contains it (within ``cover_tol``).
 
-        Many points are tested region by region in order, each point dropped once found (fewer
+        Many points are tested region by region, each point dropped once covered (fewer
         products than all rows times all points); a few against all regions' rows at once.
         """
-        if points.shape[0] == 0:
-            return np.zeros(0, dtype=np.intp)
-        if points.shape[0] >= _REGION_BY_REGION:
-            out = np.full(points.shape[0], -1, dtype=np.intp)
-            rest = np.arange(points.shape[0])
-            PT = points.T.copy()
-            for j, region in enumerate(self.regions):
-                inside = (region.A @ PT - region.b[:, None] <= self.cover_tol).all(axis=0)
-                if inside.any():
-                    out[rest[inside]] = j
-                    outside = ~inside
-                    rest, PT = rest[outside], PT[:, outside]
+        n = points.shape[0]
+        rows, offsets = self.region_rows()
+        if not n or not self.regions:
+            return np.zeros(n, dtype=bool)
+        lifted = np.hstack((points, np.ones((n, 1))))  # (t; 1)
+        if n >= _REGION_BY_REGION:
+            rest, lifted_T = np.arange(n), lifted.T.copy()
+            for lo, hi in zip(offsets[:-1].tolist(), offsets[1:].tolist(), strict=True):
+                outside = (rows[lo:hi] @ lifted_T).max(axis=0) > self.cover_tol
+                if not outside.all():
+                    rest, lifted_T = rest.compress(outside), lifted_T.compress(outside, axis=1)
                     if not rest.size:
                         break
+            out = np.ones(n, dtype=bool)
+            out[rest] = False
             return out
-        A, b, offsets = self.stacked()
         # Points in chunks that keep each product below OpenBLAS's threading threshold: on a
-        # loaded machine a threaded product leaves a worker spinning for ~10 ms.
-        chunk = max(1, _BLAS_SERIAL_FLOPS // max(1, A.size))
-        inside = np.hstack(
+        # loaded machine a threaded product leaves a worker spinning for ~10 ms. Every region
+        # has rows (at least nf + 1 facets), so the offsets are increasing.
+        chunk = max(1, _BLAS_SERIAL_FLOPS // rows.size)
+        return np.concatenate(
             [
-                contains_matrix(A, b, offsets, points[j : j + chunk], self.cover_tol)
-                for j in range(0, points.shape[0], chunk)
+                (
+                    np.maximum.reduceat(rows @ lifted[j : j + chunk].T, offsets[:-1], axis=0)
+                    <= self.cover_tol
+                ).any(axis=0)
+                for j in range(0, n, chunk)
             ]
         )
-        return np.where(inside.any(axis=0), inside.argmax(axis=0), -1)
 
-    def locate(self, point: np.ndarray, active: tuple[int, ...]) -> int:
-        """A region containing ``point`` among those of ``active`` (the QP's active set at the
-        point) and of the sets differing from it by one constraint (in the order of that
-        constraint), or -1 if none does.
+    def covered_near(self, points: np.ndarray, actives: list[tuple[int, ...]]) -> np.ndarray:
+        """Per point (rows): whether a region contains it among those of its active set
+        ``actives[k]`` (the QP's, or the set across a facet) and of the sets differing from it
+        by one constraint.
 
-        Witnesses and samples nearly always lie there, which saves scanning every region.
+        Witnesses and samples nearly always lie there, which saves scanning every region: the
+        region of the set itself is tried for all points at once, then the others for the
+        points still open.
         """
-        j = self.by_active.get(active, -1)
-        if j >= 0 and self._contains(j, point):
-            return j
-        near = [
-            (i, self.by_active.get(active[:k] + active[k + 1 :], -1)) for k, i in enumerate(active)
-        ]
-        near += self.by_subset.get(active, [])
-        for _, j in sorted(near):
-            if j >= 0 and self._contains(j, point):
-                return j
-        return -1
+        out = np.zeros(points.shape[0], dtype=bool)
+        own = [self.by_active.get(active, -1) for active in actives]
+        index = [k for k, j in enumerate(own) if j >= 0]
+        if index:
+            self._mark_inside(out, points, index, [own[k] for k in index])
+        index, regions = [], []
+        for k, (active, hit) in enumerate(zip(actives, out.tolist(), strict=True)):
+            if hit:
+                continue
+            for m in range(len(active)):
+                j = self.by_active.get(active[:m] + active[m + 1 :], -1)
+                if j >= 0:
+                    index.append(k)
+                    regions.append(j)
+            for _, j in self.by_subset.get(active, ()):
+                index.append(k)
+                regions.append(j)
+        if index:
+            self._mark_inside(out, points, index, regions)
+        return out
 
-    def _contains(self, j: int, point: np.ndarray) -> bool:
-        """Whether region ``j`` contains ``point`` (within ``cover_tol``)."""
-        region = self.regions[j]
-        return bool((region.A @ point - region.b).max() <= self.cover_tol)
+    def _mark_inside(
+        self, out: np.ndarray, points: np.ndarray, index: list[int], regions: list[int]
+    ) -> None:
+        """Set ``out[index[k]]`` where region ``regions[k]`` contains ``points[index[k]]``
+        (within ``cover_tol``).
+
+        A few pairs are tested one by one; more with all their rows gathered in one pass (which
+        costs about as much as eight single tests), or, where that would gather many rows per
+        region (large regions, many points each), with one product per region.
+        """
+        if len(index) < _PAIRS_BATCHED:
+            for k, j in zip(index, regions, strict=True):
+                region = self.regions[j]
+                out[k] = out[k] or (region.A @ points[k] - region.b).max() <= self.cover_tol
+            return
+        rows, offsets = self.region_rows()
+        index_, regions_ = np.array(index), np.array(regions)
+        region_sizes = np.diff(offsets)
+        lifted = np.hstack((points, np.ones((points.shape[0], 1))))  # (t; 1)
+        gathered = int(region_sizes[regions_].sum()) * lifted.shape[1]
+        if gathered > _GATHER_PER_REGION * len(self.regions):
+            order = np.argsort(regions_, kind="stable")
+            index_, regions_ = index_[order], regions_[order]
+            first = np.flatnonzero(np.diff(regions_, prepend=-1)).tolist()
+            for lo, hi in zip(first, [*first[1:], regions_.size], strict=True):
+                j = int(regions_[lo])
+                block = rows[offsets[j] : offsets[j + 1]]
+                # Points in chunks that keep each product on one thread (see covered).
+                step = max(1, _BLAS_SERIAL_FLOPS // block.size)
+                for k in range(lo, hi, step):
+                    points_k = index_[k : min(hi, k + step)]
+                    inside = (block @ lifted[points_k].T).max(axis=0) <= self.cover_tol
+                    out[points_k[inside]] = True
+            return
+        step = max(1, _GATHERED_ROWS // int(region_sizes[regions_].max()))
+        for lo in range(0, index_.size, step):
+            k, j = index_[lo : lo + step], regions_[lo : lo + step]
+            sizes = region_sizes[j]
+            starts = np.cumsum(sizes) - sizes
+            row = np.repeat(offsets[j] - starts, sizes) + np.arange(int(starts[-1] + sizes[-1]))
+            excess = np.einsum("ij,ij->i", rows[row], lifted[np.repeat(k, sizes)])
+            out[k[np.maximum.reduceat(excess, starts) <= self.cover_tol]] = True
 
     def resolve_probes(self) -> tuple[list[_Probe], bool]:
         """Match witnesses to the regions containing them.
@@ -256,11 +343,13 @@ class _Explorer:
         witnesses that no region contains and whose set was not just queued, and whether a
         set was queued.
         """
-        kept, open_probes, new = [], [], False
+        # Regions change only in run(), so the containment tests are batched: first near the
+        # sets across the facets (or the QP's, found in an earlier call), then near the QP's
+        # active sets found here, then among all regions.
+        self._search_near([p for p in self.probes if not p.covered])
+        kept, open_probes, solved, new = [], [], [], False
         for probe in self.probes:
-            if probe.found_in < 0:
-                probe.found_in = self.locate(probe.point, probe.near)
-            if probe.found_in < 0 and not probe.solved:
+            if not probe.covered and not probe.solved:
                 active = self.sub.active_set_at(probe.point)
                 if active is None:
                     self.infeasible_probes.append(probe)
@@ -270,15 +359,23 @@ class _Explorer:
                     new = True
                     kept.append(probe)
                     continue
-                probe.found_in = self.locate(probe.point, active)
+                solved.append(probe)
             kept.append(probe)
-            if probe.found_in < 0:
-                open_probes.append(probe)
+            open_probes.append(probe)
         self.probes = kept
+        self._search_near(solved)
+        open_probes = [p for p in open_probes if not p.covered]
         points = np.array([p.point for p in open_probes]).reshape(-1, self.ldp.nf)
-        for probe, j in zip(open_probes, self.first_region(points), strict=True):
-            probe.found_in = int(j)
-        return [p for p in open_probes if p.found_in < 0], new
+        for probe, hit in zip(open_probes, self.covered(points).tolist(), strict=True):
+            probe.covered = hit
+        return [p for p in open_probes if not p.covered], new
+
+    def _search_near(self, probes: list[_Probe]) -> None:
+        """Mark the ``probes`` that a region of their ``near`` set or its neighbours contains."""
+        points = np.array([p.point for p in probes]).reshape(-1, self.ldp.nf)
+        hits = self.covered_near(points, [p.near for p in probes])
+        for probe, hit in zip(probes, hits.tolist(), strict=True):
+            probe.covered = hit
 
     def uncovered(self, points: np.ndarray) -> np.ndarray:
         """The points (rows) that no region contains and where the QP is feasible.
@@ -292,14 +389,14 @@ class _Explorer:
             # Points shown infeasible by a witness beyond the feasible set are in no region
             # either (they are ~1e-5 or more outside it, see infeasible_beyond).
             points = points[~self.infeasible_beyond(points)]
-            rest = points[self.first_region(points) < 0]
+            rest = points[~self.covered(points)]
             feasible = [self.sub.active_set_at(t) is not None for t in rest]
             return rest[np.asarray(feasible, dtype=bool)]
         actives = [self.sub.active_set_at(t) for t in points]
         feasible = [i for i, a in enumerate(actives) if a is not None]
-        near = [self.locate(points[i], actives[i]) >= 0 for i in feasible]
-        rest = points[[i for i, hit in zip(feasible, near, strict=True) if not hit]]
-        return rest[self.first_region(rest) < 0]
+        rest = points[feasible]
+        rest = rest[~self.covered_near(rest, [actives[i] for i in feasible])]
+        return rest[~self.covered(rest)]
 
     def infeasible_beyond(self, points: np.ndarray) -> np.ndarray:
         """Per point (rows), whether it is shown infeasible by a witness where the QP is.
@@ -322,50 +419,54 @@ class _Explorer:
         if not beta.size or not points.shape[0]:
             return out
         margin = a @ points.T - beta[:, None]  # (cuts, points)
-        candidates = (margin > 0.0).any(axis=0).nonzero()[0]
-        if not candidates.size:
-            return out
-        P = points[candidates]
-        dist = np.sqrt(((P[None, :, :] - p[:, None, :]) ** 2).sum(axis=2))
-        need = 2.0 * s[:, None] * (1.0 + dist / rho[:, None]) + 1e-9
-        out[candidates] = (margin[:, candidates] > need).any(axis=0)
+        # The bound is at least 2 s + 1e-9 (|t - p| >= 0): only pairs beyond that need |t - p|.
+        cut, k = (margin > 2.0 * s[:, None] + 1e-9).nonzero()
+        dist = np.sqrt(((points[k] - p[cut]) ** 2).sum(axis=1))
+        need = 2.0 * s[cut] * (1.0 + dist / rho[cut]) + 1e-9
+        out[k[margin[cut, k] > need]] = True
         return out
 
     def _update_cuts(self) -> None:
         """Turn the witnesses found infeasible since the last call into the cuts of
-        :meth:`infeasible_beyond`: ``(a, beta, p, s, rho)`` as arrays, one row per cut."""
+        :meth:`infeasible_beyond`: ``(a, beta, p, s, rho)`` as arrays, one row per cut (all new
+        witnesses at once)."""
         new = self.infeasible_probes[self.n_cut_probes :]
         self.n_cut_probes = len(self.infeasible_probes)
-        rows = []
-        for probe in new:
-            region = self.regions[probe.source]
-            a, beta = region.A[probe.facet], region.b[probe.facet]
-            p = probe.on - (a @ probe.on - beta) * a  # onto the facet's hyperplane
-            s = float(a @ probe.point - beta)
-            # The witness must lie on the normal through p (not clipped to the box).
-            if not (s > 0.0 and np.abs(probe.point - p - s * a).max() <= 1e-12):
-                continue
-            others = np.ones(region.b.size, dtype=bool)
-            others[probe.facet] = False
-            A, b = region.A[others], region.b[others]
-            slack = b - A @ p
-            across = np.sqrt(np.maximum(1.0 - (A @ a) ** 2, 0.0))  # |a_i projected on the facet|
-            if slack.min(initial=np.inf) <= 0.0:
-                continue
-            with np.errstate(divide="ignore"):
-                rho = float(np.min(np.where(across > 1e-9, slack / across, np.inf)))
-            if np.isfinite(rho) and rho > 0.0:
-                rows.append((a, beta, p, s, rho))
-        if rows:
-            a, beta, p, s, rho = zip(*rows, strict=True)
-            old = self.cuts
-            self.cuts = (
-                np.vstack([old[0], *a]),
-                np.concatenate([old[1], beta]),
-                np.vstack([old[2], *p]),
-                np.concatenate([old[3], s]),
-                np.concatenate([old[4], rho]),
-            )
+        if not new:
+            return
+        rows, offsets = self.region_rows()
+        nf = self.ldp.nf
+        source = np.array([q.source for q in new])
+        facet = offsets[source] + np.array([q.facet for q in new])
+        on, witness = np.array([q.on for q in new]), np.array([q.point for q in new])
+        a, beta = rows[facet, :nf], -rows[facet, nf]
+        p = on - (np.einsum("ij,ij->i", a, on) - beta)[:, None] * a  # onto the facet's hyperplane
+        s = np.einsum("ij,ij->i", a, witness) - beta
+        # The witness must lie on the normal through p (not clipped to the box).
+        keep = (s > 0.0) & (np.abs(witness - p - s[:, None] * a).max(axis=1) <= 1e-12)
+        if not keep.any():
+            return
+        # Per row of each source region: the slack at p and |a_i projected on the facet|; the
+        # facet's own row is left out (infinite slack).
+        sizes = np.diff(offsets)[source]
+        starts = np.cumsum(sizes) - sizes
+        row = np.repeat(offsets[source] - starts, sizes) + np.arange(int(sizes.sum()))
+        cut = np.repeat(np.arange(len(new)), sizes)
+        A, own = rows[row, :nf], row == facet[cut]
+        slack = -rows[row, nf] - np.einsum("ij,ij->i", A, p[cut])
+        slack[own] = np.inf
+        across = np.sqrt(np.maximum(1.0 - np.einsum("ij,ij->i", A, a[cut]) ** 2, 0.0))
+        ratio = np.divide(slack, across, out=np.full(row.size, np.inf), where=across > 1e-9)
+        rho = np.minimum.reduceat(ratio, starts)
+        keep &= (np.minimum.reduceat(slack, starts) > 0.0) & np.isfinite(rho) & (rho > 0.0)
+        old = self.cuts
+        self.cuts = (
+            np.vstack((old[0], a[keep])),
+            np.concatenate((old[1], beta[keep])),
+            np.vstack((old[2], p[keep])),
+            np.concatenate((old[3], s[keep])),
+            np.concatenate((old[4], rho[keep])),
+        )
 
     def repair(self, probes: list[_Probe], points: np.ndarray, rng: np.random.Generator) -> bool:
         """Seed exploration around uncovered points: QPs at nearby points, all +-1 sets of the
@@ -409,8 +510,9 @@ def solve(
     rng = np.random.default_rng(settings.seed)
     with tqdm(desc="regions", unit="reg", disable=not progress, leave=False) as bar:
         ex = _Explorer(ldp, settings, bar)
-        start = _start_point(ldp, ex.sub)
-        ex.seed_point(start)
+        start, active = _start_point(ldp, ex.sub)
+        if active is not None:
+            ex.push(active, start)
         ex.run()
         t_explore = time.perf_counter() - t_start
         open_samples = rng.uniform(-1.0, 1.0, size=(settings.coverage_samples, ldp.nf))
@@ -459,11 +561,13 @@ def solve(
     return _assemble(ex, ldp, mpqp, meta)
 
 
-def _start_point(ldp: LDPForm, sub: Subproblems) -> np.ndarray:
-    """A feasible normalised parameter: the box centre if feasible, else one from a lifted LDP."""
+def _start_point(ldp: LDPForm, sub: Subproblems) -> tuple[np.ndarray, tuple[int, ...] | None]:
+    """A feasible normalised parameter, the box centre if feasible, else one from a lifted LDP;
+    and the QP's active set there (None if the QP is found infeasible at the lifted LDP's)."""
     t = np.zeros(ldp.nf)
-    if sub.active_set_at(t) is not None:
-        return t
+    active = sub.active_set_at(t)
+    if active is not None:
+        return t, active
     # Feasibility in (t, u): M u - E_t t <= E_c, the box and the parameter constraints.
     nf, nz = ldp.nf, ldp.nz
     A = np.vstack(
@@ -480,7 +584,8 @@ def _start_point(ldp: LDPForm, sub: Subproblems) -> np.ndarray:
     )
     if flag not in (1, 2):
         raise MPQPError("the QP is infeasible for every parameter in the box")
-    return np.asarray(x[:nf])
+    t = np.asarray(x[:nf])
+    return t, sub.active_set_at(t)
 
 
 def _assemble(ex: _Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:

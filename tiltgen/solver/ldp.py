@@ -10,11 +10,12 @@ Constraints whose ``M`` row vanishes do not involve ``z``: they are parameter co
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import pairwise
 
 import numpy as np
-import scipy.linalg
+from scipy.linalg import lapack
 
 from tiltgen.mpqp import MPQP, MPQPError
 
@@ -105,10 +106,10 @@ def to_ldp(mpqp: MPQP) -> LDPForm:
     free = mpqp.theta_ub > mpqp.theta_lb
     center = np.where(free, 0.5 * (mpqp.theta_lb + mpqp.theta_ub), mpqp.theta_lb)
     scale = np.where(free, 0.5 * (mpqp.theta_ub - mpqp.theta_lb), 0.0)
-    HF = scipy.linalg.cho_solve((L, True), mpqp.F, check_finite=False)
+    HF = _lapack(lapack.dpotrs, L, mpqp.F, lower=1)
     # z = L^-T u - H^-1 F theta turns the cost into 1/2 |u|^2 and the constraints into
-    # M u <= w + (S + G H^-1 F) theta.
-    M = scipy.linalg.solve_triangular(L, mpqp.G.T, lower=True, check_finite=False).T
+    # M u <= w + (S + G H^-1 F) theta. L^-1 G' as L' transposed (L is C-ordered, L' Fortran).
+    M = _lapack(lapack.dtrtrs, L.T, mpqp.G.T, lower=0, trans=1).T
     D = mpqp.S + mpqp.G @ HF
     E = np.hstack([D[:, free] * scale[free], (mpqp.w + D @ center)[:, None]])
     norms = np.linalg.norm(M, axis=1)
@@ -116,7 +117,7 @@ def to_ldp(mpqp: MPQP) -> LDPForm:
     M = M[involve] / norms[involve, None]
     Eldp = E[involve] / norms[involve, None]
     param_A, param_b = _parameter_rows(-E[~involve, :-1], E[~involve, -1])
-    LM = scipy.linalg.solve_triangular(L.T, M.T, lower=False, check_finite=False)
+    LM = _lapack(lapack.dtrtrs, L.T, M.T, lower=0)
     K0 = -np.hstack([HF[:, free] * scale[free], (HF @ center)[:, None]])
     return LDPForm(
         M=M,
@@ -131,6 +132,18 @@ def to_ldp(mpqp: MPQP) -> LDPForm:
         scale=scale,
         free=free,
     )
+
+
+def _lapack(
+    routine: Callable[..., tuple[np.ndarray, int]], a: np.ndarray, b: np.ndarray, **options: int
+) -> np.ndarray:
+    """The solution from LAPACK's ``routine`` (potrs or trtrs) for the factor ``a``: the calls
+    that scipy.linalg's cho_solve and solve_triangular make, without their input checks, which
+    cost more than the solves here."""
+    x, info = routine(a, b, **options)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"LAPACK solve failed (info {info})")
+    return x
 
 
 def _parameter_rows(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

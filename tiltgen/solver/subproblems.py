@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import enum
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import daqp
@@ -32,8 +33,8 @@ INF = 1e30
 # redundant without an LDP. It is far above DAQP's tolerances, so that the LDP, whose margin
 # and tolerances are 1e-9 and below, would have found the row redundant too.
 _REDUNDANT_GAP = 1e-6
-_BOUND_WORK = 20_000  # at most this many entries in the dual-bound arrays of one region
-_BOUND_MIN_ROWS = 6  # rows left for LDPs from which the dual bound is tried
+_BOUND_WORK = 20_000  # see Subproblems._dual_bound_redundant
+_BATCH_ENTRIES = 1 << 20  # entries of the largest (candidates x rows x rows) array of a batch
 _DAQP_OK = (1, 2)  # optimal, soft optimal
 _DAQP_INFEASIBLE = -1
 
@@ -71,7 +72,7 @@ class Tolerances:
     daqp_sing: float = 1e-14
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(eq=False, slots=True)
 class Candidate:
     """One tested active set (LDP row indices, sorted).
 
@@ -124,6 +125,9 @@ class Subproblems:
         self.empty_rows = -ldp.E
         self.no_T = np.zeros((0, ldp.E.shape[1]))
         self._kinds: dict[int, np.ndarray] = {}
+        # Candidates per stacked batch: the (rows x rows) arrays of facets_batch stay small.
+        n_rows = ldp.m + self.fixed_b.size
+        self.batch = max(1, _BATCH_ENTRIES // (n_rows * n_rows))
         self._lowers: dict[int, np.ndarray] = {}
         # Statistics: feasibility/facet problems solved, and DAQP failures that fell back to an
         # LP (feasibility) or to the reference QP solver (active set at a parameter).
@@ -134,146 +138,167 @@ class Subproblems:
     # -- the region of one active set -------------------------------------------------------
 
     def evaluate(self, active: tuple[int, ...], hint: np.ndarray) -> Candidate:
-        """Test ``active``: LICQ, lexicographic optimality, full-dimensionality (one LDP).
+        """:meth:`evaluate_batch` for one active set."""
+        return self.evaluate_batch([active], [hint])[0]
 
-        ``hint`` is a parameter near which the region is expected; the interior point returned
-        is the point of the region shrunk by ``lowdim`` closest to it.
+    def evaluate_batch(
+        self, actives: Sequence[tuple[int, ...]], hints: Sequence[np.ndarray]
+    ) -> list[Candidate]:
+        """Test each active set: LICQ, lexicographic optimality, full-dimensionality (one LDP).
 
-        This runs once per candidate: written for few numpy calls (a small problem spends most
-        of its time here and in :meth:`facets`), with the arithmetic of every value that ends up
-        in a region kept as is (matrix products of the same shapes).
+        ``hints[i]`` is a parameter near which the region of ``actives[i]`` is expected; the
+        interior point returned is the point of the region shrunk by ``lowdim`` closest to it.
+
+        The sets are tested together, as stacked arrays per active-set size: a small problem
+        spends most of its time in per-call overheads of numpy, which a batch pays once. Rows
+        that vanish identically (the opposite bound of an active constraint, parallel or
+        duplicated rows) stay in place as ``0 t <= 1`` (every candidate of ``m`` LDP rows then
+        has ``m`` rows, which the batch of :meth:`facets_batch` needs): an infeasible one
+        empties the set, and a zero one decides lexicographic optimality.
         """
+        out: list[Candidate | None] = [None] * len(actives)
+        by_size: dict[int, list[int]] = {}
+        for i, active in enumerate(actives):
+            if len(active) > self.ldp.nz:
+                out[i] = Candidate(active, Status.LICQ_BROKEN)
+            else:
+                by_size.setdefault(len(active), []).append(i)
+        for k, members in by_size.items():
+            for lo in range(0, len(members), self.batch):
+                chunk = members[lo : lo + self.batch]
+                found = self._evaluate_size(
+                    k, [actives[i] for i in chunk], [hints[i] for i in chunk]
+                )
+                for i, cand in zip(chunk, found, strict=True):
+                    out[i] = cand
+        return out  # type: ignore[return-value]
+
+    def _evaluate_size(
+        self, k: int, actives: list[tuple[int, ...]], hints: list[np.ndarray]
+    ) -> list[Candidate]:
+        """:meth:`evaluate_batch` for active sets of one size ``k``."""
         ldp, tol = self.ldp, self.tol
-        k = len(active)
-        if k > ldp.nz:
-            return Candidate(active, Status.LICQ_BROKEN)
-        act = np.array(active, dtype=np.intp)
-        chol = self.no_T
+        m, nB = ldp.m, len(actives)
+        act = np.array(actives, dtype=np.intp).reshape(nB, k)
+        status: list[Status | None] = [None] * nB
         if k:
-            MMA = ldp.MM[act[:, None], act]
-            # Cholesky pivots can stay large on a numerically singular M_A M_A', so test the
-            # smallest singular value of M_A (unit rows) itself; one row has MMA = [[1]].
-            if k > 1 and lapack.dsyevd(MMA, compute_v=0)[0][0] < tol.licq**2:
-                return Candidate(active, Status.LICQ_BROKEN)
-            chol = np.linalg.cholesky(MMA)
-            T = _cho_solve(chol, ldp.E[act])
-            R = ldp.MM[:, act] @ T - ldp.E  # primal residual M_i u - E_i, zero on A
-            inactive = self.all_rows.copy()
-            inactive[act] = False
-            inact = inactive.nonzero()[0]
-            rows = np.concatenate((R[inact], T))
+            MMA = ldp.MM[act[:, :, None], act[:, None, :]]
+            if k > 1:
+                # Cholesky pivots can stay large on a numerically singular M_A M_A', so test the
+                # smallest singular value of M_A (unit rows) itself; one row has MMA = [[1]].
+                for j in (np.linalg.eigvalsh(MMA)[:, 0] < tol.licq**2).nonzero()[0]:
+                    status[j] = Status.LICQ_BROKEN
+                MMA[[s is not None for s in status]] = self.eye_nz[:k, :k]  # keep solve defined
+            T = np.linalg.solve(MMA, ldp.E[act])  # (nB, k, nf + 1)
+            # primal residual M_i u - E_i (zero on A), the rows of MM being its columns
+            R = np.matmul(ldp.MM[act].transpose(0, 2, 1), T) - ldp.E
+            inactive = np.ones((nB, m), dtype=bool)
+            inactive[np.arange(nB)[:, None], act] = False
+            inact = inactive.nonzero()[1].reshape(nB, m - k)
+            rows = np.empty((nB, m, T.shape[2]))
+            rows[:, : m - k] = R[np.arange(nB)[:, None], inact]
+            rows[:, m - k :] = T
+            laws = np.matmul(ldp.LM[:, act].transpose(1, 0, 2), T) + ldp.K0
         else:
-            T, inact, rows = self.no_T, self.arange_m, self.empty_rows
-        A_raw, b_raw = rows[:, :-1], -rows[:, -1]
-        # np.linalg.norm(A_raw, axis=1), without its wrapper
-        norms = np.sqrt(np.add.reduce(A_raw * A_raw, axis=1))
+            MMA = T = laws = None
+            inact = self.arange_m
+            rows = np.broadcast_to(self.empty_rows, (nB, *self.empty_rows.shape))
+        A_raw, b_raw = rows[..., :-1], -rows[..., -1]
+        # Each candidate's rows: its LDP rows (unit, vanishing ones as 0 t <= 1), then the fixed
+        # rows; filled in place, as concatenating the batch would copy it twice.
+        n_fixed = self.fixed_b.size
+        A_all = np.empty((nB, m + n_fixed, ldp.nf))
+        b_all = np.empty((nB, m + n_fixed))
+        l1_all = np.empty((nB, m + n_fixed))
+        index_all = np.empty((nB, m + n_fixed), dtype=np.intp)
+        A_all[:, m:], b_all[:, m:], l1_all[:, m:] = self.fixed_A, self.fixed_b, self.fixed_l1
+        index_all[:, : m - k], index_all[:, m - k : m] = inact, act
+        index_all[:, m:] = self.fixed_index
+        A_rows, b_rows, l1 = A_all[:, :m], b_all[:, :m], l1_all[:, :m]
+        # np.linalg.norm(A_raw, axis=2), without its wrapper
+        norms = np.sqrt(np.add.reduce(A_raw * A_raw, axis=2))
         zero_tol = tol.zero * self.scale
         vanish = norms <= zero_tol
-        if vanish.any():
-            return self._evaluate_vanishing(
-                active, hint, act, chol, T, inact, A_raw, b_raw, norms, vanish
+        norms[vanish] = 1.0
+        np.divide(A_raw, norms[:, :, None], out=A_rows)
+        np.divide(b_raw, norms, out=b_rows)
+        A_rows[vanish] = 0.0
+        b_vanish = np.where(vanish, b_raw, 0.0)
+        b_rows[vanish] = 1.0
+        # Cheap rejection before the LDP: a row that no point of the box satisfies with margin,
+        # or a vanishing row that fails everywhere.
+        np.add.reduce(np.abs(A_rows), axis=2, out=l1)
+        empty = (l1 < tol.lowdim - b_rows).any(axis=1) | (b_vanish < -zero_tol).any(axis=1)
+        weak_rows = vanish & (np.abs(b_vanish) <= zero_tol)
+        index_raw = index_all[:, :m]
+        kinds = self._row_kinds(k)
+        out = []
+        for j, (active, hint) in enumerate(zip(actives, hints, strict=True)):
+            if status[j] is not None:
+                out.append(Candidate(active, status[j]))
+                continue
+            if empty[j] or self.fixed_reject:
+                out.append(Candidate(active, Status.EMPTY))
+                continue
+            t0 = self._interior_point(A_all[j], b_all[j], hint)
+            if t0 is None:
+                out.append(Candidate(active, Status.EMPTY))
+                continue
+            weak = weak_rows[j].nonzero()[0]
+            if weak.size:
+                lex = self._lex_rejection(
+                    active, act[j], None if MMA is None else MMA[j], weak, index_raw[j]
+                )
+                if lex is not None:
+                    out.append(lex)
+                    continue
+            law = ldp.K0 if laws is None else laws[j]
+            out.append(
+                Candidate(
+                    active,
+                    Status.REGION,
+                    A=A_all[j],
+                    b=b_all[j],
+                    kinds=kinds,
+                    index=index_all[j],
+                    law=law,
+                    t0=t0,
+                    l1=l1_all[j],
+                )
             )
-        A = np.concatenate((A_raw / norms[:, None], self.fixed_A))
-        b = np.concatenate((b_raw / norms, self.fixed_b))
-        # Cheap rejection before the LDP: a row that no point of the box satisfies with margin.
-        l1 = np.abs(A[: ldp.m]).sum(axis=1)
-        if self.fixed_reject or (l1 < tol.lowdim - b[: ldp.m]).any():
-            return Candidate(active, Status.EMPTY)
-        t0 = self._interior_point(A, b, hint)
-        if t0 is None:
-            return Candidate(active, Status.EMPTY)
-        law = ldp.LM[:, act] @ T + ldp.K0
-        return Candidate(
-            active,
-            Status.REGION,
-            A=A,
-            b=b,
-            kinds=self._row_kinds(k),
-            index=np.concatenate((inact, act, self.fixed_index)),
-            law=law,
-            t0=t0,
-            l1=np.concatenate((l1, self.fixed_l1)),
-        )
+        return out
 
-    def _evaluate_vanishing(
+    def _lex_rejection(
         self,
         active: tuple[int, ...],
-        hint: np.ndarray,
         act: np.ndarray,
-        chol: np.ndarray,
-        T: np.ndarray,
-        inact: np.ndarray,
-        A_raw: np.ndarray,
-        b_raw: np.ndarray,
-        norms: np.ndarray,
-        vanish: np.ndarray,
-    ) -> Candidate:
-        """:meth:`evaluate` for a set with rows that vanish identically (the opposite bound of an
-        active constraint, parallel or duplicated rows): they are dropped, an infeasible one
-        empties the set, and a zero one decides lexicographic optimality."""
-        ldp, tol = self.ldp, self.tol
-        k = act.size
-        zero_tol = tol.zero * self.scale
-        b_vanish = b_raw[vanish]
-        if (b_vanish < -zero_tol).any():
-            return Candidate(active, Status.EMPTY)
-        kept = (~vanish).nonzero()[0]
-        n_kept = kept.size
-        kept_norms = norms[kept]
-        A = np.concatenate((A_raw[kept] / kept_norms[:, None], self.fixed_A))
-        b = np.concatenate((b_raw[kept] / kept_norms, self.fixed_b))
-        l1 = np.abs(A[:n_kept]).sum(axis=1)
-        if self.fixed_reject or (l1 < tol.lowdim - b[:n_kept]).any():
-            return Candidate(active, Status.EMPTY)
-        t0 = self._interior_point(A, b, hint)
-        if t0 is None:
-            return Candidate(active, Status.EMPTY)
-
-        # Raw row i is primal (constraint inact[i]) for i < m - k, else dual (act[i - m + k]).
-        index_raw = np.concatenate((inact, act))
-        n_primal = ldp.m - k
-        weak = vanish.nonzero()[0][np.abs(b_vanish) <= zero_tol].tolist()
-        if weak:
-            wrong = [
-                i
-                for i in weak
-                if not _lex_positive(
-                    self._eps_coefficients(
-                        PRIMAL if i < n_primal else DUAL, index_raw[i], act, chol
-                    )
-                )
-            ]
-            if wrong:
-                return Candidate(
-                    active,
-                    Status.LEX_REJECTED,
-                    weak_add=tuple(int(index_raw[i]) for i in wrong if i < n_primal),
-                    weak_drop=tuple(int(index_raw[i]) for i in wrong if i >= n_primal),
-                )
-        law = ldp.LM[:, act] @ T + ldp.K0
-        kept_primal = int(np.searchsorted(kept, n_primal))
-        kinds = np.concatenate(
-            (
-                np.full(kept_primal, PRIMAL),
-                np.full(n_kept - kept_primal, DUAL),
-                self.fixed_kinds,
+        MMA: np.ndarray | None,
+        weak: np.ndarray,
+        index_raw: np.ndarray,
+    ) -> Candidate | None:
+        """The LEX_REJECTED candidate if a row that vanishes with a zero right-hand side (raw
+        row ``i`` is primal, constraint ``index_raw[i]``, for ``i < m - k``, else dual) has a
+        negative slack under the perturbation ``eps^(j+1)``; None if all are lex-positive."""
+        n_primal = self.ldp.m - act.size
+        chol = self.no_T if MMA is None else _cholesky(MMA)
+        wrong = [
+            i
+            for i in weak.tolist()
+            if not _lex_positive(
+                self._eps_coefficients(PRIMAL if i < n_primal else DUAL, index_raw[i], act, chol)
             )
-        )
+        ]
+        if not wrong:
+            return None
         return Candidate(
             active,
-            Status.REGION,
-            A=A,
-            b=b,
-            kinds=kinds,
-            index=np.concatenate((index_raw[kept], self.fixed_index)),
-            law=law,
-            t0=t0,
-            l1=np.concatenate((l1, self.fixed_l1)),
+            Status.LEX_REJECTED,
+            weak_add=tuple(int(index_raw[i]) for i in wrong if i < n_primal),
+            weak_drop=tuple(int(index_raw[i]) for i in wrong if i >= n_primal),
         )
 
     def _row_kinds(self, k: int) -> np.ndarray:
-        """Row kinds of a candidate with ``k`` active rows and none vanishing (cached, read
-        only)."""
+        """Row kinds of a candidate with ``k`` active rows (cached, read only)."""
         kinds = self._kinds.get(k)
         if kinds is None:
             m = self.ldp.m
@@ -362,10 +387,8 @@ class Subproblems:
             x = np.asarray(x)
             if one_sided or lower_row >= 0:
                 Ax = A @ x
-                excess = (Ax - upper).max(initial=0.0)
-                if lower_row >= 0:
-                    excess = max(excess, lower[lower_row] - Ax[lower_row])
-                ok = excess <= self.tol.feasible
+                short = lower[lower_row] - Ax[lower_row] if lower_row >= 0 else 0.0
+                ok = max(np.subtract(Ax, upper, out=Ax).max(), short) <= self.tol.feasible
             else:
                 ok = _violation(A, upper, lower, x) <= self.tol.feasible
             if ok:
@@ -421,75 +444,101 @@ class Subproblems:
 
     # -- minimal representation and facet witnesses ----------------------------------------
 
-    def facets(self, cand: Candidate) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Minimal H-representation of a REGION candidate and a witness beyond each facet.
+    def facets_batch(
+        self, cands: Sequence[Candidate]
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        """Per REGION candidate, its minimal H-representation and a witness beyond each facet.
 
-        Returns the facet row indices (into ``cand.A``), per facet a point in the box just beyond
-        it (NaN for box facets) and the point of the region's closure on it the witness was
-        taken from (just beyond the facet, by ``facet``), and a central interior point. Rows
-        that cannot bind anywhere in the box are dropped without an LDP, and so are rows that
-        :func:`_projection_witnesses` certifies as facets. Every other row gets one feasibility
-        LDP "is there a point of the region without this row that violates it by ``facet``?",
-        tested in order and removed as soon as found redundant (so duplicated rows keep exactly
-        one copy).
+        Returns per candidate the facet row indices (into ``cand.A``), per facet a point in the
+        box just beyond it (NaN for box facets) and the point of the region's closure on it the
+        witness was taken from (just beyond the facet, by ``facet``), and a central interior
+        point. Rows that cannot bind anywhere in the box are dropped without an LDP, and so are
+        rows that :func:`_projection_witnesses` certifies as facets. Every other row gets one
+        feasibility LDP "is there a point of the region without this row that violates it by
+        ``facet``?", tested in order and removed as soon as found redundant (so duplicated rows
+        keep exactly one copy). The centring and the projections run on the stacked batch (all
+        candidates have the same number of rows, see :meth:`evaluate_batch`).
         """
         tol = self.tol
-        A, b = cand.A, cand.b
-        n = b.size
-        n_box = self.n_box
-        # The box rows are the last ones; the box bound of a row is its l1 norm.
-        can_bind = np.empty(n, dtype=bool)
-        np.greater(cand.l1[: n - n_box], b[: n - n_box], out=can_bind[: n - n_box])
-        can_bind[n - n_box :] = True
-        t0 = self._center(cand.t0, A, b)
-        binding = can_bind.nonzero()[0]
-        certified, beyond = _projection_witnesses(A[binding], b[binding], t0, tol.facet)
-        facet_rows = binding[certified]
-        open_rows = binding[~certified]
-        points = np.full(A.shape, np.nan)
-        points[facet_rows] = beyond[certified]
-        is_facet = np.zeros(n, dtype=bool)
-        is_facet[facet_rows] = True
-        upper = np.where(can_bind, b, INF)
-        # Rows that a dual bound over the box and the certified facets shows to stay below their
-        # bound by ``_REDUNDANT_GAP`` on the region are redundant: their LDP would find nothing
-        # (see _box_dual_bound), so it is skipped, and they are dropped when their turn comes, as
-        # the LDP would drop them (the rows tested before them are tested with them, as always).
-        # The bound costs about two LDPs, so it is tried where it can save more.
-        skip: set[int] = set()
-        inner = open_rows[open_rows < n - n_box]
-        inner_facets = facet_rows[facet_rows < n - n_box]
-        if (
-            inner.size >= _BOUND_MIN_ROWS
-            and inner_facets.size
-            and inner.size * inner_facets.size * A.shape[1] ** 2 <= _BOUND_WORK
-        ):
-            bound = _box_dual_bound(A[inner], A[inner_facets], b[inner_facets])
-            skip = set(inner[bound < b[inner] - _REDUNDANT_GAP].tolist())
-        if open_rows.size:
-            lower = np.full(n, -INF)
-            f, margin = -t0, tol.facet
-            for r in open_rows.tolist():
-                if r in skip:
-                    upper[r] = INF
-                    continue
-                br = b[r]
-                upper[r], lower[r] = INF, br + margin
-                x = self._closest(t0, A, upper, lower, lower_row=r, f=f)
-                lower[r] = -INF
+        out = []
+        for lo in range(0, len(cands), self.batch):
+            chunk = cands[lo : lo + self.batch]
+            A = np.stack([c.A for c in chunk])
+            b = np.stack([c.b for c in chunk])
+            l1 = np.stack([c.l1 for c in chunk])
+            # The box rows are the last ones (they always can bind); the box bound of a row is
+            # its l1 norm.
+            can_bind = l1 > b
+            can_bind[:, -self.n_box :] = True
+            t0 = self._center(np.stack([c.t0 for c in chunk]), A, b)
+            is_facet, points = _projection_witnesses(A, b, t0, tol.facet)
+            is_facet &= can_bind
+            open_rows = can_bind & ~is_facet
+            # Rows shown redundant by the dual bound (against the certified facets only, so
+            # all of them at once) would have an LDP that finds nothing.
+            redundant = self._dual_bound_redundant(A, b, open_rows, is_facet)
+            upper = np.where(can_bind & ~redundant, b, INF)
+            lower = np.full(b.shape, -INF)
+            # One LDP per row left, in order: a redundant one is dropped from ``upper`` at
+            # once, so that the rows after it are tested without it.
+            for i, r in zip(*(open_rows & ~redundant).nonzero(), strict=True):
+                upper_i, lower_i, br = upper[i], lower[i], b[i, r]
+                upper_i[r], lower_i[r] = INF, br + tol.facet
+                x = self._closest(t0[i], A[i], upper_i, lower_i, lower_row=r, f=-t0[i])
+                lower_i[r] = -INF
                 if x is not None:
-                    upper[r] = br
-                    is_facet[r] = True
-                    points[r] = x
-        rows = is_facet.nonzero()[0]
-        on = points[rows]
-        witnesses = on + tol.witness * A[rows]
-        np.minimum(np.maximum(witnesses, -1.0, out=witnesses), 1.0, out=witnesses)  # np.clip
-        witnesses[rows >= n - n_box] = np.nan
-        return rows, witnesses, on, t0
+                    upper_i[r] = br
+                    is_facet[i, r] = True
+                    points[i, r] = x
+            witnesses = points + tol.witness * A
+            np.minimum(np.maximum(witnesses, -1.0, out=witnesses), 1.0, out=witnesses)  # np.clip
+            witnesses[:, -self.n_box :] = np.nan
+            for i in range(len(chunk)):
+                rows = is_facet[i].nonzero()[0]
+                out.append((rows, witnesses[i, rows], points[i, rows], t0[i]))
+        return out
+
+    def _dual_bound_redundant(
+        self, A: np.ndarray, b: np.ndarray, open_rows: np.ndarray, facets: np.ndarray
+    ) -> np.ndarray:
+        """Per region of the stack ``A t <= b`` (rows masked by ``open_rows`` and by the
+        certified ``facets``), the open rows that a dual bound over the box and the certified
+        facets (not box rows) shows to stay below their bound by ``_REDUNDANT_GAP``.
+
+        Regions with more than ``_BOUND_WORK`` (open row, facet, breakpoint, coordinate)
+        combinations are left to the LDPs (many parameters: the bound is weak there and costly).
+        The others are stacked, with their facets first (padding facets are zero rows, which only
+        add the candidate ``y = 0`` to the bound).
+        """
+        redundant = np.zeros(open_rows.shape, dtype=bool)
+        facets = facets.copy()
+        facets[:, -self.n_box :] = False
+        n_open, n_facets = open_rows.sum(axis=1), facets.sum(axis=1)
+        nf = A.shape[2]
+        work = n_open * n_facets * nf * nf
+        use = ((n_open > 0) & (n_facets > 0) & (work <= _BOUND_WORK)).nonzero()[0]
+        if not use.size:
+            return redundant
+        n_r, n_f = int(n_open[use].max()), int(n_facets[use].max())
+        step = max(1, _BATCH_ENTRIES // (n_r * n_f * nf))
+        for part in (use[lo : lo + step] for lo in range(0, use.size, step)):
+            # the open rows and the facets first, in row order; padding facets are zero rows
+            region = part[:, None]
+            rows = np.argsort(~open_rows[part], axis=1, kind="stable")[:, :n_r]
+            frows = np.argsort(~facets[part], axis=1, kind="stable")[:, :n_f]
+            AF, bF = A[region, frows], b[region, frows]
+            padding = ~facets[region, frows]
+            AF[padding] = 0.0
+            bF[padding] = 0.0
+            bound = _box_dual_bound(A[region, rows], AF, bF)
+            below = (bound < b[region, rows] - _REDUNDANT_GAP) & open_rows[region, rows]
+            hit = below.nonzero()
+            redundant[part[hit[0]], rows[hit]] = True
+        return redundant
 
     def _center(self, t: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Move ``t`` towards the middle of the region by chord midpoints along the axes.
+        """Move each point ``t[i]`` towards the middle of its region ``A[i] t <= b[i]`` by chord
+        midpoints along the axes (stacked regions).
 
         A central point makes the facet witnesses (closest points beyond each facet) fall in
         the middle of their facets rather than on ridges.
@@ -497,17 +546,17 @@ class Subproblems:
         t = t.copy()
         # Per axis the chord's ends: the least slack / coefficient over the rows with a positive
         # coefficient (upwards) and with a negative one (downwards, as -max). Rows without the
-        # axis divide by one and are masked out.
-        cols = A.T
+        # axis divide by one and are masked out. Axis-major copies keep the slices contiguous.
+        cols = np.ascontiguousarray(A.transpose(2, 0, 1))
         up_rows, down_rows = cols > 0, cols < 0
         safe = np.where(up_rows | down_rows, cols, 1.0)
         least, most = np.minimum.reduce, np.maximum.reduce
         for _ in range(2):
-            for j in range(t.size):
-                ratio = (b - A @ t) / safe[j]
-                up = least(ratio, where=up_rows[j], initial=INF)
-                down = -most(ratio, where=down_rows[j], initial=-INF)
-                t[j] += 0.5 * (up - down)
+            for j in range(t.shape[1]):
+                ratio = (b - np.matmul(A, t[:, :, None])[:, :, 0]) / safe[j]
+                up = least(ratio, axis=1, where=up_rows[j], initial=INF)
+                down = -most(ratio, axis=1, where=down_rows[j], initial=-INF)
+                t[:, j] += 0.5 * (up - down)
         return t
 
     # -- the QP at one parameter -------------------------------------------------------------
@@ -524,15 +573,17 @@ class Subproblems:
         A DAQP failure is not read as infeasibility (that could hide a hole): the QP is solved
         again by :class:`~tiltgen.mpqp.ReferenceQP` (counted in ``n_qp_fallback``).
         """
-        if not self.ldp.params_ok(t, 1e-9):
+        ldp = self.ldp
+        # Without parameter constraints there is nothing to check (this runs once per sample).
+        if ldp.param_b.size and not ldp.params_ok(t, 1e-9):
             return None
-        if self.ldp.m == 0:
+        if ldp.m == 0:
             return ()
-        rhs = self.ldp.rhs(t)
+        rhs = ldp.rhs(t)
         _, _, flag, info = daqp.solve(
             self.eye_nz,
             self.zero_nz,
-            self.ldp.M,
+            ldp.M,
             rhs,
             self.qp_lower,
             self.qp_sense,
@@ -541,7 +592,7 @@ class Subproblems:
         if flag == _DAQP_INFEASIBLE:
             return None
         if flag in _DAQP_OK:
-            return tuple(int(i) for i in np.flatnonzero(np.asarray(info["lam"]) > 0))
+            return tuple((np.asarray(info["lam"]) > 0).nonzero()[0].tolist())
         self.n_qp_fallback += 1
         sol = self.reference.solve(self.zero_nz, rhs)
         if sol is None:
@@ -549,6 +600,15 @@ class Subproblems:
         if not sol.exact:
             raise RuntimeError("neither DAQP nor the reference solver solved an LDP exactly")
         return sol.active
+
+
+def _cholesky(S: np.ndarray) -> np.ndarray:
+    """The lower Cholesky factor of ``S`` (LAPACK's potrf directly: ``np.linalg.cholesky``'s
+    wrapper costs five times the factorisation of these small matrices)."""
+    L, info = lapack.dpotrf(S, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"potrf failed (info {info})")
+    return L
 
 
 def _cho_solve(chol: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -576,17 +636,21 @@ def _projection_witnesses(
 
     Row ``r`` is a facet if the projection of ``t`` onto its hyperplane, moved ``margin``
     beyond it, satisfies every other row: that point is then exactly what the facet LDP of
-    :meth:`Subproblems.facets` returns (the closest point to ``t`` beyond the row), so certified
-    rows get the same witness as with the LDP. Returns the mask and the points (rows).
+    :meth:`Subproblems.facets_batch` returns (the closest point to ``t`` beyond the row), so
+    certified rows get the same witness as with the LDP. Returns the mask and the points (rows).
+    Leading dimensions of ``A``, ``b`` and ``t`` are a batch of such sets.
     """
-    points = t + (b - A @ t + margin)[:, None] * A
-    slack = b[None, :] - points @ A.T
-    slack.ravel()[:: b.size + 1] = 0.0  # the diagonal (np.fill_diagonal without its wrapper)
-    return (slack >= 0.0).all(axis=1), points
+    beyond = b - np.matmul(A, t[..., None])[..., 0] + margin
+    points = t[..., None, :] + beyond[..., None] * A
+    slack = b[..., None, :] - np.matmul(points, np.swapaxes(A, -1, -2))
+    diagonal = np.arange(b.shape[-1])
+    slack[..., diagonal, diagonal] = 0.0
+    return (slack >= 0.0).all(axis=-1), points
 
 
 def _box_dual_bound(Ar: np.ndarray, AF: np.ndarray, bF: np.ndarray) -> np.ndarray:
-    """Per row ``a`` of ``Ar``, an upper bound of ``a't`` over ``{AF t <= bF} ∩ [-1, 1]^nf``.
+    """Per problem ``i`` and row ``a`` of ``Ar[i]``, an upper bound of ``a't`` over
+    ``{AF[i] t <= bF[i]} ∩ [-1, 1]^nf``.
 
     Weak duality: for ``y >= 0`` and ``t`` in the set, ``a't = y'AF t + (a - AF'y)'t <=
     y'bF + |a - AF'y|_1``. The bound is the least of these over the ``y`` on one row ``p`` of
@@ -595,12 +659,24 @@ def _box_dual_bound(Ar: np.ndarray, AF: np.ndarray, bF: np.ndarray) -> np.ndarra
     sound for any ``y >= 0`` whatever the rounding in choosing it, so it only ever errs towards
     "not shown redundant".
     """
-    nu = Ar.shape[0]
-    # y_p = a_j / AF_pj: 0 where AF_pj = 0 (that candidate is y = 0, the l1 bound itself)
-    mu = Ar[:, None, :] / np.where(AF == 0.0, np.inf, AF)
-    value = np.abs(Ar[:, None, None, :] - mu[..., None] * AF[:, None, :]).sum(axis=3)
-    value += mu * bF[:, None]
-    return np.where(mu >= 0.0, value, np.inf).reshape(nu, -1).min(axis=1)
+    n, n_rows, nf = Ar.shape
+    n_facets = AF.shape[1]
+    # Every (problem, row, facet) triple along one long last axis, coordinates first: numpy's
+    # broadcasting over short trailing axes costs more than the arithmetic here.
+    shape = (nf, n, n_rows, n_facets)
+    a, f, b = np.empty(shape), np.empty(shape), np.empty(shape[1:])
+    a[...] = Ar.transpose(2, 0, 1)[..., None]
+    f[...] = AF.transpose(2, 0, 1)[:, :, None, :]
+    b[...] = bF[:, None, :]
+    a, f = a.reshape(nf, -1), f.reshape(nf, -1)
+    # mu[j] = y_p = a_j / AF_pj, the breakpoints; 0 where AF_pj = 0 (that candidate is y = 0,
+    # the l1 bound itself)
+    mu = np.divide(a, f, out=np.zeros(a.shape), where=f != 0.0)
+    value = mu * b.reshape(-1)
+    for row_a, row_f in zip(a, f, strict=True):
+        value += np.abs(row_a - mu * row_f)
+    value[mu < 0.0] = np.inf
+    return np.minimum.reduce(value).reshape(shape[1:]).min(axis=-1)
 
 
 def _lex_positive(coef: dict[int, float], tol: float = 1e-9) -> bool:
