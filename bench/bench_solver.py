@@ -9,7 +9,10 @@ Ax <= b + F theta, A_t theta <= b_t`` maps one to one onto ours (Q = H, H = F, F
 Both sides are timed the same way, in one process each: a warm-up solve of a small problem first
 (imports, lazy set-up, caches), then the solve alone, repeated while the runs so far took less
 than ``REPEAT_BUDGET`` seconds (at most ``REPEATS`` runs), and the fastest run kept, so that a
-busy second core does not decide a ratio.
+busy second core does not decide a ratio. Where both sides take under ``REPEAT_BUDGET`` seconds,
+both (ours and PPOPT's fastest algorithm) are timed a second time, minutes later, and each keeps
+its faster time: this shared machine has slow phases of seconds, which would otherwise decide
+the ratios of the smallest problems.
 """
 
 from __future__ import annotations
@@ -144,22 +147,34 @@ def main(argv: list[str] | None = None) -> None:
             save_mpqp(p, path)
             part, ours = fastest(partial(solve, p, progress=False))
             report = verify(part, p, samples=args.verify_samples)
+            results = {
+                algo: run_ppopt(path, algo, args.timeout) if have_ppopt else {"status": "n/a"}
+                for algo in ALGORITHMS
+            }
+            same = {
+                algo: res["seconds"]
+                for algo, res in results.items()
+                if res["status"] == "ok" and res["regions"] == part.n_regions
+            }
+            if same and max(ours, min(same.values())) < REPEAT_BUDGET:
+                ours = min(ours, fastest(partial(solve, p, progress=False))[1])
+                algo = min(same, key=same.__getitem__)
+                again = run_ppopt(path, algo, args.timeout)
+                if again["status"] == "ok" and again["regions"] == part.n_regions:
+                    results[algo]["seconds"] = same[algo] = min(same[algo], again["seconds"])
             row = f"{name:24} {p.nz:>3} {p.nth:>3} {p.nc:>4} | {part.n_regions:>6} {ours:>8.4f}"
             row += f" {'ok' if report.passed else 'FAIL':>4} {report.max_abs_error:.0e}"
-            same = []
-            for algo in ALGORITHMS:
-                res = run_ppopt(path, algo, args.timeout) if have_ppopt else {"status": "n/a"}
+            for res in results.values():
                 if res["status"] == "ok":
                     row += f" | {res['regions']:>12} {res['seconds']:>8.4f}"
-                    if res["regions"] == part.n_regions:
-                        same.append(res["seconds"])
                 else:
                     row += f" | {res['status']:>12} {'':>8}"
-            row += f" | {ours / min(same):.3f}" if same else " |   -"
+            row += f" | {ours / min(same.values()):.3f}" if same else " |   -"
             print(row, flush=True)
     print(
         "ratio: our seconds / fastest PPOPT algorithm with the same region count (each the "
-        f"fastest of up to {REPEATS} runs within {REPEAT_BUDGET:g} s, after a warm-up solve)"
+        f"fastest of up to {REPEATS} runs within {REPEAT_BUDGET:g} s, after a warm-up solve; "
+        f"under {REPEAT_BUDGET:g} s on both sides, the faster of two such timings minutes apart)"
     )
 
 

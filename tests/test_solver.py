@@ -315,7 +315,7 @@ def test_daqp_false_empty_verdict_is_rechecked(monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(subproblems.daqp, "solve", shrunk_says_empty)
-    cand = sub.evaluate((), np.zeros(2))
+    cand = sub.evaluate_batch([()], [np.zeros(2)])[0]
     assert cand.status is subproblems.Status.REGION
     assert sub.n_fallback == 1
 
@@ -442,7 +442,7 @@ def test_batched_subproblems_match_one_by_one():
     batch = subproblems.Subproblems(ldp, subproblems.Tolerances())
     single = subproblems.Subproblems(ldp, subproblems.Tolerances())
     together = batch.evaluate_batch(actives, hints)
-    alone = [single.evaluate(a, h) for a, h in zip(actives, hints, strict=True)]
+    alone = [single.evaluate_batch([a], [h])[0] for a, h in zip(actives, hints, strict=True)]
     statuses = {c.status for c in together}
     assert {subproblems.Status.REGION, subproblems.Status.LICQ_BROKEN} <= statuses
     assert subproblems.Status.EMPTY in statuses

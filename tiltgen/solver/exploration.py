@@ -64,8 +64,8 @@ class SolverSettings:
     repair_rounds: int = 4  # rounds of re-seeding from uncovered points
     max_regions: int = 2_000_000
     seed: int = 0
-    # Exact adjacency in Partition.adjacency (see .adjacency); off leaves it empty. It adds a few
-    # per cent to small problems' solves, about a fifth to the 3-mass and tiltrotor mp-QPs.
+    # Exact adjacency in Partition.adjacency (see .adjacency); off leaves it empty. It takes
+    # 5-10 % of small problems' solves and about a quarter of the tiltrotor's (4.9 of 19.9 s).
     adjacency: bool = True
 
 

@@ -76,7 +76,8 @@ class Tolerances:
 class Candidate:
     """One tested active set (LDP row indices, sorted).
 
-    For a REGION: ``A t <= b`` (unit rows, redundant rows still present) with ``kinds`` and
+    For a REGION: ``A t <= b`` (unit rows, redundant rows still present, vanishing ones as
+    ``0 t <= 1``; the LDP rows, then the parameter rows, then the box) with ``kinds`` and
     ``index`` (LDP row, or parameter/box row number), the law ``z = law (t; 1)`` and an interior
     point ``t0`` with margin. For LEX_REJECTED: the rows that vanish identically (``weak_add``
     are primal, ``weak_drop`` dual), whose toggling leads to the lexicographically right set.
@@ -136,10 +137,6 @@ class Subproblems:
         self.n_qp_fallback = 0
 
     # -- the region of one active set -------------------------------------------------------
-
-    def evaluate(self, active: tuple[int, ...], hint: np.ndarray) -> Candidate:
-        """:meth:`evaluate_batch` for one active set."""
-        return self.evaluate_batch([active], [hint])[0]
 
     def evaluate_batch(
         self, actives: Sequence[tuple[int, ...]], hints: Sequence[np.ndarray]
@@ -481,15 +478,17 @@ class Subproblems:
             lower = np.full(b.shape, -INF)
             # One LDP per row left, in order: a redundant one is dropped from ``upper`` at
             # once, so that the rows after it are tested without it.
-            for i, r in zip(*(open_rows & ~redundant).nonzero(), strict=True):
-                upper_i, lower_i, br = upper[i], lower[i], b[i, r]
-                upper_i[r], lower_i[r] = INF, br + tol.facet
-                x = self._closest(t0[i], A[i], upper_i, lower_i, lower_row=r, f=-t0[i])
-                lower_i[r] = -INF
-                if x is not None:
-                    upper_i[r] = br
-                    is_facet[i, r] = True
-                    points[i, r] = x
+            for i, todo in enumerate(open_rows & ~redundant):
+                A_i, b_i, upper_i, lower_i, t_i = A[i], b[i], upper[i], lower[i], t0[i]
+                f_i = -t_i
+                for r in todo.nonzero()[0].tolist():
+                    upper_i[r], lower_i[r] = INF, b_i[r] + tol.facet
+                    x = self._closest(t_i, A_i, upper_i, lower_i, lower_row=r, f=f_i)
+                    lower_i[r] = -INF
+                    if x is not None:
+                        upper_i[r] = b_i[r]
+                        is_facet[i, r] = True
+                        points[i, r] = x
             witnesses = points + tol.witness * A
             np.minimum(np.maximum(witnesses, -1.0, out=witnesses), 1.0, out=witnesses)  # np.clip
             witnesses[:, -self.n_box :] = np.nan
