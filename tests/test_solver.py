@@ -485,3 +485,11 @@ def test_box_dual_bound_is_an_upper_bound():
             assert bound[i, r] >= -res.fun - 1e-12, (i, r)
             exact += bool(bound[i, r] <= -res.fun + 1e-9)
     assert exact > n * n_rows // 4
+
+
+def test_region_limit_stops_the_solve():
+    """``max_regions`` stops the exploration with one clear error, before it is exceeded."""
+    settings = SolverSettings(max_regions=20)
+    with pytest.raises(MPQPError, match="more than 20 regions"):
+        solve(examples.double_integrator(5), progress=False, settings=settings)
+    assert solve(examples.hand_2d(), progress=False, settings=settings).n_regions == 6
