@@ -23,6 +23,8 @@ from tiltgen.mpqp import MPQP, MPQPError, ReferenceQP
 __all__ = [
     "Partition",
     "VerifyReport",
+    "concatenated_ranges",
+    "contains_matrix",
     "load_partition",
     "reverse_row_pairs",
     "save_partition",
@@ -130,12 +132,19 @@ class Partition:
 
 
 def contains_matrix(
-    A: np.ndarray, b: np.ndarray, row_offsets: np.ndarray, thetas: np.ndarray, tol: float
+    A: np.ndarray,
+    b: np.ndarray,
+    row_offsets: np.ndarray,
+    thetas: np.ndarray,
+    tol: float,
+    *,
+    max_entries: int = 20_000_000,
 ) -> np.ndarray:
     """Boolean (n_regions, n_points): region i (rows ``row_offsets[i]:row_offsets[i+1]`` of
     ``A theta <= b``) contains point j within ``tol``.
 
-    Vectorised over all rows at once, in chunks of points to bound memory.
+    Vectorised over all rows at once, in chunks of points of at most ``max_entries`` (row,
+    point) pairs, to bound memory (or to keep each product on one BLAS thread).
     """
     thetas = np.atleast_2d(thetas)
     nr = row_offsets.shape[0] - 1
@@ -145,7 +154,7 @@ def contains_matrix(
     if A.shape[0] == 0:
         out[:] = True
         return out
-    chunk = max(1, int(2e7 // A.shape[0]))
+    chunk = max(1, int(max_entries // A.shape[0]))
     starts = np.minimum(row_offsets[:-1], A.shape[0] - 1)
     empty = row_offsets[1:] == row_offsets[:-1]
     for j in range(0, thetas.shape[0], chunk):
@@ -155,6 +164,13 @@ def contains_matrix(
         counts[empty] = 0
         out[:, j : j + chunk] = counts == 0
     return out
+
+
+def concatenated_ranges(starts: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The indices ``starts[k] : starts[k] + sizes[k]`` for all ``k``, one range after the other
+    (e.g. the rows of several regions), and where each range begins among them."""
+    begins = np.cumsum(sizes) - sizes
+    return np.repeat(starts - begins, sizes) + np.arange(int(sizes.sum())), begins
 
 
 def reverse_row_pairs(rows: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:

@@ -21,7 +21,7 @@ import daqp
 import numpy as np
 import scipy.optimize
 
-from tiltgen.partition import reverse_row_pairs
+from tiltgen.partition import concatenated_ranges, reverse_row_pairs
 
 __all__ = ["ADJACENCY_MATCH_TOL", "ADJACENCY_MIN_RADIUS", "facet_adjacency"]
 
@@ -196,8 +196,7 @@ class _Facets:
             # Per pair the two regions' row ranges, one after the other.
             starts = np.stack((offsets[ii], offsets[jj]), axis=1).ravel()
             seg = np.stack((self.sizes[ii], self.sizes[jj]), axis=1).ravel()
-            bounds = np.cumsum(seg) - seg
-            q = np.repeat(starts - bounds, seg) + np.arange(int(bounds[-1] + seg[-1]))
+            q, bounds = concatenated_ranges(starts, seg)
             pair = np.repeat(np.arange(lo, hi), seg[0::2] + seg[1::2])
             keep = (q != u[pair]) & (q != v[pair])
             # Each pair's segment loses exactly its two own rows.

@@ -35,7 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tiltgen.mpqp import MPQP, MPQPError
-from tiltgen.partition import Partition
+from tiltgen.partition import Partition, concatenated_ranges, contains_matrix
 from tiltgen.solver.adjacency import facet_adjacency
 from tiltgen.solver.ldp import LDPForm, to_ldp
 from tiltgen.solver.subproblems import DUAL, INF, PRIMAL, Candidate, Status, Subproblems, Tolerances
@@ -248,18 +248,16 @@ class _Explorer:
             out[rest] = False
             return out
         # Points in chunks that keep each product below OpenBLAS's threading threshold: on a
-        # loaded machine a threaded product leaves a worker spinning for ~10 ms. Every region
-        # has rows (at least nf + 1 facets), so the offsets are increasing.
-        chunk = max(1, _BLAS_SERIAL_FLOPS // rows.size)
-        return np.concatenate(
-            [
-                (
-                    np.maximum.reduceat(rows @ lifted[j : j + chunk].T, offsets[:-1], axis=0)
-                    <= self.cover_tol
-                ).any(axis=0)
-                for j in range(0, n, chunk)
-            ]
+        # loaded machine a threaded product leaves a worker spinning for ~10 ms.
+        inside = contains_matrix(
+            rows[:, :-1],
+            -rows[:, -1],
+            offsets,
+            points,
+            self.cover_tol,
+            max_entries=_BLAS_SERIAL_FLOPS // rows.shape[1],
         )
+        return inside.any(axis=0)
 
     def covered_near(self, points: np.ndarray, actives: list[tuple[int, ...]]) -> np.ndarray:
         """Per point (rows): whether a region contains it among those of its active set
@@ -329,8 +327,7 @@ class _Explorer:
         for lo in range(0, index_.size, step):
             k, j = index_[lo : lo + step], regions_[lo : lo + step]
             sizes = region_sizes[j]
-            starts = np.cumsum(sizes) - sizes
-            row = np.repeat(offsets[j] - starts, sizes) + np.arange(int(starts[-1] + sizes[-1]))
+            row, starts = concatenated_ranges(offsets[j], sizes)
             excess = np.einsum("ij,ij->i", rows[row], lifted[np.repeat(k, sizes)])
             out[k[np.maximum.reduceat(excess, starts) <= self.cover_tol]] = True
 
@@ -449,8 +446,7 @@ class _Explorer:
         # Per row of each source region: the slack at p and |a_i projected on the facet|; the
         # facet's own row is left out (infinite slack).
         sizes = np.diff(offsets)[source]
-        starts = np.cumsum(sizes) - sizes
-        row = np.repeat(offsets[source] - starts, sizes) + np.arange(int(sizes.sum()))
+        row, starts = concatenated_ranges(offsets[source], sizes)
         cut = np.repeat(np.arange(len(new)), sizes)
         A, own = rows[row, :nf], row == facet[cut]
         slack = -rows[row, nf] - np.einsum("ij,ij->i", A, p[cut])

@@ -121,7 +121,6 @@ class Subproblems:
         self.fixed_l1 = np.abs(self.fixed_A).sum(axis=1)
         self.fixed_reject = bool(np.any(self.fixed_l1 < tol.lowdim - self.fixed_b))
         self.n_box = 2 * nf
-        self.all_rows = np.ones(ldp.m, dtype=bool)
         self.arange_m = np.arange(ldp.m)
         self.empty_rows = -ldp.E
         self.no_T = np.zeros((0, ldp.E.shape[1]))
