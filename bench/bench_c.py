@@ -25,13 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_sim.build import compile_executable, section_sizes
-from tiltgen import examples
-from tiltgen.codegen import EmitReport, emit_c
-from tiltgen.mpqp import MPQP, load_mpqp
-from tiltgen.partition import Partition, load_partition
-from tiltgen.search_tree import SearchTree, TreeTooLargeError, build_tree
-from tiltgen.solver import solve
+from tiltgen.explicit import examples
+from tiltgen.explicit.mpqp import MPQP, load_mpqp
+from tiltgen.explicit.partition import Partition, load_partition
+from tiltgen.explicit.solver import solve
+from tiltgen.firmware.build import compile_executable, section_sizes
+from tiltgen.firmware.codegen import EmitReport, emit_c
+from tiltgen.firmware.search_tree import SearchTree, TreeTooLargeError, build_tree
 
 HARNESS = Path(__file__).with_name("bench_c.c")
 KIB = 1024
@@ -52,8 +52,8 @@ def default_problem() -> tuple[Partition, MPQP]:
 def flight_states(seconds: float) -> np.ndarray:
     """x_a of the online nominal MPC flying each mass case of the default configuration."""
     from firmware_sim.experiments import CASES, fly
-    from tiltgen.config import load_config
-    from tiltgen.pipeline import design
+    from tiltgen.design.config import load_config
+    from tiltgen.design.pipeline import design
 
     d = design(load_config(None, "default"))
     return np.vstack([fly(d, "mpc", case, seconds).x_a for case in CASES])

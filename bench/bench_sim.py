@@ -8,9 +8,9 @@ import time
 import numpy as np
 
 from firmware_sim.plant import build_plant
-from tiltgen.config import load_config
-from tiltgen.equilibrium import solve_equilibrium
-from tiltgen.model import build_model, p_nominal
+from tiltgen.design.config import load_config
+from tiltgen.design.equilibrium import solve_equilibrium
+from tiltgen.design.model import build_model, p_nominal
 
 
 def flight_seconds(plant, x0: np.ndarray, u: np.ndarray, steps: int) -> float:

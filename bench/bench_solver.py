@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tiltgen import examples
-from tiltgen.mpqp import MPQP, load_mpqp, save_mpqp
-from tiltgen.partition import verify
-from tiltgen.solver import solve
+from tiltgen.explicit import examples
+from tiltgen.explicit.mpqp import MPQP, load_mpqp, save_mpqp
+from tiltgen.explicit.solver import solve
+from tiltgen.explicit.verify import verify
 
 ALGORITHMS = ("geometric", "graph", "combinatorial_graph")
 REPEATS = 20

@@ -15,15 +15,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.build import CController
 from firmware_sim.explicit_mpc import ExplicitMPC
 from firmware_sim.loop import TrackingController, Trajectory, simulate
 from firmware_sim.metrics import FlightMetrics, flight_metrics
 from firmware_sim.online_mpc import OnlineMPC
 from firmware_sim.plant import build_plant
-from tiltgen.error_model import ltv_model
-from tiltgen.model import NQ
-from tiltgen.pipeline import Design
+from tiltgen.design.error_model import ltv_model
+from tiltgen.design.model import NQ
+from tiltgen.design.pipeline import Design
+from tiltgen.firmware.build import CController
 
 CASES = {"nominal": 1.0, "heavy": 1.3, "light": 0.7}
 """The paper's three cases: tiltrotor mass scale (section 6)."""

@@ -16,11 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_sim.build import CController
 from firmware_sim.online_mpc import OnlineMPC, Status
-from tiltgen.codegen import emit_c
-from tiltgen.partition import Partition
-from tiltgen.pipeline import Design
+from tiltgen.design.pipeline import Design
+from tiltgen.explicit.partition import Partition
+from tiltgen.firmware.build import CController
+from tiltgen.firmware.codegen import emit_c
 
 
 @dataclass

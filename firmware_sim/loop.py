@@ -10,10 +10,10 @@ from typing import Protocol
 import numpy as np
 
 from firmware_sim.plant import Plant
-from tiltgen.config import Disturbance
-from tiltgen.error_model import TRACKED
-from tiltgen.model import NQ, p_nominal
-from tiltgen.reference import Reference
+from tiltgen.design.config import Disturbance
+from tiltgen.design.error_model import TRACKED
+from tiltgen.design.model import NQ, p_nominal
+from tiltgen.design.reference import Reference
 
 
 class Controller(Protocol):

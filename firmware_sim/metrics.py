@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_sim.loop import Trajectory
-from tiltgen.model import NQ, Q_NAMES, U_NAMES
+from tiltgen.design.model import NQ, Q_NAMES, U_NAMES
 
 
 @dataclass(frozen=True)

@@ -23,10 +23,10 @@ import casadi as ca
 import daqp
 import numpy as np
 
-from tiltgen.condense import CondensedMPC, condensed_qp
-from tiltgen.config import MPCSettings
-from tiltgen.model import NU
-from tiltgen.terminal_cost import TerminalCost
+from tiltgen.design.condense import CondensedMPC, condensed_qp
+from tiltgen.design.config import MPCSettings
+from tiltgen.design.model import NU
+from tiltgen.design.terminal_cost import TerminalCost
 
 _DAQP_INFEASIBLE = -1
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from tiltgen.model import NP, NU, NX, TiltrotorModel
+from tiltgen.design.model import NP, NU, NX, TiltrotorModel
 
 
 def cache_dir() -> Path:

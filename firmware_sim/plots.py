@@ -19,8 +19,8 @@ from matplotlib.figure import Figure
 
 from firmware_sim.experiments import CASES, Run
 from tiltgen.artifacts import atomic_open
-from tiltgen.model import NQ, Q_NAMES, U_NAMES
-from tiltgen.pipeline import Design
+from tiltgen.design.model import NQ, Q_NAMES, U_NAMES
+from tiltgen.design.pipeline import Design
 
 DPI = 150
 REFERENCE_STYLE = {"color": "black", "linestyle": "--", "linewidth": 1.2}

@@ -32,9 +32,9 @@ from firmware_sim.experiments import CASES, Run
 from firmware_sim.loop import Trajectory
 from firmware_sim.plots import write_figures
 from tiltgen.artifacts import atomic_open
-from tiltgen.config import Config
-from tiltgen.model import Q_NAMES, U_NAMES, X_NAMES
-from tiltgen.pipeline import Design
+from tiltgen.design.config import Config
+from tiltgen.design.model import Q_NAMES, U_NAMES, X_NAMES
+from tiltgen.design.pipeline import Design
 
 SCHEMA = "tiltgen.flight-metrics"
 SCHEMA_VERSION = 1

@@ -6,13 +6,13 @@ import dataclasses
 
 import pytest
 
-from tiltgen.config import Config, load_config
-from tiltgen.equilibrium import Equilibrium, solve_equilibrium
-from tiltgen.model import TiltrotorModel, build_model
-from tiltgen.partition import Partition
-from tiltgen.pipeline import Design
-from tiltgen.pipeline import design as build_design
-from tiltgen.solver import solve
+from tiltgen.design.config import Config, load_config
+from tiltgen.design.equilibrium import Equilibrium, solve_equilibrium
+from tiltgen.design.model import TiltrotorModel, build_model
+from tiltgen.design.pipeline import Design
+from tiltgen.design.pipeline import design as build_design
+from tiltgen.explicit.partition import Partition
+from tiltgen.explicit.solver import solve
 
 
 @pytest.fixture(scope="session")

@@ -6,13 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_sim.build import CController
-from tiltgen import examples
-from tiltgen.active_set import OUTSIDE, active_set_tables, locate, step_statistics
-from tiltgen.codegen import emit_c
-from tiltgen.mpqp import MPQP, solve_qp
-from tiltgen.partition import Partition
-from tiltgen.solver import solve
+from tiltgen.explicit import examples
+from tiltgen.explicit.mpqp import MPQP
+from tiltgen.explicit.partition import Partition
+from tiltgen.explicit.qp import solve_qp
+from tiltgen.explicit.solver import solve
+from tiltgen.firmware.active_set import OUTSIDE, active_set_tables, locate, step_statistics
+from tiltgen.firmware.build import CController
+from tiltgen.firmware.codegen import emit_c
 
 
 def one_sided() -> MPQP:

@@ -17,15 +17,15 @@ import pytest
 from click.testing import CliRunner
 from test_search_tree import single_law_partition
 
-import tiltgen.codegen as codegen
-from firmware_sim.build import CController, build_extension, compile_executable, section_sizes
-from tiltgen import examples
+import tiltgen.firmware.codegen as codegen
 from tiltgen.cli import main
-from tiltgen.codegen import CodegenError, emit_c
-from tiltgen.mpqp import MPQP
-from tiltgen.partition import Partition, save_partition
-from tiltgen.search_tree import build_tree
-from tiltgen.solver import solve
+from tiltgen.explicit import examples
+from tiltgen.explicit.mpqp import MPQP
+from tiltgen.explicit.partition import Partition, save_partition
+from tiltgen.explicit.solver import solve
+from tiltgen.firmware.build import CController, build_extension, compile_executable, section_sizes
+from tiltgen.firmware.codegen import CodegenError, emit_c
+from tiltgen.firmware.search_tree import build_tree
 
 SAMPLES = 10_000
 NU = 2

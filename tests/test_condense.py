@@ -7,10 +7,10 @@ import pytest
 from click.testing import CliRunner
 
 from tiltgen.cli import main
-from tiltgen.condense import condensed_qp, prediction_matrices, remove_redundant
-from tiltgen.error_model import NA
-from tiltgen.model import NU
-from tiltgen.mpqp import load_mpqp
+from tiltgen.design.condense import condensed_qp, prediction_matrices, remove_redundant
+from tiltgen.design.error_model import NA
+from tiltgen.design.model import NU
+from tiltgen.explicit.mpqp import load_mpqp
 
 
 @pytest.mark.parametrize(("N", "M"), [(5, 1), (4, 2), (3, 3)])

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tiltgen.config import ConfigError, load_config
+from tiltgen.design.config import ConfigError, load_config
 
 
 def write(tmp_path: Path, text: str) -> Path:

@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from tiltgen.error_model import (
+from tiltgen.design.error_model import (
     NA,
     TRACKED,
     StabilizabilityError,
@@ -19,7 +19,7 @@ from tiltgen.error_model import (
     ltv_model,
     uncontrollable_modes,
 )
-from tiltgen.model import NU, NX, p_nominal
+from tiltgen.design.model import NU, NX, p_nominal
 
 
 def test_jacobians_match_finite_differences(model, hover):

@@ -7,8 +7,8 @@ from pathlib import Path
 from click.testing import CliRunner
 
 from tiltgen.cli import MPQP_FILE, main
-from tiltgen.mpqp import save_mpqp
-from tiltgen.partition import save_partition
+from tiltgen.explicit.mpqp import save_mpqp
+from tiltgen.explicit.partition import save_partition
 
 GENERATED = Path(__file__).resolve().parent.parent / "generated"
 EMIT_ARGS = ("--real", "double", "--search", "activeset,sequential")

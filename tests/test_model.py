@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from tiltgen.model import NQ, p_nominal
+from tiltgen.design.model import NQ, p_nominal
 
 RNG_SEEDS = range(10)
 

@@ -1,4 +1,4 @@
-"""Independent check of the Euler-Lagrange derivation in ``tiltgen.model``.
+"""Independent check of the Euler-Lagrange derivation in ``tiltgen.design.model``.
 
 Everything here is rebuilt in numpy from the physical description of the vehicle (body poses
 only), never from the model's velocity formulas: linear and angular velocities come from central
@@ -14,8 +14,8 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from tiltgen.config import PRESETS, VehicleParams, load_config
-from tiltgen.model import NQ, NU, build_model, p_nominal
+from tiltgen.design.config import PRESETS, VehicleParams, load_config
+from tiltgen.design.model import NQ, NU, build_model, p_nominal
 
 # Central-difference step along q(s) = q + s dq for velocities: truncation ~ h^2 |dq|^2 ~ 1e-8
 # relative, rounding ~ 1e-16 / h ~ 1e-12, both far below the tolerances below.

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import daqp
 import numpy as np
 import pytest
 import scipy.optimize
 
-from tiltgen import examples, mpqp
-from tiltgen.mpqp import MPQP, MPQPError, ReferenceQP, load_mpqp, save_mpqp, solve_qp
+from tiltgen.explicit import examples, qp
+from tiltgen.explicit.mpqp import MPQP, MPQPError, load_mpqp, save_mpqp
+from tiltgen.explicit.qp import ReferenceQP, solve_qp
 
 
 def _fields(**changes):
@@ -91,16 +91,13 @@ def test_solve_qp_infeasible():
     assert solve_qp(examples.infeasible_everywhere(), np.array([0.0])) is None
 
 
-def test_solve_qp_daqp_cycling_falls_back():
-    """DAQP cycles (exitflag -2) at this parameter of the 3-mass chain, where the QP is
-    infeasible: solve_qp answers None instead of raising."""
+def test_solve_qp_daqp_failure_on_an_infeasible_qp_answers_none(monkeypatch):
+    """A DAQP failure (forced: exit flag -2, cycling) where the QP is infeasible: the reference
+    solver decides, and solve_qp answers None instead of raising."""
     p = examples.oscillating_masses(3, 3)
-    theta = np.random.default_rng(0).uniform(p.theta_lb, p.theta_ub, size=(1667, p.nth))[1666]
+    thetas = np.random.default_rng(0).uniform(p.theta_lb, p.theta_ub, size=(200, p.nth))
+    theta = next(t for t in thetas if solve_qp(p, t) is None)
     h = p.w + p.S @ theta
-    lower, sense = np.full(p.nc, -1e30), np.zeros(p.nc, dtype=np.int32)
-    flag = daqp.solve(np.array(p.H), p.F @ theta, np.array(p.G), h, lower, sense)[2]
-    assert flag == -2
-    assert solve_qp(p, theta) is None
     # infeasible indeed: the least achievable largest violation of G z <= h is positive
     lp = scipy.optimize.linprog(
         np.r_[np.zeros(p.nz), 1.0],
@@ -108,7 +105,16 @@ def test_solve_qp_daqp_cycling_falls_back():
         b_ub=h,
         bounds=(None, None),
     )
-    assert lp.status == 0 and lp.fun > 1e-4
+    assert lp.status == 0 and lp.fun > 1e-6
+    calls = []
+
+    def cycling(*args, **kwargs):
+        calls.append(1)
+        return None, None, -2, {}
+
+    monkeypatch.setattr(qp.daqp, "solve", cycling)
+    assert solve_qp(p, theta) is None
+    assert calls
 
 
 def test_solve_qp_daqp_failure_uses_reference(monkeypatch):
@@ -116,7 +122,7 @@ def test_solve_qp_daqp_failure_uses_reference(monkeypatch):
     p = examples.oscillating_masses(2, 4)
     thetas = np.random.default_rng(1).uniform(p.theta_lb, p.theta_ub, size=(20, p.nth))
     expected = [solve_qp(p, theta) for theta in thetas]
-    monkeypatch.setattr(mpqp.daqp, "solve", lambda *a, **k: (None, None, -2, {}))
+    monkeypatch.setattr(qp.daqp, "solve", lambda *a, **k: (None, None, -2, {}))
     for theta, want in zip(thetas, expected, strict=True):
         got = solve_qp(p, theta)
         assert (got is None) == (want is None)

@@ -7,8 +7,8 @@ import pytest
 
 from firmware_sim.experiments import fly, online_mpc
 from firmware_sim.online_mpc import Status
-from tiltgen.error_model import NA
-from tiltgen.mpqp import solve_qp
+from tiltgen.design.error_model import NA
+from tiltgen.explicit.qp import solve_qp
 
 
 @pytest.fixture(scope="module")

@@ -7,17 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tiltgen import examples
-from tiltgen.mpqp import MPQP, MPQPError
-from tiltgen.partition import (
-    Partition,
-    load_partition,
-    reverse_row_pairs,
-    save_partition,
-    verify,
-)
-from tiltgen.solver import solve
-from tiltgen.solver.adjacency import facet_adjacency
+from tiltgen.explicit import examples
+from tiltgen.explicit.mpqp import MPQP, MPQPError
+from tiltgen.explicit.partition import Partition, load_partition, save_partition
+from tiltgen.explicit.polytope import reverse_row_pairs
+from tiltgen.explicit.solver import solve
+from tiltgen.explicit.solver.adjacency import facet_adjacency
+from tiltgen.explicit.verify import verify
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import pytest
 
 from firmware_sim.loop import Trajectory, disturbance_force, simulate
 from firmware_sim.plant import build_plant
-from tiltgen.config import Disturbance
-from tiltgen.model import NQ, p_nominal
+from tiltgen.design.config import Disturbance
+from tiltgen.design.model import NQ, p_nominal
 
 
 @pytest.fixture(scope="module")

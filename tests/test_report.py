@@ -24,8 +24,8 @@ from firmware_sim.report import (
     update_readme,
     write_results,
 )
-from tiltgen.model import Q_NAMES, U_NAMES
-from tiltgen.pipeline import Design
+from tiltgen.design.model import Q_NAMES, U_NAMES
+from tiltgen.design.pipeline import Design
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tiltgen import examples
-from tiltgen.mpqp import MPQP
-from tiltgen.partition import Partition, contains_matrix
-from tiltgen.search_tree import TreeTooLargeError, build_tree, compact_partition
-from tiltgen.solver import solve
+from tiltgen.explicit import examples
+from tiltgen.explicit.mpqp import MPQP
+from tiltgen.explicit.partition import Partition
+from tiltgen.explicit.polytope import contains_matrix
+from tiltgen.explicit.solver import solve
+from tiltgen.firmware.search_tree import TreeTooLargeError, build_tree, compact_partition
 
 SAMPLES = 10_000
 

@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from tiltgen import examples
-from tiltgen.mpqp import MPQP, MPQPError, solve_qp
-from tiltgen.partition import Partition, save_partition, verify
-from tiltgen.solver import SolverSettings, solve, subproblems
-from tiltgen.solver.ldp import to_ldp
+from tiltgen.explicit import examples
+from tiltgen.explicit.mpqp import MPQP, MPQPError
+from tiltgen.explicit.partition import Partition, save_partition
+from tiltgen.explicit.qp import solve_qp
+from tiltgen.explicit.solver import SolverSettings, solve, subproblems
+from tiltgen.explicit.solver.ldp import to_ldp
+from tiltgen.explicit.verify import verify
 
 
 def _by_active(part: Partition) -> dict[tuple[int, ...], int]:

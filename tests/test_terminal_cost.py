@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tiltgen.terminal_cost import TerminalCostError, terminal_cost
+from tiltgen.design.terminal_cost import TerminalCostError, terminal_cost
 
 
 def test_certificate_holds_at_every_vertex(design):

@@ -1,8 +1,10 @@
 """The ``tiltgen`` command line: a thin layer over one public function per stage.
 
-Exit codes: 0 success, 1 a check failed (e.g. ``verify``), 2 bad input (a malformed or
-inconsistent configuration or file), reported as one ``error:`` line on stderr. The simulation
-commands import ``firmware_sim`` lazily: the CLI is the one place that reaches both packages.
+Exit codes: 0 success, 1 a check failed (e.g. ``verify``), 2 bad input (any
+:class:`~tiltgen.errors.InputError`: a malformed or inconsistent configuration or file), reported
+as one ``error:`` line on stderr. Each command imports the stages it runs when it runs: ``synth
+--mpqp`` and ``verify`` load neither CasADi nor cvxpy, and only the simulation commands reach
+``firmware_sim``. The CLI is the one place that joins all the stages.
 """
 
 from __future__ import annotations
@@ -17,23 +19,9 @@ import click
 import numpy as np
 
 from tiltgen import __version__
-from tiltgen.codegen import CodegenError
-from tiltgen.config import PRESETS, Config, ConfigError, load_config
-from tiltgen.equilibrium import EquilibriumError, solve_equilibrium
-from tiltgen.error_model import StabilizabilityError
-from tiltgen.model import Q_NAMES, U_NAMES, build_model
-from tiltgen.mpqp import MPQP, MPQPError, load_mpqp, save_mpqp
-from tiltgen.terminal_cost import TerminalCostError
-
-INPUT_ERRORS: tuple[type[Exception], ...] = (
-    ConfigError,
-    EquilibriumError,
-    StabilizabilityError,
-    TerminalCostError,
-    MPQPError,
-    CodegenError,
-)
-"""Exceptions that mean bad input: one line on stderr and exit code 2."""
+from tiltgen.design.config import PRESETS, Config, load_config
+from tiltgen.errors import InputError
+from tiltgen.explicit.mpqp import MPQP, MPQPError, load_mpqp, save_mpqp
 
 MPQP_FILE = "mpqp.npz"
 """``synth`` keeps a copy of its input beside ``partition.npz``: ``verify DIR`` stands alone."""
@@ -43,7 +31,7 @@ class Group(click.Group):
     def invoke(self, ctx: click.Context) -> Any:
         try:
             return super().invoke(ctx)
-        except INPUT_ERRORS as exc:
+        except InputError as exc:
             click.echo(f"error: {exc}", err=True)
             ctx.exit(2)
 
@@ -92,7 +80,8 @@ def equilibrium(
     mass_scale: float,
 ) -> None:
     """Hover equilibrium q*, u* at a position and yaw (paper eq. (2))."""
-    from tiltgen.model import p_nominal
+    from tiltgen.design.equilibrium import solve_equilibrium
+    from tiltgen.design.model import Q_NAMES, U_NAMES, build_model, p_nominal
 
     config = load_config(config_path, preset)
     eq = solve_equilibrium(build_model(config.vehicle), position, psi, p_nominal(mass_scale))
@@ -143,9 +132,9 @@ def _fly_all(
     (controller, case); returns (design, runs)."""
     from firmware_sim.experiments import CASES, CONTROLLERS, EXPLICIT, fly
     from firmware_sim.explicit_mpc import build_firmware
-    from tiltgen.partition import load_partition
-    from tiltgen.pipeline import design
-    from tiltgen.solver import solve
+    from tiltgen.design.pipeline import design
+    from tiltgen.explicit.partition import load_partition
+    from tiltgen.explicit.solver import solve
 
     names = [c.strip() for c in controllers.split(",")]
     unknown = [c for c in names if c not in CONTROLLERS]
@@ -224,7 +213,7 @@ def demo(**options: Any) -> None:
 
 
 def _design_mpqp(config: Config) -> MPQP:
-    from tiltgen.pipeline import design
+    from tiltgen.design.pipeline import design
 
     d = design(config)
     click.echo(
@@ -257,8 +246,8 @@ def mpqp_cmd(config_path: Path | None, preset: str, out: Path) -> None:
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 def synth(mpqp_path: Path | None, config_path: Path | None, preset: str, out: Path) -> None:
     """Solve an mp-QP exactly into critical regions: writes OUT/partition.npz (and OUT/mpqp.npz)."""
-    from tiltgen.partition import save_partition
-    from tiltgen.solver import solve
+    from tiltgen.explicit.partition import save_partition
+    from tiltgen.explicit.solver import solve
 
     if mpqp_path is not None:
         problem = load_mpqp(mpqp_path)
@@ -278,7 +267,8 @@ def synth(mpqp_path: Path | None, config_path: Path | None, preset: str, out: Pa
 @click.option("--tol", type=float, default=1e-6, show_default=True)
 def verify_cmd(directory: Path, samples: int, seed: int, tol: float) -> None:
     """Check a partition against an independent QP solver on random parameters (exit 1: failed)."""
-    from tiltgen.partition import load_partition, verify
+    from tiltgen.explicit.partition import load_partition
+    from tiltgen.explicit.verify import verify
 
     report = verify(load_partition(directory), load_mpqp(directory / MPQP_FILE), samples, seed, tol)
     for name, value in asdict(report).items():
@@ -311,8 +301,8 @@ def emit_c_cmd(
     directory: Path, out: Path, real: str, prefix: str, search: str, tree_budget: int
 ) -> None:
     """Emit a partition (a synth output) as C: <prefix>.h, <prefix>.c, <prefix>_data.c."""
-    from tiltgen.codegen import emit_c
-    from tiltgen.partition import load_partition
+    from tiltgen.explicit.partition import load_partition
+    from tiltgen.firmware.codegen import emit_c
 
     partition = load_partition(directory)
     mpqp_file = directory / MPQP_FILE
@@ -353,7 +343,7 @@ def emit_c_cmd(
             f"{report.tree_leaves} leaves, built in {report.tree_build_seconds:.1f} s"
         )
     if report.active_set is not None:
-        from tiltgen.active_set import step_statistics
+        from tiltgen.firmware.active_set import step_statistics
 
         stats = step_statistics(report.active_set, partition.interior_points)
         click.echo(

@@ -32,7 +32,8 @@ import daqp
 import numpy as np
 import scipy.optimize
 
-from tiltgen.partition import Partition, reverse_row_pairs
+from tiltgen.explicit.partition import Partition
+from tiltgen.explicit.polytope import reverse_row_pairs
 
 __all__ = [
     "CompactPartition",
@@ -625,7 +626,7 @@ def _boundary_rows(partition: Partition, keep: np.ndarray) -> tuple[np.ndarray, 
     carries a facet of it has the whole set on one side, so no region can have that facet facing
     the other way, while an inner facet is the reverse of its neighbour's. A (non-box) row is
     therefore outer if and only if no region has its reverse (within ``_MATCH_TOL``, see
-    :func:`~tiltgen.partition.reverse_row_pairs`). Returns ``outer`` = ``[a | b]`` rows,
+    :func:`~tiltgen.explicit.polytope.reverse_row_pairs`). Returns ``outer`` = ``[a | b]`` rows,
     ``outer[0] = [0 | -1]`` being never satisfied, and ``row_outer`` (per kept row: its index
     in ``outer``, 0 for inner rows).
     """

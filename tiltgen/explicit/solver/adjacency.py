@@ -3,12 +3,12 @@
 Regions ``i`` and ``j`` are adjacent when their closures meet in an ``(nth-1)``-dimensional set.
 That set lies in a hyperplane carrying a facet of each, with opposite normals, so the candidate
 pairs are the pairs of facet rows ``[a | b]`` that are opposite (found by
-:func:`~tiltgen.partition.reverse_row_pairs`, box faces excluded). A facet may have any number of
-them: one region's facet can be shared by several regions on the other side, and rows of regions
-far apart can lie on one hyperplane too. A candidate pair is adjacent when the two facets contain
-one ball of radius ``ADJACENCY_MIN_RADIUS`` within the common hyperplane; that is decided exactly
-(intervals) for one and two free parameters, and beyond by a containment test at cheap points
-(facet witnesses from the solver), then, where that does not decide, by one least-distance
+:func:`~tiltgen.explicit.polytope.reverse_row_pairs`, box faces excluded). A facet may have any
+number of them: one region's facet can be shared by several regions on the other side, and rows of
+regions far apart can lie on one hyperplane too. A candidate pair is adjacent when the two facets
+contain one ball of radius ``ADJACENCY_MIN_RADIUS`` within the common hyperplane; that is decided
+exactly (intervals) for one and two free parameters, and beyond by a containment test at cheap
+points (facet witnesses from the solver), then, where that does not decide, by one least-distance
 problem on the hyperplane per pair (DAQP, answers checked, an LP where they cannot be trusted).
 
 Everything is measured in the parameter box normalised to ``[-1, 1]`` per free parameter, with
@@ -21,7 +21,7 @@ import daqp
 import numpy as np
 import scipy.optimize
 
-from tiltgen.partition import concatenated_ranges, reverse_row_pairs
+from tiltgen.explicit.polytope import concatenated_ranges, reverse_row_pairs
 
 __all__ = ["ADJACENCY_MATCH_TOL", "ADJACENCY_MIN_RADIUS", "facet_adjacency"]
 
@@ -62,7 +62,7 @@ def facet_adjacency(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact adjacency of the regions ``A[r] theta <= b[r]`` (rows of region ``i`` in
     ``row_offsets[i]:row_offsets[i+1]``, minimal H-representations): ``(adjacency, offsets)``
-    in the convention of :class:`~tiltgen.partition.Partition` (sorted, symmetric).
+    in the convention of :class:`~tiltgen.explicit.partition.Partition` (sorted, symmetric).
 
     ``candidates`` (a mask of rows) restricts the rows that may be shared (default: all rows but
     the box faces). ``hints`` (rows x nth, NaN where unknown) are points on each row's facet,

@@ -1,5 +1,5 @@
-"""Compile the C firmware emitted by :func:`tiltgen.codegen.emit_c` into a Python extension
-(cffi, API mode) so the simulator and the tests call the very code that goes to flight.
+"""Compile the C firmware emitted by :func:`tiltgen.firmware.codegen.emit_c` into a Python
+extension (cffi, API mode) so the simulator and the tests call the very code that goes to flight.
 
 Builds are cached by content: the module name carries a hash of the sources, the flags and the
 interpreter, so a second :func:`build_extension` on unchanged sources just imports the module.
@@ -39,9 +39,14 @@ SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-omit-frame-pointer")
 
 
 def default_build_dir() -> Path:
-    """``$TILTGEN_BUILD_DIR`` if set, else ``build/firmware_sim`` in the source tree."""
+    """``$TILTGEN_BUILD_DIR`` if set, else ``tiltgen/cffi`` in the user's cache directory
+    (``$XDG_CACHE_HOME``, or ``~/.cache``): build products stay out of the source tree and out
+    of an installed package."""
     env = os.environ.get("TILTGEN_BUILD_DIR")
-    return Path(env) if env else Path(__file__).resolve().parent.parent / "build" / "firmware_sim"
+    if env:
+        return Path(env)
+    cache = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(cache) / "tiltgen" / "cffi"
 
 
 @dataclasses.dataclass(frozen=True)

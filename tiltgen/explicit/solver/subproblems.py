@@ -25,8 +25,8 @@ import numpy as np
 import scipy.optimize
 from scipy.linalg import lapack
 
-from tiltgen.mpqp import ReferenceQP
-from tiltgen.solver.ldp import LDPForm
+from tiltgen.explicit.qp import ReferenceQP
+from tiltgen.explicit.solver.ldp import LDPForm
 
 INF = 1e30
 # A row whose dual bound (see _box_dual_bound) stays this far below its right-hand side is
@@ -569,7 +569,7 @@ class Subproblems:
         """The optimal active set (positive multipliers) of the LDP at ``t``, None if infeasible.
 
         A DAQP failure is not read as infeasibility (that could hide a hole): the QP is solved
-        again by :class:`~tiltgen.mpqp.ReferenceQP` (counted in ``n_qp_fallback``).
+        again by :class:`~tiltgen.explicit.qp.ReferenceQP` (counted in ``n_qp_fallback``).
         """
         ldp = self.ldp
         # Without parameter constraints there is nothing to check (this runs once per sample).

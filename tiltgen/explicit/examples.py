@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
-from tiltgen.mpqp import MPQP
+from tiltgen.explicit.mpqp import MPQP
 
 __all__ = [
     "double_integrator",

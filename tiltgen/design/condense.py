@@ -19,12 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize
 
-from tiltgen.config import Config
-from tiltgen.error_model import XA_NAMES_INTEGRAL, ErrorModel
-from tiltgen.model import NU, U_NAMES, X_NAMES
-from tiltgen.mpqp import MPQP
-from tiltgen.reference import Reference
-from tiltgen.terminal_cost import TerminalCost
+from tiltgen.design.config import Config
+from tiltgen.design.error_model import XA_NAMES_INTEGRAL, ErrorModel
+from tiltgen.design.model import NU, U_NAMES, X_NAMES
+from tiltgen.design.reference import Reference
+from tiltgen.design.terminal_cost import TerminalCost
+from tiltgen.explicit.mpqp import MPQP
 
 XA_NAMES = X_NAMES + XA_NAMES_INTEGRAL
 

@@ -46,8 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiltgen.mpqp import MPQP
-from tiltgen.partition import Partition
+from tiltgen.explicit.mpqp import MPQP
+from tiltgen.explicit.partition import Partition
 
 __all__ = [
     "ActiveSetTables",

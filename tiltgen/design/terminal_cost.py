@@ -22,10 +22,11 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg
 
-from tiltgen.error_model import ErrorModel
+from tiltgen.design.error_model import ErrorModel
+from tiltgen.errors import InputError
 
 
-class TerminalCostError(ValueError):
+class TerminalCostError(InputError):
     """No terminal cost satisfies eq. (10) at every vertex for the terminal gain."""
 
 

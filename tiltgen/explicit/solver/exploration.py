@@ -34,11 +34,20 @@ import daqp
 import numpy as np
 from tqdm import tqdm
 
-from tiltgen.mpqp import MPQP, MPQPError
-from tiltgen.partition import Partition, concatenated_ranges, contains_matrix
-from tiltgen.solver.adjacency import facet_adjacency
-from tiltgen.solver.ldp import LDPForm, to_ldp
-from tiltgen.solver.subproblems import DUAL, INF, PRIMAL, Candidate, Status, Subproblems, Tolerances
+from tiltgen.explicit.mpqp import MPQP, MPQPError
+from tiltgen.explicit.partition import Partition
+from tiltgen.explicit.polytope import concatenated_ranges, contains_matrix
+from tiltgen.explicit.solver.adjacency import facet_adjacency
+from tiltgen.explicit.solver.ldp import LDPForm, to_ldp
+from tiltgen.explicit.solver.subproblems import (
+    DUAL,
+    INF,
+    PRIMAL,
+    Candidate,
+    Status,
+    Subproblems,
+    Tolerances,
+)
 
 # Up to this many region rows in all, testing containment of a point costs less than a QP.
 _CONTAINMENT_ROWS = 5000
@@ -487,12 +496,13 @@ def solve(
 ) -> Partition:
     """Explicit solution of ``mpqp`` over its parameter box: the exact critical regions.
 
-    Returns a :class:`~tiltgen.partition.Partition` whose regions are full-dimensional, in
+    Returns a :class:`~tiltgen.explicit.partition.Partition` whose regions are full-dimensional, in
     minimal H-representation, cover the feasible parameters and do not overlap; lower-
     dimensional regions are dropped. The regions come in a deterministic order (breadth-first
     from the active set at the box centre), with exact adjacency. ``progress=None`` shows a
-    progress bar only when stderr is a terminal. Raises :class:`~tiltgen.mpqp.MPQPError` if the
-    QP is infeasible for every parameter in the box. ``meta["seconds_total"]`` covers the
+    progress bar only when stderr is a terminal. Raises
+    :class:`~tiltgen.explicit.mpqp.MPQPError` if the QP is infeasible for every parameter in the
+    box. ``meta["seconds_total"]`` covers the
     whole solve: exploration, coverage checks, assembly and the adjacency
     (``meta["seconds_adjacency"]``).
     """

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from tiltgen.config import CircleReference
-from tiltgen.equilibrium import Equilibrium
-from tiltgen.model import NQ, TiltrotorModel
+from tiltgen.design.config import CircleReference
+from tiltgen.design.equilibrium import Equilibrium
+from tiltgen.design.model import NQ, TiltrotorModel
 
 
 def circle(ref: CircleReference, t: ca.SX) -> tuple[tuple, tuple, tuple]:

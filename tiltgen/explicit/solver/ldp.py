@@ -17,7 +17,7 @@ from itertools import pairwise
 import numpy as np
 from scipy.linalg import lapack
 
-from tiltgen.mpqp import MPQP, MPQPError
+from tiltgen.explicit.mpqp import MPQP, MPQPError
 
 # A row of M with norm below this (relative to the largest) does not involve z.
 _ZERO_ROW = 1e-10
@@ -25,7 +25,7 @@ _ZERO_ROW = 1e-10
 
 @dataclass(frozen=True, eq=False)
 class LDPForm:
-    """A normalised mp-LDP equivalent to an :class:`~tiltgen.mpqp.MPQP`.
+    """A normalised mp-LDP equivalent to an :class:`~tiltgen.explicit.mpqp.MPQP`.
 
     ``rows[i]`` is the original constraint index of LDP row ``i``. ``param_A t <= param_b`` are
     the (non-trivial, unit-norm) parameter constraints. ``free`` marks parameters with a box of

@@ -5,14 +5,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from tiltgen.condense import CondensedMPC, condense
-from tiltgen.config import Config
-from tiltgen.equilibrium import Equilibrium, solve_equilibrium
-from tiltgen.error_model import ErrorModel, build_error_model
-from tiltgen.model import TiltrotorModel, build_model
-from tiltgen.mpqp import MPQP
-from tiltgen.reference import Reference, build_reference
-from tiltgen.terminal_cost import TerminalCost, terminal_cost
+from tiltgen.design.condense import CondensedMPC, condense
+from tiltgen.design.config import Config
+from tiltgen.design.equilibrium import Equilibrium, solve_equilibrium
+from tiltgen.design.error_model import ErrorModel, build_error_model
+from tiltgen.design.model import TiltrotorModel, build_model
+from tiltgen.design.reference import Reference, build_reference
+from tiltgen.design.terminal_cost import TerminalCost, terminal_cost
+from tiltgen.explicit.mpqp import MPQP
 
 
 @dataclass(frozen=True)

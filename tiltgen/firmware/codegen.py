@@ -2,13 +2,13 @@
 ``templates/``.
 
 :func:`emit_c` writes ``<prefix>.h`` (contract, dimensions, types), ``<prefix>.c`` (any of three
-point locations: the binary search tree of Tøndel, Johansen & Bemporad 2003, the active-set
-search of :mod:`tiltgen.active_set`, and the sequential search of the paper's Algorithm 1) and
+point locations: the binary search tree of Tøndel, Johansen & Bemporad 2003, the active-set search
+of :mod:`tiltgen.firmware.active_set`, and the sequential search of the paper's Algorithm 1) and
 ``<prefix>_data.c`` (static const tables). The tree and the sequential search store the
-:class:`~tiltgen.search_tree.CompactPartition` (distinct laws once, box rows dropped), the
-active-set search the mp-QP and one bitmask per region. Every C construct lives in the
-templates, Python only supplies numbers. Output is byte-identical for the same inputs and
-written atomically (all files or none).
+:class:`~tiltgen.firmware.search_tree.CompactPartition` (distinct laws once, box rows dropped), the
+active-set search the mp-QP and one bitmask per region. Every C construct lives in the templates,
+Python only supplies numbers. Output is byte-identical for the same inputs and written atomically
+(all files or none).
 """
 
 from __future__ import annotations
@@ -18,23 +18,25 @@ import os
 import re
 import tempfile
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import jinja2
 import numpy as np
 
 import tiltgen
-from tiltgen.active_set import (
+from tiltgen.artifacts import hash_arrays
+from tiltgen.errors import InputError
+from tiltgen.explicit.mpqp import MPQP
+from tiltgen.explicit.partition import Partition
+from tiltgen.firmware.active_set import (
     DEPENDENCY_RTOL,
     ActiveSetTables,
     active_set_tables,
     distance_eps,
     round_up,
 )
-from tiltgen.artifacts import hash_arrays
-from tiltgen.mpqp import MPQP
-from tiltgen.partition import Partition
-from tiltgen.search_tree import (
+from tiltgen.firmware.search_tree import (
     CompactPartition,
     SearchTree,
     TreeTooLargeError,
@@ -45,7 +47,7 @@ from tiltgen.search_tree import (
 
 __all__ = ["CodegenError", "EmitReport", "emit_c", "paper_table_bytes"]
 
-TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
+TEMPLATES = resources.files("tiltgen.firmware") / "templates"
 REALS = {"float": 4, "double": 8}
 #: The point locations, in the order the fast path ``<prefix>_evaluate`` prefers them.
 SEARCHES = ("bst", "activeset", "sequential")
@@ -67,7 +69,7 @@ _IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 _PER_LINE = 16  # integers per line in the tables
 
 
-class CodegenError(ValueError):
+class CodegenError(InputError):
     """Bad input to :func:`emit_c`; the message is one line, fit for a command-line error."""
 
 
@@ -151,15 +153,15 @@ def emit_c(
     ``search`` (see :func:`parse_search`) picks the point locations emitted; the first of
     ``bst``, ``activeset``, ``sequential`` present is the fast path ``<prefix>_evaluate``. The
     active-set search needs ``mpqp``, the problem ``partition`` solves. ``nu`` outputs are the
-    first entries of ``z`` (default :func:`~tiltgen.search_tree.default_nu`). ``u_bounds``
+    first entries of ``z`` (default :func:`~tiltgen.firmware.search_tree.default_nu`). ``u_bounds``
     (lower, upper; default ``meta["u_tilde_min"/"u_tilde_max"]`` if present) clamp the fallback
     law returned outside the partition. ``tree`` reuses a tree built by
-    :func:`~tiltgen.search_tree.build_tree` for the same partition and ``nu``.
+    :func:`~tiltgen.firmware.search_tree.build_tree` for the same partition and ``nu``.
     ``fallback_gain`` (nu x nth), if given, replaces the nearest region's law outside the
     partition: u = fallback_gain x, clamped to the bounds (e.g. the MPC's terminal gain, which
     stabilises where the QP has no solution). ``tree_budget`` bounds the tree construction
-    (``max_region_visits`` of :func:`~tiltgen.search_tree.build_tree`); past it, or on bad input,
-    :class:`CodegenError` is raised and nothing is written.
+    (``max_region_visits`` of :func:`~tiltgen.firmware.search_tree.build_tree`); past it, or on
+    bad input, :class:`CodegenError` is raised and nothing is written.
     """
     if real not in REALS:
         raise CodegenError(f"real must be one of {', '.join(REALS)}, got {real!r}")
@@ -496,7 +498,7 @@ def _eps_doc(real: str, eps: float) -> str:
 
 def _render(name: str, context: dict[str, object]) -> str:
     env = jinja2.Environment(
-        loader=jinja2.FileSystemLoader(TEMPLATES),
+        loader=jinja2.FileSystemLoader(str(TEMPLATES)),
         undefined=jinja2.StrictUndefined,
         keep_trailing_newline=True,
         autoescape=False,

@@ -11,13 +11,14 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from tiltgen.model import NQ, NU, TiltrotorModel, p_nominal
+from tiltgen.design.model import NQ, NU, TiltrotorModel, p_nominal
+from tiltgen.errors import InputError
 
 FREE = (3, 4, 6, 7, 8, 9)
 """Indices in q of the coordinates that settle at the equilibrium: phi, theta, alpha, gamma."""
 
 
-class EquilibriumError(RuntimeError):
+class EquilibriumError(InputError):
     """The equilibrium solve did not converge to the required residual."""
 
 

@@ -20,16 +20,18 @@ from typing import Any
 
 import numpy as np
 
+from tiltgen.errors import InputError
+
 Vec3 = tuple[float, float, float]
 Vec4 = tuple[float, float, float, float]
 Vec10 = tuple[float, float, float, float, float, float, float, float, float, float]
 Mat3 = tuple[Vec3, Vec3, Vec3]
 
 PRESETS = ("default", "heavy-load")
-"""Built-in configurations shipped in ``tiltgen/configs/<name>.toml``."""
+"""Built-in configurations shipped in ``tiltgen/design/configs/<name>.toml``."""
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A configuration is malformed or inconsistent; the message names the field."""
 
 
@@ -286,7 +288,7 @@ def _read_toml(path: Path | None, preset: str | None, seen: tuple[str, ...] = ()
     else:
         if preset not in PRESETS:
             raise ConfigError(f"base: unknown preset {preset!r} (known: {', '.join(PRESETS)})")
-        text = resources.files("tiltgen.configs").joinpath(f"{preset}.toml").read_text()
+        text = resources.files("tiltgen.design.configs").joinpath(f"{preset}.toml").read_text()
         where = f"preset {preset}"
     if where in seen:
         raise ConfigError(f"base: circular reference through {where}")

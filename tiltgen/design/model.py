@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from tiltgen.config import VehicleParams
+from tiltgen.design.config import VehicleParams
 
 Q_NAMES = ("x", "y", "z", "phi", "theta", "psi", "alpha_r", "alpha_l", "gamma_1", "gamma_2")
 U_NAMES = ("f_r", "f_l", "tau_r", "tau_l")

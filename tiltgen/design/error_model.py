@@ -13,8 +13,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from tiltgen.model import NQ, NU, NX, TiltrotorModel, p_nominal
-from tiltgen.reference import Reference
+from tiltgen.design.model import NQ, NU, NX, TiltrotorModel, p_nominal
+from tiltgen.design.reference import Reference
+from tiltgen.errors import InputError
 
 TRACKED = (0, 1, 2, 5)
 """Indices in x_s of the tracked outputs x, y, z, psi (the rows of the paper's output matrix C)."""
@@ -22,7 +23,7 @@ NA = NX + len(TRACKED)
 XA_NAMES_INTEGRAL = ("int_x", "int_y", "int_z", "int_psi")
 
 
-class StabilizabilityError(ValueError):
+class StabilizabilityError(InputError):
     """(A_bar_z, B_z) has an unstable mode that the inputs cannot reach."""
 
 
