@@ -16,13 +16,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_sim.explicit_mpc import ExplicitMPC
-from firmware_sim.loop import TrackingController, Trajectory, simulate
+from firmware_sim.loop import TrackingController, Trajectory, disturbance_force, simulate
 from firmware_sim.metrics import FlightMetrics, flight_metrics
 from firmware_sim.online_mpc import OnlineMPC
 from firmware_sim.plant import build_plant
+from tiltgen.design.condense import first_excursion
 from tiltgen.design.error_model import ltv_model
-from tiltgen.design.model import NQ
+from tiltgen.design.model import NQ, U_NAMES, p_nominal
 from tiltgen.design.pipeline import Design
+from tiltgen.design.reference import required_input
 from tiltgen.firmware.build import CController
 
 CASES = {"nominal": 1.0, "heavy": 1.3, "light": 0.7}
@@ -44,6 +46,30 @@ CONTROLLERS: dict[str, Callable[[Design, CController | None], OnlineMPC | Explic
 }
 EXPLICIT = ("empc", "empc-seq")
 """The controllers that need compiled firmware."""
+
+
+def case_infeasibility(design: Design, case: str, duration: float | None = None) -> str | None:
+    """Why the vehicle of ``case`` cannot even hold the reference within its actuator limits
+    during the flight (mass scale and the disturbances switched on by then), or None if it can:
+    the input of eq. (1) along the reference, sampled every control period."""
+    config = design.config
+    seconds = config.simulation.duration if duration is None else duration
+    t = np.arange(round(seconds / config.mpc.period) + 1) * config.mpc.period
+    scale = CASES[case]
+    p = np.array(
+        [p_nominal(scale, disturbance_force(config.simulation.disturbances, s)) for s in t]
+    )
+    u = required_input(design.model, design.reference, t, p)
+    lower, upper = np.asarray(config.vehicle.u_min), np.asarray(config.vehicle.u_max)
+    found = first_excursion(u, lower, upper)
+    if found is None:
+        return None
+    k, j, side = found
+    bound = lower[j] if side == "below" else upper[j]
+    return (
+        f"case {case} (mass x{scale:g}) needs {U_NAMES[j]} = {u[k, j]:.4g} at t = {t[k]:.3g} s "
+        f"to hold the reference, {side} its actuator bound {bound:g} (vehicle.u_min/u_max[{j}])"
+    )
 
 
 def _needs(firmware: CController | None) -> CController:

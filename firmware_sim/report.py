@@ -13,7 +13,8 @@ Layout of ``metrics.json`` (``schema`` :data:`SCHEMA`, ``schema_version`` :data:
          "no_solution_steps", "negative_status": {code: steps},
          "constraint_violations": {"steps", "state", "input", "by_state": {state: samples}},
          "max_position_error_m", "final_position_error_m", "max_load_angle_rad",
-         "diverged", "wall_seconds"}}}}
+         "diverged", "wall_seconds"}}},
+     "refused_cases": {case: reason}}
 
 Non-finite numbers (a diverged flight) are stored as ``null`` so the file stays strict JSON.
 """
@@ -21,7 +22,7 @@ Non-finite numbers (a diverged flight) are stored as ``null`` so the file stays 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ from tiltgen.artifacts import atomic_open
 from tiltgen.design.config import Config
 from tiltgen.design.model import Q_NAMES, U_NAMES, X_NAMES
 from tiltgen.design.pipeline import Design
+from tiltgen.errors import InputError
 
 SCHEMA = "tiltgen.flight-metrics"
 SCHEMA_VERSION = 1
@@ -45,7 +47,7 @@ README_BEGIN = "<!-- results:begin -->"
 README_END = "<!-- results:end -->"
 
 
-class ReportError(ValueError):
+class ReportError(InputError):
     """A metrics document or README cannot be used; the message is one line naming the file."""
 
 
@@ -133,8 +135,11 @@ def run_entry(run: Run, config: Config) -> dict[str, Any]:
     }
 
 
-def metrics_document(runs: Sequence[Run], design: Design) -> dict[str, Any]:
-    """The JSON-able metrics of ``runs`` (one per controller and case), in the order given."""
+def metrics_document(
+    runs: Sequence[Run], design: Design, refused: Mapping[str, str] | None = None
+) -> dict[str, Any]:
+    """The JSON-able metrics of ``runs`` (one per controller and case), in the order given, and
+    the cases ``refused`` before flying (case -> reason)."""
     config = design.config
     by_controller: dict[str, dict[str, Any]] = {}
     for run in runs:
@@ -149,14 +154,18 @@ def metrics_document(runs: Sequence[Run], design: Design) -> dict[str, Any]:
         "outputs": list(Q_NAMES),
         "inputs": list(U_NAMES),
         "runs": by_controller,
+        "refused_cases": dict(refused or {}),
     }
 
 
 def read_metrics(path: str | Path) -> dict[str, Any]:
     """Load a ``metrics.json``, refusing another schema or version with a one-line message."""
     path = Path(path)
-    doc = json.loads(path.read_text())
-    found = (doc.get("schema"), doc.get("schema_version"))
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ReportError(f"{path}: cannot read metrics ({exc})") from None
+    found = (doc.get("schema"), doc.get("schema_version")) if isinstance(doc, dict) else None
     if found != (SCHEMA, SCHEMA_VERSION):
         raise ReportError(f"{path}: expected {SCHEMA} version {SCHEMA_VERSION}, got {found}")
     return doc
@@ -230,6 +239,13 @@ def results_markdown(metrics: dict[str, Any]) -> str:
         f"{BOUND_TOLERANCE:g}; the take-off state is not counted.",
         markdown_table("", rows(SUMMARY_ROWS, lambda e, n: SUMMARY_ROWS[n](e)), labels),
     ]
+    refused = metrics.get("refused_cases", {})
+    if refused:
+        sections.append(
+            "**Refused before flying** (the actuators cannot hold the reference): "
+            + "; ".join(refused.values())
+            + "."
+        )
     return "\n\n".join(sections) + "\n"
 
 
@@ -257,12 +273,17 @@ def write_text(path: Path, text: str) -> None:
         fh.write(text.encode())
 
 
-def write_results(runs: Sequence[Run], design: Design, out_dir: str | Path) -> Path:
+def write_results(
+    runs: Sequence[Run],
+    design: Design,
+    out_dir: str | Path,
+    refused: Mapping[str, str] | None = None,
+) -> Path:
     """Write ``metrics.json``, the figures (in ``figures/``) and ``report.md`` into ``out_dir``;
     returns the path of ``report.md``. Each file is written atomically, and ``report.md`` last, so
     that a report on disk always has its figures and metrics beside it."""
     out_dir = Path(out_dir)
-    metrics = metrics_document(runs, design)
+    metrics = metrics_document(runs, design, refused)
     figures = write_figures(design, runs, out_dir / FIGURES_DIR)
     write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     report = out_dir / "report.md"

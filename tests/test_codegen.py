@@ -20,7 +20,7 @@ from test_search_tree import single_law_partition
 import tiltgen.firmware.codegen as codegen
 from tiltgen.cli import main
 from tiltgen.explicit import examples
-from tiltgen.explicit.mpqp import MPQP
+from tiltgen.explicit.mpqp import MPQP, save_mpqp
 from tiltgen.explicit.partition import Partition, save_partition
 from tiltgen.explicit.solver import solve
 from tiltgen.firmware.build import CController, build_extension, compile_executable, section_sizes
@@ -350,7 +350,9 @@ def test_numbers_round_trip(emitted, tree, real: str) -> None:
 
 def test_emit_c_cli_stops_a_tree_over_budget_with_exit_2(tmp_path):
     """A tree too large to build is a clear error, not a hang, and writes nothing."""
-    save_partition(solve(examples.double_integrator(5), progress=False), tmp_path / "synth")
+    problem = examples.double_integrator(5)
+    save_partition(solve(problem, progress=False), tmp_path / "synth")
+    save_mpqp(problem, tmp_path / "synth" / "mpqp.npz")
     out = tmp_path / "c"
     args = ["emit-c", str(tmp_path / "synth"), "--out", str(out), "--search", "bst"]
     result = CliRunner().invoke(main, [*args, "--tree-budget", "1"])
@@ -387,9 +389,9 @@ def test_omit_sequential_leaves_the_fast_path_alone(partition, mpqp, tmp_path) -
 
 
 def test_emit_c_cli_needs_the_mpqp_for_the_active_set(tmp_path):
-    """Without DIR/mpqp.npz the default search (activeset,sequential) is a one-line exit 2."""
+    """Without DIR/mpqp.npz (every command checks the partition against it) a one-line exit 2."""
     save_partition(solve(examples.double_integrator(5), progress=False), tmp_path / "synth")
     out = tmp_path / "c"
     result = CliRunner().invoke(main, ["emit-c", str(tmp_path / "synth"), "--out", str(out)])
     assert result.exit_code == 2 and not out.exists()
-    assert "needs the mp-QP" in result.output and len(result.output.strip().splitlines()) == 1
+    assert "mpqp.npz: missing" in result.output and len(result.output.strip().splitlines()) == 1

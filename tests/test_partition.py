@@ -30,7 +30,8 @@ def test_save_load_round_trip(tmp_path, hand_1d):
     for f in dataclasses.fields(Partition):
         if f.name != "meta":
             np.testing.assert_array_equal(getattr(part, f.name), getattr(back, f.name))
-    assert back.meta == part.meta
+    assert back.meta == {**part.meta, "partition_hash": part.content_hash()}
+    assert back.unmodified and part.unmodified
     assert sorted(p.name for p in path.parent.iterdir()) == ["partition.npz"]
 
 
@@ -101,8 +102,8 @@ def test_verify_counts_overlaps_and_infeasible_claims():
 
 def test_verify_size_mismatch(hand_1d):
     _, part = hand_1d
-    with pytest.raises(MPQPError, match="different sizes"):
-        verify(part, examples.hand_2d(), samples=10)
+    report = verify(part, examples.hand_2d(), samples=10)
+    assert not report.passed and report.artifact[0].startswith("sizes:")
 
 
 def _only_regions(part: Partition, keep: list[int]) -> Partition:

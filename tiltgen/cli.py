@@ -13,7 +13,7 @@ import json
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import click
 import numpy as np
@@ -28,12 +28,32 @@ MPQP_FILE = "mpqp.npz"
 
 
 class Group(click.Group):
-    def invoke(self, ctx: click.Context) -> Any:
+    """Every error a user can cause ends as one ``error:`` line on stderr: click's own usage
+    errors (exit 2, instead of click's four-line usage text) and :class:`InputError` (exit 2)."""
+
+    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
         try:
-            return super().invoke(ctx)
+            result = super().main(*args, standalone_mode=False, **kwargs)
+        except click.ClickException as exc:
+            _fail(exc.format_message(), exc.exit_code)
+        except click.exceptions.Abort:
+            _fail("aborted", 1)
         except InputError as exc:
-            click.echo(f"error: {exc}", err=True)
-            ctx.exit(2)
+            _fail(str(exc), 2)
+        if not standalone_mode:
+            return result
+        raise SystemExit(result if isinstance(result, int) else 0)
+
+
+def _fail(message: str, code: int) -> NoReturn:
+    click.echo(f"error: {' '.join(message.split())}", err=True)
+    raise SystemExit(code)
+
+
+def _positive_finite(ctx: click.Context, param: click.Parameter, value: float | None) -> Any:
+    if value is not None and not (np.isfinite(value) and value > 0):
+        raise click.BadParameter(f"must be a positive finite number, got {value}")
+    return value
 
 
 def config_options(fn: Callable) -> Callable:
@@ -129,40 +149,95 @@ def _fly_all(
     work_dir: Path,
 ) -> tuple:
     """Design, build the firmware if an explicit controller is asked for, then fly every
-    (controller, case); returns (design, runs)."""
-    from firmware_sim.experiments import CASES, CONTROLLERS, EXPLICIT, fly
+    (controller, case) the vehicle can fly; returns (design, runs, refused cases).
+
+    A case whose mass and disturbances need more than the actuators give (even to hold the
+    reference) is refused before flying: with ``--case`` naming it, as bad input; with ``all``,
+    listed in the report."""
+    from firmware_sim.experiments import CASES, CONTROLLERS, EXPLICIT, case_infeasibility, fly
     from firmware_sim.explicit_mpc import build_firmware
     from tiltgen.design.pipeline import design
-    from tiltgen.explicit.partition import load_partition
-    from tiltgen.explicit.solver import solve
 
     names = [c.strip() for c in controllers.split(",")]
     unknown = [c for c in names if c not in CONTROLLERS]
     if unknown:
         raise click.BadParameter(f"unknown controller {unknown[0]!r}", param_hint="--controller")
-    if duration is not None and not (np.isfinite(duration) and duration > 0):
-        raise click.BadParameter("must be a positive number of seconds", param_hint="--duration")
-    selected = tuple(CASES) if cases == "all" else (cases,)
-    seconds = config.simulation.duration if duration is None else duration
+    if duration is not None and duration < config.mpc.period:
+        raise click.BadParameter(
+            f"must be at least one control period ({config.mpc.period:g} s), got {duration:g}",
+            param_hint="--duration",
+        )
     click.echo(f"tiltgen {__version__}: configuration {config.name} ({config.hash})")
     d = design(config)
+    selected, refused = [], {}
+    for case in tuple(CASES) if cases == "all" else (cases,):
+        reason = case_infeasibility(d, case, duration)
+        if reason is None:
+            selected.append(case)
+        elif cases != "all":
+            raise InputError(reason)
+        else:
+            refused[case] = reason
+            click.echo(f"refused: {reason}")
     firmware = None
     if any(c in EXPLICIT for c in names):
         if partition_dir is not None:
-            partition = load_partition(partition_dir)
-            if partition.meta.get("config_hash") != config.hash:
-                raise MPQPError(f"{partition_dir}: partition was made for another configuration")
+            partition = _load_synth(partition_dir, design=d)[0]
         else:
-            partition = solve(d.mpqp())
-            click.echo(f"synth: {partition.n_regions} regions in {_seconds(partition):.1f} s")
+            partition = _synthesise(d.mpqp())
         firmware = build_firmware(d, partition, work_dir / "firmware")
         click.echo(f"emit-c + cffi build: {work_dir / 'firmware'}")
+    seconds = config.simulation.duration if duration is None else duration
     click.echo(
         f"{seconds:g} s along the circle from q0 = {list(config.simulation.q0)} with "
         f"{len(config.simulation.disturbances)} disturbances; cases: {', '.join(selected)}\n"
     )
     runs = [fly(d, c, case, duration, firmware) for c in names for case in selected]
-    return d, runs
+    return d, runs, refused
+
+
+def _load_synth(directory: Path, design: Any = None) -> tuple[Any, MPQP]:
+    """The partition and mp-QP of a ``synth`` output, refused (exit 2) unless every region
+    passes its KKT certificate and the content is what synth wrote; with a ``design``, also
+    unless they were made from its configuration and mp-QP (to 1e-9: the mp-QP is reproducible
+    across machines to that, not to the last bit)."""
+    from tiltgen.explicit.partition import load_partition
+    from tiltgen.explicit.verify import require_sound
+
+    partition = load_partition(directory)
+    mpqp_file = directory / MPQP_FILE
+    if not mpqp_file.exists():
+        raise MPQPError(f"{mpqp_file}: missing (tiltgen synth writes it beside partition.npz)")
+    mpqp = load_mpqp(mpqp_file)
+    if design is not None:
+        if partition.meta.get("config_hash") != design.config.hash:
+            raise MPQPError(f"{directory}: partition was made for another configuration")
+        ours = design.mpqp()
+        for name, value in ours.arrays().items():
+            theirs = getattr(mpqp, name)
+            scale = max(float(np.abs(value).max(initial=0.0)), 1e-300)
+            if theirs.shape != value.shape or np.abs(theirs - value).max() > 1e-9 * scale:
+                raise MPQPError(f"{directory}: its mp-QP is not this design's ({name} differs)")
+    require_sound(partition, mpqp)
+    return partition, mpqp
+
+
+def _synthesise(problem: MPQP) -> Any:
+    """:func:`~tiltgen.explicit.solver.solve`, then every region's KKT certificate: a solution
+    that fails its own check is refused (exit 2) instead of written."""
+    from tiltgen.explicit.solver import solve
+    from tiltgen.explicit.verify import check_regions
+
+    partition = solve(problem)
+    check = check_regions(partition, problem)
+    if not check.passed:
+        eig = np.linalg.eigvalsh(problem.H)
+        raise MPQPError(
+            f"synth: {check.n_failed} of {check.regions} regions fail their KKT certificate "
+            f"({check.failures[0]}); H has condition number {eig[-1] / eig[0]:.3g}"
+        )
+    click.echo(f"synth: {partition.n_regions} regions in {_seconds(partition):.1f} s")
+    return partition
 
 
 def _seconds(partition: Any) -> float:
@@ -182,10 +257,10 @@ def _sim(
     from firmware_sim.report import metrics_document, results_markdown, write_results
 
     config = load_config(config_path, preset)
-    d, runs = _fly_all(config, cases, controllers, duration, partition_dir, out)
+    d, runs, refused = _fly_all(config, cases, controllers, duration, partition_dir, out)
     if print_tables:
-        click.echo(results_markdown(metrics_document(runs, d)))
-    click.echo(f"results: {write_results(runs, d, out)}")
+        click.echo(results_markdown(metrics_document(runs, d, refused)))
+    click.echo(f"results: {write_results(runs, d, out, refused)}")
 
 
 @main.command()
@@ -220,7 +295,8 @@ def _design_mpqp(config: Config) -> MPQP:
         f"mp-QP of {config.name} ({config.hash}): nz = {d.condensed.qp.H.shape[0]}, "
         f"nth = {len(d.condensed.theta_lb)}, constraints {len(d.condensed.qp.W)} -> "
         f"{len(d.condensed.W)} after redundancy removal; terminal cost kappa = "
-        f"{d.terminal.kappa:.6g}, certificate margin <= {d.terminal.margins.max():.2e} ||L||",
+        f"{d.terminal.kappa:.6g} (L = {d.terminal.scale:.6g} P of the LQR), certificate margin "
+        f"{-d.terminal.margins.max():.2e} W",
         err=True,
     )
     return d.mpqp()
@@ -245,34 +321,42 @@ def mpqp_cmd(config_path: Path | None, preset: str, out: Path) -> None:
 @config_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 def synth(mpqp_path: Path | None, config_path: Path | None, preset: str, out: Path) -> None:
-    """Solve an mp-QP exactly into critical regions: writes OUT/partition.npz (and OUT/mpqp.npz)."""
-    from tiltgen.explicit.partition import save_partition
-    from tiltgen.explicit.solver import solve
+    """Solve an mp-QP exactly into critical regions: writes OUT/partition.npz and OUT/mpqp.npz
+    (together or not at all), after every region has passed its KKT certificate."""
+    from tiltgen.artifacts import atomic_directory
+    from tiltgen.explicit.partition import PARTITION_FILE, save_partition
 
     if mpqp_path is not None:
         problem = load_mpqp(mpqp_path)
     else:
         problem = _design_mpqp(load_config(config_path, preset))
-    partition = solve(problem)
-    save_mpqp(problem, out / MPQP_FILE)
-    path = save_partition(partition, out)
-    seconds = partition.meta.get("seconds_total", float("nan"))
-    click.echo(f"{partition.n_regions} regions in {seconds:.1f} s -> {path}")
+    partition = _synthesise(problem)
+    with atomic_directory(out, owned=lambda name: name in (MPQP_FILE, PARTITION_FILE)) as stage:
+        save_mpqp(problem, stage / MPQP_FILE)
+        save_partition(partition, stage)
+    click.echo(str(out / PARTITION_FILE))
 
 
 @main.command("verify")
 @click.argument("directory", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--samples", type=click.IntRange(min=1), default=10_000, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--tol", type=float, default=1e-6, show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--tol", type=float, default=1e-6, show_default=True, callback=_positive_finite)
 def verify_cmd(directory: Path, samples: int, seed: int, tol: float) -> None:
-    """Check a partition against an independent QP solver on random parameters (exit 1: failed)."""
+    """Check a synth output: the artifact, every region's KKT certificate and random parameters
+    solved by an independent QP solver (exit 1: a check failed)."""
     from tiltgen.explicit.partition import load_partition
     from tiltgen.explicit.verify import verify
 
-    report = verify(load_partition(directory), load_mpqp(directory / MPQP_FILE), samples, seed, tol)
+    mpqp_file = directory / MPQP_FILE
+    report = verify(load_partition(directory), load_mpqp(mpqp_file), samples, seed, tol)
     for name, value in asdict(report).items():
-        click.echo(f"{name:>28}: {value}")
+        if isinstance(value, tuple):
+            click.echo(f"{name:>28}: {len(value) or 'none'}")
+            for line in value:
+                click.echo(f"{'':>30}{line}")
+        else:
+            click.echo(f"{name:>28}: {value}")
     if not report.passed:
         raise SystemExit(1)
 
@@ -280,11 +364,11 @@ def verify_cmd(directory: Path, samples: int, seed: int, tol: float) -> None:
 @main.command("emit-c")
 @click.argument("directory", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
-@click.option("--real", type=click.Choice(["float", "double"]), default="float", show_default=True)
+@click.option("--real", type=click.Choice(["float", "double"]), default="double", show_default=True)
 @click.option("--prefix", default="empc", show_default=True, help="C identifier prefix.")
 @click.option(
     "--search",
-    default="activeset,sequential",
+    default="activeset",
     show_default=True,
     help="Comma-separated point locations: bst (search tree), activeset (dual active-set "
     "search on the mp-QP data), sequential (the paper's Algorithm 1); 'both' = bst,sequential. "
@@ -300,14 +384,12 @@ def verify_cmd(directory: Path, samples: int, seed: int, tol: float) -> None:
 def emit_c_cmd(
     directory: Path, out: Path, real: str, prefix: str, search: str, tree_budget: int
 ) -> None:
-    """Emit a partition (a synth output) as C: <prefix>.h, <prefix>.c, <prefix>_data.c."""
-    from tiltgen.explicit.partition import load_partition
+    """Emit a synth output as C: <prefix>.h, <prefix>.c, <prefix>_data.c (all or none), after
+    every region has passed its KKT certificate."""
     from tiltgen.firmware.codegen import emit_c
 
-    partition = load_partition(directory)
-    mpqp_file = directory / MPQP_FILE
-    mpqp = load_mpqp(mpqp_file) if mpqp_file.exists() else None
-    meta = mpqp.meta if mpqp is not None else {}
+    partition, mpqp = _load_synth(directory)
+    meta = mpqp.meta
     bounds = None
     if "u_tilde_min" in meta:
         bounds = (np.array(meta["u_tilde_min"]), np.array(meta["u_tilde_max"]))
@@ -351,3 +433,7 @@ def emit_c_cmd(
             f"{stats['points']} regions' interior points (Python model, double): max "
             f"{stats['max_steps']} steps, {stats['outside'] + stats['uncertified']} not found"
         )
+
+
+if __name__ == "__main__":
+    main()

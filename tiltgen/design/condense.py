@@ -24,6 +24,7 @@ from tiltgen.design.error_model import XA_NAMES_INTEGRAL, ErrorModel
 from tiltgen.design.model import NU, U_NAMES, X_NAMES
 from tiltgen.design.reference import Reference
 from tiltgen.design.terminal_cost import TerminalCost
+from tiltgen.errors import InputError
 from tiltgen.explicit.mpqp import MPQP
 
 XA_NAMES = X_NAMES + XA_NAMES_INTEGRAL
@@ -83,11 +84,58 @@ def prediction_matrices(
     return P, Q
 
 
-def reference_ranges(reference: Reference, samples: int = 4001) -> tuple[np.ndarray, ...]:
-    """(x_sr min, x_sr max, u_r min, u_r max) over one lap of the periodic reference."""
-    t = np.linspace(0.0, 2 * np.pi / reference.spec.omega, samples)
+class InfeasibleDesignError(InputError):
+    """The reference itself leaves a bound of eq. (13) or (14): no error state is feasible."""
+
+
+def lap_times(reference: Reference, samples: int = 4001) -> np.ndarray:
+    """A grid over one lap of the periodic reference."""
+    return np.linspace(0.0, 2 * np.pi / reference.spec.omega, samples)
+
+
+def first_excursion(
+    values: np.ndarray, lower: np.ndarray, upper: np.ndarray
+) -> tuple[int, int, str] | None:
+    """The first sample ``(k, j)`` of ``values`` (samples x entries) not strictly inside
+    ``(lower[j], upper[j])`` and which side it leaves by ("below" or "above"); None if none."""
+    low = values <= lower
+    bad = low | (values >= upper)
+    if not bad.any():
+        return None
+    k, j = (int(v) for v in np.argwhere(bad)[0])
+    return k, j, "below" if low[k, j] else "above"
+
+
+def error_bounds(config: Config, reference: Reference) -> ErrorBounds:
+    """Eq. (13)-(14): the limits minus the reference's extremes over one lap.
+
+    Raises:
+        InfeasibleDesignError: the reference's own input u_r(t) or state x_sr(t) is not strictly
+            inside the actuator or state bounds at some instant (then u_tilde = 0 is not
+            feasible there and the explicit law has nothing to work with), naming the bound and
+            the instant.
+    """
+    t = lap_times(reference)
     x_sr, u_r = reference(t)
-    return x_sr.min(axis=0), x_sr.max(axis=0), u_r.min(axis=0), u_r.max(axis=0)
+    limits = (
+        (u_r, config.vehicle.u_min, config.vehicle.u_max, U_NAMES, "vehicle.u_min/u_max", "needs"),
+        (x_sr, config.mpc.state_min, config.mpc.state_max, X_NAMES, "mpc.state_min/max", "puts"),
+    )
+    for values, lower, upper, names, where, verb in limits:
+        found = first_excursion(values, np.asarray(lower), np.asarray(upper))
+        if found is not None:
+            k, j, side = found
+            bound = lower[j] if side == "below" else upper[j]
+            raise InfeasibleDesignError(
+                f"design infeasible: the reference {verb} {names[j]} = {values[k, j]:.6g} at "
+                f"t = {t[k]:.3g} s, {side} its bound {bound:.6g} ({where}[{j}])"
+            )
+    return ErrorBounds(
+        u_tilde_min=np.asarray(config.vehicle.u_min) - u_r.min(axis=0),
+        u_tilde_max=np.asarray(config.vehicle.u_max) - u_r.max(axis=0),
+        x_tilde_min=np.asarray(config.mpc.state_min) - x_sr.min(axis=0),
+        x_tilde_max=np.asarray(config.mpc.state_max) - x_sr.max(axis=0),
+    )
 
 
 def remove_redundant(
@@ -128,17 +176,6 @@ class ErrorBounds:
     u_tilde_max: np.ndarray
     x_tilde_min: np.ndarray
     x_tilde_max: np.ndarray
-
-
-def error_bounds(config: Config, reference: Reference) -> ErrorBounds:
-    """Eq. (13)-(14): the limits minus the reference's extremes over one lap."""
-    x_r_min, x_r_max, u_r_min, u_r_max = reference_ranges(reference)
-    return ErrorBounds(
-        u_tilde_min=np.asarray(config.vehicle.u_min) - u_r_min,
-        u_tilde_max=np.asarray(config.vehicle.u_max) - u_r_max,
-        x_tilde_min=np.asarray(config.mpc.state_min) - x_r_min,
-        x_tilde_max=np.asarray(config.mpc.state_max) - x_r_max,
-    )
 
 
 @dataclass(frozen=True)

@@ -281,9 +281,11 @@ def _merge(base: dict, override: dict) -> dict:
 def _read_toml(path: Path | None, preset: str | None, seen: tuple[str, ...] = ()) -> dict:
     if path is not None:
         try:
-            text = Path(path).read_text()
+            text = Path(path).read_text(encoding="utf-8")
         except OSError as exc:
             raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
         where = str(path)
     else:
         if preset not in PRESETS:

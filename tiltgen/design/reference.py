@@ -55,20 +55,52 @@ class Reference:
         return -peak, peak
 
 
-def build_reference(
-    model: TiltrotorModel, spec: CircleReference, equilibrium: Equilibrium
-) -> Reference:
-    """The circle of ``spec`` with the free angles at ``equilibrium`` and the feed-forward u_r."""
-    t = ca.SX.sym("t")
+def _reference_motion(
+    spec: CircleReference, equilibrium: Equilibrium, t: ca.SX
+) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """q_r, q_r', q_r'' at ``t``: the circle, the free angles at ``equilibrium``."""
     pos, vel, acc = circle(spec, t)
     q_r = ca.DM(equilibrium.q)
     q_r = ca.vertcat(*pos, q_r[3:5], spec.psi, q_r[6:])
     dq_r = ca.vertcat(*vel, ca.DM.zeros(NQ - 3))
     ddq_r = ca.vertcat(*acc, ca.DM.zeros(NQ - 3))
-    Bq = model.B(q_r)
-    tau = model.M(q_r) @ ddq_r + (model.C(q_r, dq_r) + model.Psi) @ dq_r + model.G(q_r)
-    u_r = ca.solve(Bq.T @ Bq, Bq.T @ tau)  # B^# tau, the least-squares pseudo-inverse
+    return q_r, dq_r, ddq_r
+
+
+def _feedforward(
+    model: TiltrotorModel, q: ca.SX, dq: ca.SX, ddq: ca.SX, p: ca.SX | None = None
+) -> ca.SX:
+    """u = B(q)^# (M q'' + (C + Psi) q' + G - F_ext): the input that makes eq. (1) follow the
+    motion (the least-squares pseudo-inverse); nominal parameters, or ``p`` = [mass scale,
+    F_ext (10)]."""
+    Bq = model.B(q)
+    if p is None:
+        tau = model.M(q) @ ddq + (model.C(q, dq) + model.Psi) @ dq + model.G(q)
+    else:
+        tau = model.M_p(q, p) @ ddq + (model.C_p(q, dq, p) + model.Psi) @ dq + model.G_p(q, p)
+        tau -= p[1:]
+    return ca.solve(Bq.T @ Bq, Bq.T @ tau)
+
+
+def build_reference(
+    model: TiltrotorModel, spec: CircleReference, equilibrium: Equilibrium
+) -> Reference:
+    """The circle of ``spec`` with the free angles at ``equilibrium`` and the feed-forward u_r."""
+    t = ca.SX.sym("t")
+    q_r, dq_r, ddq_r = _reference_motion(spec, equilibrium, t)
+    u_r = _feedforward(model, q_r, dq_r, ddq_r)
     function = ca.Function(
         "reference", [t], [ca.vertcat(q_r, dq_r), u_r, ddq_r], ["t"], ["x_sr", "u_r", "ddq_r"]
     )
     return Reference(spec=spec, equilibrium=equilibrium, function=function)
+
+
+def required_input(
+    model: TiltrotorModel, reference: Reference, t: np.ndarray, p: np.ndarray
+) -> np.ndarray:
+    """The input (n, 4) that holds the vehicle with parameters ``p[k]`` (n, 11: mass scale and
+    generalized disturbance force at ``t[k]``) on the reference at the times ``t`` (n,)."""
+    ts, ps = ca.SX.sym("t"), ca.SX.sym("p", p.shape[1])
+    q_r, dq_r, ddq_r = _reference_motion(reference.spec, reference.equilibrium, ts)
+    u = ca.Function("required_input", [ts, ps], [_feedforward(model, q_r, dq_r, ddq_r, ps)])
+    return np.array(u.map(len(t))(np.asarray(t)[None, :], np.asarray(p).T)).T

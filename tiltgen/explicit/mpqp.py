@@ -33,6 +33,11 @@ ARRAY_FIELDS = ("H", "F", "G", "w", "S", "theta_lb", "theta_ub")
 
 # Relative tolerance of the symmetry test on H (condensing produces round-off asymmetry).
 _SYMMETRY_RTOL = 1e-9
+#: The largest condition number of H accepted. The laws are computed through a factor of H, so
+#: their error grows with it: at 3e11 a law violated |z| <= 1 by 4e-5, at 3e10 it erred by 4e-6,
+#: the tolerance of the verification; 1e10 keeps the error near 1e-6 and leaves the condition of
+#: real MPC problems (the tiltrotor's 3e4, a 20-step double integrator's 5e4) far inside.
+H_CONDITION_MAX = 1e10
 
 
 class MPQPError(InputError):
@@ -58,6 +63,8 @@ class MPQP:
 
     def __post_init__(self) -> None:
         for name in ARRAY_FIELDS:
+            if np.iscomplexobj(getattr(self, name)):
+                raise MPQPError(f"mp-QP field {name} is complex: the QP must be real")
             try:
                 value = np.array(getattr(self, name), dtype=np.float64)
             except (TypeError, ValueError) as exc:
@@ -112,11 +119,17 @@ class MPQP:
         scale = max(1.0, float(np.max(np.abs(self.H))))
         if np.max(np.abs(self.H - self.H.T)) > _SYMMETRY_RTOL * scale:
             raise MPQPError("H is not symmetric")
-        eig_min = float(np.linalg.eigvalsh(0.5 * (self.H + self.H.T))[0])
-        if eig_min <= 1e-12 * scale:
+        eig = np.linalg.eigvalsh(0.5 * (self.H + self.H.T))
+        if eig[0] <= 1e-12 * scale:
             raise MPQPError(
-                f"H is not positive definite (smallest eigenvalue {eig_min:.3g}): non-convex or "
+                f"H is not positive definite (smallest eigenvalue {eig[0]:.3g}): non-convex or "
                 "singular QP"
+            )
+        if eig[-1] > H_CONDITION_MAX * eig[0]:
+            raise MPQPError(
+                f"H is ill-conditioned (condition number {eig[-1] / eig[0]:.3g} > "
+                f"{H_CONDITION_MAX:.0e}): the laws cannot be computed to the tolerances in double "
+                "precision; scale the decision variables or raise the smallest input weight"
             )
         bad = np.flatnonzero(self.theta_lb > self.theta_ub)
         if bad.size:
@@ -161,4 +174,7 @@ def save_mpqp(mpqp: MPQP, path: str | Path) -> None:
 def load_mpqp(path: str | Path) -> MPQP:
     """Read an mp-QP written by :func:`save_mpqp`; raise :class:`MPQPError` if it is unusable."""
     arrays, meta = load_npz(Path(path), ARRAY_FIELDS, "an mp-QP", MPQPError)
-    return MPQP(**arrays, meta=meta)
+    try:
+        return MPQP(**arrays, meta=meta)
+    except MPQPError as exc:
+        raise MPQPError(f"{path}: {exc}") from None

@@ -9,13 +9,14 @@ convention. :mod:`tiltgen.explicit.verify` referees a partition against its mp-Q
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from tiltgen.artifacts import load_npz, save_npz
+from tiltgen.artifacts import hash_arrays, load_npz, save_npz
 from tiltgen.explicit.mpqp import MPQPError
 from tiltgen.explicit.polytope import contains_matrix
 
@@ -36,6 +37,13 @@ _ARRAYS = (
     "adjacency_offsets",
     "interior_points",
 )
+# Offsets arrays and the arrays they index; these and the index lists hold integers.
+_OFFSETS = {
+    "row_offsets": "b",
+    "active_set_offsets": "active_sets",
+    "adjacency_offsets": "adjacency",
+}
+_INTEGER = (*_OFFSETS, "active_sets", "adjacency")
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,21 +74,60 @@ class Partition:
 
     def __post_init__(self) -> None:
         for name in _ARRAYS:
-            dtype = np.int64 if "offsets" in name or name in ("active_sets", "adjacency") else None
-            value = np.array(getattr(self, name), dtype=dtype or np.float64)
-            value.setflags(write=False)
-            object.__setattr__(self, name, value)
-        nr = self.K.shape[0]
-        ok = (
-            self.c.shape[0] == nr
-            and self.row_offsets.shape == (nr + 1,)
-            and self.active_set_offsets.shape == (nr + 1,)
-            and self.adjacency_offsets.shape == (nr + 1,)
-            and self.A.shape[0] == self.b.shape[0] == (self.row_offsets[-1] if nr else 0)
-            and self.interior_points.shape == (nr, self.theta_lb.shape[0])
-        )
-        if not ok:
-            raise MPQPError("inconsistent partition arrays (region counts or offsets disagree)")
+            object.__setattr__(self, name, _array(name, getattr(self, name), name in _INTEGER))
+        object.__setattr__(self, "meta", dict(self.meta))
+        self._check_layout()
+
+    def _check_layout(self) -> None:
+        """Raise :class:`~tiltgen.explicit.mpqp.MPQPError` (one line) unless every array has
+        the shape the region count implies and every offset and index points inside its
+        array: enough to index the partition safely (whether the numbers are right is for
+        :mod:`tiltgen.explicit.verify`)."""
+        nth = self.theta_lb.shape[0] if self.theta_lb.ndim == 1 else -1
+        nr = self.K.shape[0] if self.K.ndim == 3 else -1
+        nz = self.K.shape[1] if self.K.ndim == 3 else -1
+        expected = {
+            "theta_lb": (nth,),
+            "theta_ub": (nth,),
+            "K": (nr, nz, nth),
+            "c": (nr, nz),
+            "A": (self.b.shape[0], nth),
+            "b": (self.b.shape[0],),
+            "interior_points": (nr, nth),
+        }
+        for name in _OFFSETS:
+            expected[name] = (nr + 1,)
+        for name, shape in expected.items():
+            if min(shape) < 0 or getattr(self, name).shape != shape:
+                raise MPQPError(
+                    f"partition array {name} has shape {getattr(self, name).shape}, expected "
+                    f"{tuple(max(n, 0) for n in shape)} (region counts or sizes disagree)"
+                )
+        for offsets, target in _OFFSETS.items():
+            o, size = getattr(self, offsets), getattr(self, target).shape[0]
+            if o[0] != 0 or o[-1] != size or np.any(np.diff(o) < 0):
+                raise MPQPError(
+                    f"partition {offsets} must rise from 0 to {size} (the length of {target})"
+                )
+        if self.active_sets.size and self.active_sets.min() < 0:
+            raise MPQPError("partition active_sets has a negative constraint index")
+        if self.adjacency.size and not 0 <= self.adjacency.min() <= self.adjacency.max() < nr:
+            raise MPQPError(f"partition adjacency names a region outside 0..{nr - 1}")
+
+    def content_hash(self) -> str:
+        """Hash of every array (not of ``meta``): :func:`save_partition` records it, so that a
+        partition changed after synthesis can be told from the one synthesised."""
+        return hash_arrays(*(getattr(self, name) for name in _ARRAYS))
+
+    def sealed(self) -> Partition:
+        """This partition with its content hash in ``meta`` (``partition_hash``): what the
+        solver returns and :func:`save_partition` writes."""
+        return dataclasses.replace(self, meta={**self.meta, "partition_hash": self.content_hash()})
+
+    @property
+    def unmodified(self) -> bool:
+        """Whether the arrays are those :func:`save_partition` hashed into ``meta``."""
+        return self.meta.get("partition_hash") == self.content_hash()
 
     @property
     def n_regions(self) -> int:
@@ -121,10 +168,29 @@ class Partition:
         return None if i < 0 else self.K[i] @ np.asarray(theta, dtype=np.float64) + self.c[i]
 
 
+def _array(name: str, value: Any, integer: bool) -> np.ndarray:
+    """A read-only float64 (or, for ``integer``, int64) copy; MPQPError if ``value`` is not a
+    real numeric array or an integer array holds non-integers."""
+    if np.iscomplexobj(value):
+        raise MPQPError(f"partition array {name} is complex")
+    try:
+        out = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise MPQPError(f"partition array {name} is not numeric: {exc}") from None
+    if integer:
+        if not np.all(np.isfinite(out)) or np.any(out != np.round(out)):
+            raise MPQPError(f"partition array {name} must hold integers")
+        out = out.astype(np.int64)
+    out.setflags(write=False)
+    return out
+
+
 def save_partition(partition: Partition, directory: str | Path) -> Path:
-    """Write ``directory/partition.npz`` atomically and return its path."""
+    """Write ``directory/partition.npz`` atomically, with the content hash in its meta
+    (``partition_hash``), and return its path."""
     path = Path(directory) / PARTITION_FILE
-    save_npz(path, {name: getattr(partition, name) for name in _ARRAYS}, partition.meta)
+    meta = partition.sealed().meta
+    save_npz(path, {name: getattr(partition, name) for name in _ARRAYS}, meta)
     return path
 
 
@@ -134,4 +200,7 @@ def load_partition(directory: str | Path) -> Partition:
     if path.is_dir():
         path = path / PARTITION_FILE
     arrays, meta = load_npz(path, _ARRAYS, "a partition", MPQPError)
-    return Partition(**arrays, meta=meta)
+    try:
+        return Partition(**arrays, meta=meta)
+    except MPQPError as exc:
+        raise MPQPError(f"{path}: {exc}") from None

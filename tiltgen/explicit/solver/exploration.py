@@ -38,6 +38,7 @@ from tiltgen.explicit.mpqp import MPQP, MPQPError
 from tiltgen.explicit.partition import Partition
 from tiltgen.explicit.polytope import concatenated_ranges, contains_matrix
 from tiltgen.explicit.solver.adjacency import facet_adjacency
+from tiltgen.explicit.solver.laws import region_laws
 from tiltgen.explicit.solver.ldp import LDPForm, to_ldp
 from tiltgen.explicit.solver.subproblems import (
     DUAL,
@@ -600,13 +601,14 @@ def _assemble(ex: _Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
     nr = len(ex.regions)
     nth, nz = mpqp.nth, mpqp.nz
     row_offsets = _offsets([r.b.size for r in ex.regions])
+    active_offsets = _offsets([len(r.active) for r in ex.regions])
     if nr:
         A_ldp = np.vstack([r.A for r in ex.regions])
         b_ldp = np.concatenate([r.b for r in ex.regions])
         A, b = ldp.halfspaces_to_theta(A_ldp, b_ldp, row_offsets)
-        K, c = ldp.law_to_theta(np.array([r.law for r in ex.regions]))
         rows = ldp.rows[np.concatenate([r.active for r in ex.regions]).astype(np.intp)]
         actives = rows.astype(np.int64)
+        K, c = region_laws(mpqp, actives, active_offsets, ldp.free)
     else:
         A, b = np.zeros((0, nth)), np.zeros(0)
         K, c = np.zeros((0, nz, nth)), np.zeros((0, nz))
@@ -645,12 +647,12 @@ def _assemble(ex: _Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
         row_offsets=row_offsets,
         # LDP rows are in increasing constraint order and active sets sorted: no sort needed.
         active_sets=actives,
-        active_set_offsets=_offsets([len(r.active) for r in ex.regions]),
+        active_set_offsets=active_offsets,
         adjacency=adjacency,
         adjacency_offsets=adjacency_offsets,
         interior_points=ldp.theta(np.array([r.center for r in ex.regions]).reshape(nr, ldp.nf)),
         meta=meta,
-    )
+    ).sealed()
 
 
 def _offsets(sizes: list[int]) -> np.ndarray:

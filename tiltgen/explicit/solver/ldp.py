@@ -89,16 +89,6 @@ class LDPForm:
         norms = np.sqrt(np.add.reduce(full * full, axis=1))  # np.linalg.norm(full, axis=1)
         return full / norms[:, None], bt / norms
 
-    def law_to_theta(self, laws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Affine laws ``z = Kt (t; 1)`` (``laws[i]`` is region ``i``'s ``Kt``) as ``(K, c)``
-        with ``z = K[i] theta + c[i]``."""
-        s, center = self.scale[self.free], self.center[self.free]
-        K_free = laws[:, :, :-1] / s
-        K = np.zeros((*laws.shape[:2], self.center.size))
-        K[:, :, self.free] = K_free
-        c = np.array([law[:, -1] - Kf @ center for law, Kf in zip(laws, K_free, strict=True)])
-        return K, c.reshape(laws.shape[:2])
-
 
 def to_ldp(mpqp: MPQP) -> LDPForm:
     """The normalised mp-LDP of ``mpqp`` (raises MPQPError if no parameter can be feasible)."""
