@@ -143,3 +143,31 @@ def fly(
         np.array(getattr(law, "deviation", None) or [np.nan] * len(status)),
         np.array(tracking.x_a),
     )
+
+
+def mission_states(design: Design, duration: float | None = None) -> dict[str, np.ndarray]:
+    """The error states x_a the online nominal MPC visits in every case the vehicle can fly
+    (case -> (steps, 24)): the mission the explicit law has to cover."""
+    cases = [case for case in CASES if case_infeasibility(design, case, duration) is None]
+    return {case: fly(design, "mpc", case, duration).x_a for case in cases}
+
+
+def settled(states: np.ndarray, period: float, skip: float) -> np.ndarray:
+    """The rows of ``states`` (one per control period) after the first ``skip`` seconds."""
+    return states[round(skip / period) :]
+
+
+def propose_box(states: np.ndarray, margin: float) -> np.ndarray:
+    """Half-widths of a parameter box around the origin that holds every row of ``states``
+    with ``margin`` (relative) to spare, each rounded up to two significant digits (a number a
+    configuration can carry); at least 1e-3, so that no coordinate collapses."""
+    half = np.maximum(np.abs(states).max(axis=0) * (1.0 + margin), 1e-3)
+    exponent = np.floor(np.log10(half)) - 1.0
+    digits = np.ceil(half / 10.0**exponent)
+    # Through the decimal text, so that 0.026 is 0.026 and not 0.026000000000000002.
+    return np.array([float(f"{d:.0f}e{e:.0f}") for d, e in zip(digits, exponent, strict=True)])
+
+
+def inside_box(states: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Per row of ``states``, whether it lies in the box ``|x_a| <= half``."""
+    return np.all(np.abs(states) <= half, axis=1)

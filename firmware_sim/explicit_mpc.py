@@ -65,12 +65,14 @@ def build_firmware(
     """Emit the C for ``partition`` (the explicit solution of ``design.mpqp()``) into ``out_dir``
     and compile it."""
     bounds = design.condensed.bounds
+    mpqp = design.mpqp()
     emit_c(
         partition,
         out_dir,
         real=real,
         search=search,
-        mpqp=design.mpqp(),
+        mpqp=mpqp,
+        nu=mpqp.meta["nu"],
         u_bounds=(bounds.u_tilde_min, bounds.u_tilde_max),
         config_hash=design.config.hash,
         fallback_gain=design.terminal.K,

@@ -23,9 +23,10 @@ import casadi as ca
 import daqp
 import numpy as np
 
-from tiltgen.design.condense import CondensedMPC, condensed_qp
+from tiltgen.design.condense import CondensedMPC, condensed_qp, unit_rows
 from tiltgen.design.config import MPCSettings
 from tiltgen.design.model import NU
+from tiltgen.design.soft_constraints import soften
 from tiltgen.design.terminal_cost import TerminalCost
 
 _DAQP_INFEASIBLE = -1
@@ -67,9 +68,9 @@ class OnlineMPC:
         if not np.all(np.isfinite(x_a)):
             self.status.append(Status.NONFINITE)
             return np.zeros(NU)
+        c = self.condensed
         if self.ltv is None:
-            c = self.condensed
-            H, F, G, W, E = c.qp.H, c.qp.F, c.G, c.W, c.E
+            H, F, G, W, E = c.H, c.F, c.G, c.W, c.E
         else:
             s = self.settings
             qp = condensed_qp(
@@ -80,10 +81,14 @@ class OnlineMPC:
                 s.Sigma_rho,
                 s.Sigma_lambda,
                 self.terminal.L,
-                self.condensed.bounds,
+                c.bounds,
             )
-            H, F, G, W, E = qp.H, qp.F, qp.G, qp.W, qp.E
-        z, exitflag = solve_condensed(np.array(H), F.T @ x_a, np.array(G), W + E @ x_a)
+            H, F = qp.H, qp.F.T
+            G, W, E = unit_rows(qp.G, qp.W, qp.E)
+            if c.soft is not None:  # the nominal design's penalty, on all rows of eq. (16)
+                state_rows = np.arange(W.size) >= 2 * H.shape[0]
+                H, F, G, W, E, _ = soften(H, F, G, W, E, state_rows, c.soft.rho)
+        z, exitflag = solve_condensed(np.array(H), F @ x_a, np.array(G), W + E @ x_a)
         if z is None:
             self.status.append(Status.INFEASIBLE if exitflag == _DAQP_INFEASIBLE else Status.FAILED)
             return self.fallback(x_a)

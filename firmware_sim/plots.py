@@ -18,7 +18,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from firmware_sim.experiments import CASES, Run
-from tiltgen.artifacts import atomic_open
+from tiltgen.artifacts import save_png
 from tiltgen.design.model import NQ, Q_NAMES, U_NAMES
 from tiltgen.design.pipeline import Design
 
@@ -190,13 +190,6 @@ def controls_figure(
 
 FIGURES = ("fig3_trajectory", "fig4_euler", "fig5_servo_load", "fig6_controls")
 """File-name stems of the figures, ``<controller>_<stem>.png``."""
-
-
-def save_png(fig: Figure, path: Path) -> Path:
-    """Write ``fig`` atomically as a PNG at ``path``."""
-    with atomic_open(path) as fh:
-        fig.savefig(fh, format="png", dpi=DPI)
-    return path
 
 
 def controller_figures(design: Design, runs: Sequence[Run], out_dir: Path) -> list[Path]:

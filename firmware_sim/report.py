@@ -32,7 +32,7 @@ import numpy as np
 from firmware_sim.experiments import CASES, Run
 from firmware_sim.loop import Trajectory
 from firmware_sim.plots import write_figures
-from tiltgen.artifacts import atomic_open
+from tiltgen.artifacts import atomic_open, save_npz
 from tiltgen.design.config import Config
 from tiltgen.design.model import Q_NAMES, U_NAMES, X_NAMES
 from tiltgen.design.pipeline import Design
@@ -43,6 +43,8 @@ SCHEMA_VERSION = 1
 BOUND_TOLERANCE = 1e-9
 """How far beyond a bound a state or input must be to count as a violation (round-off slack)."""
 FIGURES_DIR = "figures"
+FLIGHTS_FILE = "flights.npz"
+"""The error states x_a of every flight (array ``<controller>:<case>``), for ``tiltgen plot``."""
 README_BEGIN = "<!-- results:begin -->"
 README_END = "<!-- results:end -->"
 
@@ -279,13 +281,15 @@ def write_results(
     out_dir: str | Path,
     refused: Mapping[str, str] | None = None,
 ) -> Path:
-    """Write ``metrics.json``, the figures (in ``figures/``) and ``report.md`` into ``out_dir``;
+    """Write ``metrics.json``, ``flights.npz``, the figures (in ``figures/``) and ``report.md``
+    into ``out_dir``;
     returns the path of ``report.md``. Each file is written atomically, and ``report.md`` last, so
     that a report on disk always has its figures and metrics beside it."""
     out_dir = Path(out_dir)
     metrics = metrics_document(runs, design, refused)
     figures = write_figures(design, runs, out_dir / FIGURES_DIR)
     write_text(out_dir / "metrics.json", json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+    save_npz(out_dir / FLIGHTS_FILE, {f"{r.controller}:{r.case}": r.x_a for r in runs}, {})
     report = out_dir / "report.md"
     write_text(
         report,

@@ -79,11 +79,12 @@ def test_reduced_constraints_are_implied_on_samples(design):
     rng = np.random.default_rng(2)
     x = rng.uniform(c.theta_lb, c.theta_ub, size=(20000, NA))
     u = rng.uniform(c.bounds.u_tilde_min, c.bounds.u_tilde_max, size=(20000, NU))
-    kept_ok = np.all(u @ c.G.T <= c.W + x @ c.E.T + 1e-12, axis=1)
+    G, W, E = qp.G[c.rows], qp.W[c.rows], qp.E[c.rows]
+    kept_ok = np.all(u @ G.T <= W + x @ E.T + 1e-12, axis=1)
     all_ok = np.all(u @ qp.G.T <= qp.W + x @ qp.E.T + 1e-9, axis=1)
     assert kept_ok.sum() > 100
     assert np.array_equal(all_ok[kept_ok], np.ones(kept_ok.sum(), dtype=bool))
-    assert len(c.W) < len(qp.W)
+    assert len(c.rows) < len(qp.W)
 
 
 def test_mpqp_export_is_the_documented_format(tmp_path):
@@ -93,7 +94,8 @@ def test_mpqp_export_is_the_documented_format(tmp_path):
     with np.load(out) as npz:
         assert set(npz.files) == {"H", "F", "G", "w", "S", "theta_lb", "theta_ub", "meta"}
     p = load_mpqp(out)
-    assert (p.nz, p.nth) == (4, 24)
+    assert (p.nz, p.nth) == (5, 24)  # four moves of the first input, the slack
+    assert p.meta["z_names"][-1] == "s (slack)" and p.meta["soft"]["rho"] == 1000.0
     assert p.meta["config"] == "default" and len(p.meta["theta_names"]) == 24
     assert p.meta["constraints_before_reduction"] == 208 and p.nc < 208
     assert "after redundancy removal" in result.output

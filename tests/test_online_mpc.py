@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from firmware_sim.experiments import fly, online_mpc
 from firmware_sim.online_mpc import Status
 from tiltgen.design.error_model import NA
+from tiltgen.design.pipeline import design as build_design
 from tiltgen.explicit.qp import solve_qp
 
 
@@ -59,13 +62,22 @@ def test_ltv_variant_flies_too(design):
     assert not run.metrics.diverged and run.metrics.max_position_error < 0.2
 
 
-def test_infeasible_and_nonfinite_states_have_a_defined_fallback(design):
-    law = online_mpc(design, "mpc")
+def test_infeasible_and_nonfinite_states_have_a_defined_fallback(design, config):
     far = np.zeros(NA)
     far[0] = 5.0  # 5 m off in x: no input keeps the predicted position within 0.1 m
-    u = law(far, 0.0)
-    assert law.status[-1] == Status.INFEASIBLE
     b = design.condensed.bounds
-    assert u == pytest.approx(np.clip(design.terminal.K @ far, b.u_tilde_min, b.u_tilde_max))
-    u = law(np.full(NA, np.nan), 0.0)
-    assert law.status[-1] == Status.NONFINITE and np.array_equal(u, np.zeros(4))
+    soft = online_mpc(design, "mpc")
+    u = soft(far, 0.0)  # the soft constraints of the default design: still a solution
+    assert soft.status[-1] == Status.SOLVED
+    assert np.all((u >= b.u_tilde_min - 1e-9) & (u <= b.u_tilde_max + 1e-9))
+    hard_config = dataclasses.replace(
+        config, mpc=dataclasses.replace(config.mpc, soft_constraints=False)
+    )
+    hard_design = build_design(hard_config)
+    hard = online_mpc(hard_design, "mpc")
+    u = hard(far, 0.0)
+    assert hard.status[-1] == Status.INFEASIBLE
+    K = hard_design.terminal.K
+    assert u == pytest.approx(np.clip(K @ far, b.u_tilde_min, b.u_tilde_max))
+    u = hard(np.full(NA, np.nan), 0.0)
+    assert hard.status[-1] == Status.NONFINITE and np.array_equal(u, np.zeros(4))

@@ -29,6 +29,22 @@ class ArtifactError(InputError):
     """An artifact cannot be written where asked, or read as what it should be."""
 
 
+def check_writable(path: str | Path, directory: bool) -> None:
+    """Raise ArtifactError unless ``path`` (a directory if ``directory``, else a file) could be
+    written: checked before a long computation, so that it does not end in a failed write."""
+    path = Path(path)
+    if path.exists() and path.is_dir() != directory:
+        kind = "is not a directory" if directory else "is a directory"
+        raise ArtifactError(f"{path}: cannot write there ({path} {kind})")
+    ancestor = path.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise ArtifactError(f"{path}: cannot write there ({ancestor} is not a directory)")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ArtifactError(f"{path}: cannot write there ({ancestor} is not writable)")
+
+
 def _writable_dir(directory: Path) -> None:
     """Create ``directory`` (and its parents), or raise ArtifactError saying why not."""
     try:
@@ -109,6 +125,14 @@ def _umask() -> int:
     return umask
 
 
+def save_png(fig: Any, path: str | Path, dpi: int = 150) -> Path:
+    """Write a matplotlib figure atomically as a PNG at ``path``."""
+    path = Path(path)
+    with atomic_open(path) as fh:
+        fig.savefig(fh, format="png", dpi=dpi)
+    return path
+
+
 def save_npz(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> None:
     """Write ``arrays`` plus ``meta`` (stored as a JSON string array named ``meta``) atomically."""
     payload = {k: np.asarray(v) for k, v in arrays.items()}
@@ -118,16 +142,18 @@ def save_npz(path: str | Path, arrays: Mapping[str, np.ndarray], meta: Mapping[s
 
 
 def load_npz(
-    path: Path, names: tuple[str, ...], kind: str, error: type[Exception]
+    path: Path, names: tuple[str, ...] | None, kind: str, error: type[Exception]
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """The arrays ``names`` and the meta of an npz artifact; ``error`` (one line) if the file is
-    missing, damaged (truncated, bad CRC), not an npz archive, lacks an array, or its meta is
-    not a JSON object."""
+    """The arrays ``names`` (None: all but ``meta``) and the meta of an npz artifact; ``error``
+    (one line) if the file is missing, damaged (truncated, bad CRC), not an npz archive, lacks
+    an array, or its meta is not a JSON object."""
     try:
         npz = np.load(path, allow_pickle=False)
         if not isinstance(npz, np.lib.npyio.NpzFile):
             raise error(f"{path}: not {kind} file (a single .npy array, not an npz archive)")
         with npz:
+            if names is None:
+                names = tuple(name for name in npz.files if name != "meta")
             missing = [name for name in names if name not in npz]
             if missing:
                 raise error(f"{path}: not {kind} file, missing arrays {', '.join(missing)}")

@@ -19,6 +19,7 @@ import click
 import numpy as np
 
 from tiltgen import __version__
+from tiltgen.artifacts import check_writable
 from tiltgen.design.config import PRESETS, Config, load_config
 from tiltgen.errors import InputError
 from tiltgen.explicit.mpqp import MPQP, MPQPError, load_mpqp, save_mpqp
@@ -29,7 +30,8 @@ MPQP_FILE = "mpqp.npz"
 
 class Group(click.Group):
     """Every error a user can cause ends as one ``error:`` line on stderr: click's own usage
-    errors (exit 2, instead of click's four-line usage text) and :class:`InputError` (exit 2)."""
+    errors (exit 2, instead of click's four-line usage text), :class:`InputError` and files that
+    cannot be read or written (exit 2)."""
 
     def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
         try:
@@ -40,6 +42,8 @@ class Group(click.Group):
             _fail("aborted", 1)
         except InputError as exc:
             _fail(str(exc), 2)
+        except OSError as exc:  # a path that cannot be read or written, a full disk
+            _fail(f"{exc.filename}: {exc.strerror}" if exc.filename else str(exc), 2)
         if not standalone_mode:
             return result
         raise SystemExit(result if isinstance(result, int) else 0)
@@ -256,6 +260,7 @@ def _sim(
 ) -> None:
     from firmware_sim.report import metrics_document, results_markdown, write_results
 
+    check_writable(out, directory=True)
     config = load_config(config_path, preset)
     d, runs, refused = _fly_all(config, cases, controllers, duration, partition_dir, out)
     if print_tables:
@@ -287,12 +292,79 @@ def demo(**options: Any) -> None:
     _sim(**options, print_tables=True)
 
 
+@main.command()
+@config_options
+@click.option(
+    "--margin", type=float, default=0.2, show_default=True, callback=_positive_finite,
+    help="Relative margin of the box over the largest |x_a| flown.",
+)  # fmt: skip
+@click.option("--duration", type=float, help="Seconds of flight (default: from the configuration).")
+@click.option(
+    "--skip", type=float, default=0.0, show_default=True,
+    help="Seconds after take-off left out of the envelope (the fast path answers them outside "
+    "the box with its certified law).",
+)  # fmt: skip
+@click.option(
+    "--write",
+    "write_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Also write a configuration with this box (starts from --preset).",
+)
+def box(
+    config_path: Path | None,
+    preset: str,
+    margin: float,
+    duration: float | None,
+    skip: float,
+    write_path: Path | None,
+) -> None:
+    """Propose the parameter box from the mission: fly every case with the online MPC, take
+    the envelope of the error state x_a and add a margin; print the share of steps inside the
+    configured box and the proposed one, per flight."""
+    from firmware_sim.experiments import inside_box, mission_states, propose_box, settled
+    from tiltgen.design.condense import XA_NAMES
+    from tiltgen.design.pipeline import design
+
+    if write_path is not None:
+        if config_path is not None:
+            raise click.BadParameter("needs --preset, not --config", param_hint="--write")
+        check_writable(write_path, directory=False)
+    config = load_config(config_path, preset)
+    if duration is not None and duration < config.mpc.period:
+        raise click.BadParameter("must be at least one control period", param_hint="--duration")
+    states = mission_states(design(config), duration)
+    kept = np.vstack([settled(x_a, config.mpc.period, skip) for x_a in states.values()])
+    current = np.asarray(config.mpc.parameter_box)
+    proposed = propose_box(kept, margin)
+    click.echo(f"{'x_a':>10} {'|x_a| max':>10} {'configured':>11} {'proposed':>9}")
+    envelope = np.abs(kept).max(axis=0)
+    for name, e, c, p in zip(XA_NAMES, envelope, current, proposed, strict=True):
+        click.echo(f"{name:>10} {e:10.4g} {c:11.4g} {p:9.4g}")
+    for case, x_a in states.items():
+        click.echo(
+            f"{case}: {inside_box(x_a, current).mean():.2%} of {len(x_a)} steps inside the "
+            f"configured box, {inside_box(x_a, proposed).mean():.2%} inside the proposed one"
+        )
+    values = ", ".join(repr(float(v)) for v in proposed)
+    snippet = f"[mpc]\nparameter_box = [{values}]\n"
+    click.echo(snippet, nl=False)
+    if write_path is not None:
+        from tiltgen.artifacts import atomic_open
+
+        text = (
+            f'base = "{preset}"\n# from tiltgen box --margin {margin:g} --skip {skip:g}\n{snippet}'
+        )
+        with atomic_open(write_path) as fh:
+            fh.write(text.encode())
+        click.echo(str(write_path))
+
+
 def _design_mpqp(config: Config) -> MPQP:
     from tiltgen.design.pipeline import design
 
     d = design(config)
     click.echo(
-        f"mp-QP of {config.name} ({config.hash}): nz = {d.condensed.qp.H.shape[0]}, "
+        f"mp-QP of {config.name} ({config.hash}): nz = {d.condensed.H.shape[0]}, "
         f"nth = {len(d.condensed.theta_lb)}, constraints {len(d.condensed.qp.W)} -> "
         f"{len(d.condensed.W)} after redundancy removal; terminal cost kappa = "
         f"{d.terminal.kappa:.6g} (L = {d.terminal.scale:.6g} P of the LQR), certificate margin "
@@ -307,6 +379,7 @@ def _design_mpqp(config: Config) -> MPQP:
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
 def mpqp_cmd(config_path: Path | None, preset: str, out: Path) -> None:
     """Build the condensed MPC of a configuration and write it as a solver-neutral mp-QP (npz)."""
+    check_writable(out, directory=False)
     save_mpqp(_design_mpqp(load_config(config_path, preset)), out)
     click.echo(str(out))
 
@@ -326,6 +399,7 @@ def synth(mpqp_path: Path | None, config_path: Path | None, preset: str, out: Pa
     from tiltgen.artifacts import atomic_directory
     from tiltgen.explicit.partition import PARTITION_FILE, save_partition
 
+    check_writable(out, directory=True)
     if mpqp_path is not None:
         problem = load_mpqp(mpqp_path)
     else:
@@ -361,6 +435,63 @@ def verify_cmd(directory: Path, samples: int, seed: int, tol: float) -> None:
         raise SystemExit(1)
 
 
+@main.command()
+@click.argument("directory", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option("--axes", default="0,1", show_default=True, help="Two coordinates: names or indices.")
+@click.option("--at", "fixed", multiple=True, help="NAME=VALUE: hold a coordinate (default 0).")
+@click.option(
+    "--flights",
+    "flights_dir",
+    type=click.Path(file_okay=False, exists=True, path_type=Path),
+    help="A sim output: its flights' x_a are projected onto the slice.",
+)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+def plot(
+    directory: Path, axes: str, fixed: tuple[str, ...], flights_dir: Path | None, out: Path
+) -> None:
+    """A 2-D slice of a synth output's partition (PNG): regions coloured by active set, the
+    parameter box, and optionally the flights of a sim output projected on top."""
+    from tiltgen.artifacts import load_npz, save_png
+    from tiltgen.explicit.partition import load_partition
+    from tiltgen.explicit.plot import slice_figure
+
+    check_writable(out, directory=False)
+    partition = load_partition(directory)
+    nth = partition.theta_lb.size
+    names = load_mpqp(directory / MPQP_FILE).meta.get("theta_names") or [
+        f"theta[{k}]" for k in range(nth)
+    ]
+    index = {name: k for k, name in enumerate(names)}
+
+    def coordinate(token: str, hint: str) -> int:
+        token = token.strip()
+        k = int(token) if token.isdigit() else index.get(token, -1)
+        if not 0 <= k < nth:
+            raise click.BadParameter(f"no coordinate {token!r}", param_hint=hint)
+        return k
+
+    chosen = [coordinate(t, "--axes") for t in axes.split(",")]
+    if len(chosen) != 2 or chosen[0] == chosen[1]:
+        raise click.BadParameter("needs two different coordinates", param_hint="--axes")
+    point = np.zeros(nth)
+    for item in fixed:
+        name, _, value = item.partition("=")
+        try:
+            point[coordinate(name, "--at")] = float(value)
+        except ValueError:
+            raise click.BadParameter(
+                f"expected NAME=VALUE, got {item!r}", param_hint="--at"
+            ) from None
+    overlays = []
+    if flights_dir is not None:
+        from firmware_sim.report import FLIGHTS_FILE
+
+        arrays, _ = load_npz(flights_dir / FLIGHTS_FILE, None, "a flights", MPQPError)
+        overlays = [(label.replace(":", " "), states) for label, states in arrays.items()]
+    fig = slice_figure(partition, (chosen[0], chosen[1]), point, names, overlays, str(directory))
+    click.echo(str(save_png(fig, out)))
+
+
 @main.command("emit-c")
 @click.argument("directory", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
@@ -388,6 +519,7 @@ def emit_c_cmd(
     every region has passed its KKT certificate."""
     from tiltgen.firmware.codegen import emit_c
 
+    check_writable(out, directory=True)
     partition, mpqp = _load_synth(directory)
     meta = mpqp.meta
     bounds = None

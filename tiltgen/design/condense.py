@@ -10,6 +10,9 @@ eq. (14) (environment limits minus the reference's extremes); the integral state
 
 Rows that no (u_hat, x_a) with x_a in the parameter box can make active are removed before
 anything downstream sees them (one LP each), and the rest are scaled to unit norm in (u_hat, x_a).
+With ``mpc.soft_constraints`` the state rows are then softened with an exact penalty
+(:mod:`tiltgen.design.soft_constraints`): the penalty is exact for the reduced rows, which bound
+the same hard feasible set as all rows.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from tiltgen.design.config import Config
 from tiltgen.design.error_model import XA_NAMES_INTEGRAL, ErrorModel
 from tiltgen.design.model import NU, U_NAMES, X_NAMES
 from tiltgen.design.reference import Reference
+from tiltgen.design.soft_constraints import SoftConstraints, exact_penalty_weight, soften
 from tiltgen.design.terminal_cost import TerminalCost
 from tiltgen.errors import InputError
 from tiltgen.explicit.mpqp import MPQP
@@ -32,25 +36,45 @@ XA_NAMES = X_NAMES + XA_NAMES_INTEGRAL
 
 @dataclass(frozen=True)
 class CondensedMPC:
-    """The nominal condensed QP and the constraints left after redundancy removal over the box.
+    """The condensed MPC as the mp-QP  min 1/2 z'Hz + (F x_a)'z  s.t.  G z <= W + E x_a  over the
+    box theta_lb <= x_a <= theta_ub, after redundancy removal over the box.
 
-    ``G, W, E`` are the surviving rows of ``qp.G, qp.W, qp.E``; the parameter box is
-    theta_lb <= x_a <= theta_ub.
+    ``qp`` is the full hard QP of eq. (11)-(16) (z = u_hat), ``rows`` the indices of its rows
+    that survive the redundancy removal (G, W, E hold them scaled). With ``soft`` (see
+    :mod:`tiltgen.design.soft_constraints`) z = (u_hat, s) and the state rows carry the slack;
+    without, z = u_hat and ``H``, ``F`` are those of ``qp``. ``F`` is (nz, 24).
     """
 
     qp: CondensedQP
+    rows: np.ndarray
+    H: np.ndarray
+    F: np.ndarray
     G: np.ndarray
     W: np.ndarray
     E: np.ndarray
     theta_lb: np.ndarray
     theta_ub: np.ndarray
     bounds: ErrorBounds
+    soft: SoftConstraints | None
 
     def mpqp(self, meta: dict | None = None) -> MPQP:
-        """The solver-neutral form: min 1/2 z'Hz + (F' theta)'z s.t. G z <= W + E theta."""
+        """The solver-neutral form: min 1/2 z'Hz + (F theta)'z s.t. G z <= W + E theta."""
+        moves = self.qp.H.shape[0] // NU
+        z_names = [f"{n}[{j}]" for j in range(moves) for n in U_NAMES]
+        soft = {}
+        if self.soft is not None:
+            z_names.append("s (slack)")
+            soft = {
+                "soft": {
+                    "slack": len(z_names) - 1,
+                    "rho": self.soft.rho,
+                    "kappa": self.soft.kappa,
+                    "rows": self.soft.rows.tolist(),
+                }
+            }
         return MPQP(
-            H=self.qp.H,
-            F=self.qp.F.T,
+            H=self.H,
+            F=self.F,
             G=self.G,
             w=self.W,
             S=self.E,
@@ -58,11 +82,12 @@ class CondensedMPC:
             theta_ub=self.theta_ub,
             meta={
                 "theta_names": list(XA_NAMES),
-                "z_names": [f"{n}[{j}]" for j in range(self.qp.H.shape[0] // NU) for n in U_NAMES],
+                "z_names": z_names,
                 "constraints_before_reduction": len(self.qp.W),
                 "nu": NU,
                 "u_tilde_min": self.bounds.u_tilde_min.tolist(),
                 "u_tilde_max": self.bounds.u_tilde_max.tolist(),
+                **soft,
                 **(meta or {}),
             },
         )
@@ -259,14 +284,31 @@ def condense(
     )
     half = np.asarray(mpc.parameter_box)
     keep = remove_redundant(qp.G, qp.W, qp.E, -half, half)
-    # Unit rows in (u_hat, x_a) space: the predicted-state rows span eight orders of magnitude.
-    scale = 1.0 / np.linalg.norm(np.hstack([qp.G, qp.E])[keep], axis=1)
+    G, W, E = unit_rows(qp.G[keep], qp.W[keep], qp.E[keep])
+    H, F, soft = qp.H, qp.F.T, None
+    if mpc.soft_constraints:
+        state_rows = keep >= 2 * qp.H.shape[0]  # below them: the input rows of eq. (13)
+        rho = mpc.slack_weight or exact_penalty_weight(H, F, G, W, E, state_rows, half)
+        H, F, G, W, E, soft = soften(H, F, G, W, E, state_rows, rho)
     return CondensedMPC(
         qp=qp,
-        G=qp.G[keep] * scale[:, None],
-        W=qp.W[keep] * scale,
-        E=qp.E[keep] * scale[:, None],
+        rows=keep,
+        H=H,
+        F=F,
+        G=G,
+        W=W,
+        E=E,
         theta_lb=-half,
         theta_ub=half,
         bounds=bounds,
+        soft=soft,
     )
+
+
+def unit_rows(
+    G: np.ndarray, W: np.ndarray, E: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows of G u <= W + E x scaled to unit norm in (u, x): the predicted-state rows span
+    eight orders of magnitude, and a softened row's slack is then a distance."""
+    scale = 1.0 / np.linalg.norm(np.hstack([G, E]), axis=1)
+    return G * scale[:, None], W * scale, E * scale[:, None]

@@ -167,6 +167,16 @@ class MPCSettings:
     state_min: tuple[float, ...] = field(metadata={"doc": "x_s lower bounds (eq. (14))"})
     state_max: tuple[float, ...] = field(metadata={"doc": "x_s upper bounds (eq. (14))"})
     parameter_box: tuple[float, ...] = _check(_positive_each, "half-widths of the x_a box")
+    soft_constraints: bool = field(
+        default=False, metadata={"doc": "state bounds of eq. (14) softened with an exact penalty"}
+    )
+    slack_weight: float = field(
+        default=0.0,
+        metadata={
+            "check": _nonnegative,
+            "doc": "exact-penalty weight rho; 0: chosen automatically",
+        },
+    )
 
     def _validate(self, path: str) -> None:
         lengths = {"state_weights": 20, "state_min": 20, "state_max": 20, "parameter_box": 24}
@@ -213,6 +223,10 @@ def _coerce(tp: Any, value: Any, path: str) -> Any:
     if is_dataclass(tp):
         return _build(tp, value, path)
     origin = typing.get_origin(tp)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true or false, got {value!r}")
+        return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{path}: expected a number, got {value!r}")
