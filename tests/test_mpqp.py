@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from tiltgen.explicit import examples, qp
+from tiltgen.explicit import checked_daqp, examples
 from tiltgen.explicit.mpqp import MPQP, MPQPError, load_mpqp, save_mpqp
 from tiltgen.explicit.qp import ReferenceQP, solve_qp
 
@@ -112,7 +112,7 @@ def test_solve_qp_daqp_failure_on_an_infeasible_qp_answers_none(monkeypatch):
         calls.append(1)
         return None, None, -2, {}
 
-    monkeypatch.setattr(qp.daqp, "solve", cycling)
+    monkeypatch.setattr(checked_daqp.daqp, "solve", cycling)
     assert solve_qp(p, theta) is None
     assert calls
 
@@ -122,7 +122,7 @@ def test_solve_qp_daqp_failure_uses_reference(monkeypatch):
     p = examples.oscillating_masses(2, 4)
     thetas = np.random.default_rng(1).uniform(p.theta_lb, p.theta_ub, size=(20, p.nth))
     expected = [solve_qp(p, theta) for theta in thetas]
-    monkeypatch.setattr(qp.daqp, "solve", lambda *a, **k: (None, None, -2, {}))
+    monkeypatch.setattr(checked_daqp.daqp, "solve", lambda *a, **k: (None, None, -2, {}))
     for theta, want in zip(thetas, expected, strict=True):
         got = solve_qp(p, theta)
         assert (got is None) == (want is None)

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from tiltgen.explicit import examples
+from tiltgen.explicit import checked_daqp, examples
 from tiltgen.explicit.mpqp import MPQP, MPQPError
 from tiltgen.explicit.partition import Partition, save_partition
 from tiltgen.explicit.qp import solve_qp
-from tiltgen.explicit.solver import SolverSettings, solve, subproblems
+from tiltgen.explicit.solver import SolverSettings, facets, solve, subproblems
 from tiltgen.explicit.solver.ldp import to_ldp
 from tiltgen.explicit.verify import verify
 
@@ -255,7 +255,7 @@ def test_daqp_failures_fall_back(monkeypatch):
     wrong or failed are detected and re-solved, never read as "redundant" or "infeasible"."""
     p = examples.near_parameter_rows()
     reference = solve(p, progress=False)
-    monkeypatch.setattr(subproblems, "daqp", _FaultyDAQP(period=7))
+    monkeypatch.setattr(checked_daqp, "daqp", _FaultyDAQP(period=7))
     part = solve(p, progress=False)
     assert part.meta["ldp_fallbacks"] > 0 and part.meta["qp_fallbacks"] > 0
     _assert_well_formed(part)
@@ -287,7 +287,7 @@ def test_projection_witnesses_agree_with_the_facet_ldp():
     A /= np.linalg.norm(A, axis=1)[:, None]
     b = rng.uniform(0.5, 1.5, size=40)
     t = np.zeros(3)
-    certified, points = subproblems._projection_witnesses(A, b, t, 1e-9)
+    certified, points = facets._projection_witnesses(A, b, t, 1e-9)
     assert 0 < certified.sum() < 40
     for r in np.flatnonzero(certified):
         others = np.delete(np.arange(40), r)
@@ -316,7 +316,7 @@ def test_daqp_false_empty_verdict_is_rechecked(monkeypatch):
             return x, fval, -1, info
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(subproblems.daqp, "solve", shrunk_says_empty)
+    monkeypatch.setattr(checked_daqp.daqp, "solve", shrunk_says_empty)
     cand = sub.evaluate_batch([()], [np.zeros(2)])[0]
     assert cand.status is subproblems.Status.REGION
     assert sub.n_fallback == 1
@@ -476,7 +476,7 @@ def test_box_dual_bound_is_an_upper_bound():
     AF[:, -1] = 0.0  # padding facets: zero rows
     bF = rng.uniform(0.1, 1.0, size=(n, n_facets))
     bF[:, -1] = 0.0
-    bound = subproblems._box_dual_bound(Ar, AF, bF)
+    bound = facets._box_dual_bound(Ar, AF, bF)
     exact = 0
     for i in range(n):
         for r in range(n_rows):

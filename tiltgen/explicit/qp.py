@@ -6,17 +6,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import clarabel
-import daqp
 import numpy as np
 import scipy.optimize
 import scipy.sparse as sp
 
+from tiltgen.explicit.checked_daqp import CheckedQP
 from tiltgen.explicit.mpqp import MPQP
+from tiltgen.explicit.tolerances import ReferenceTolerances
 
 __all__ = ["ReferenceQP", "ReferenceSolution", "solve_qp"]
 
-_DAQP_INFEASIBLE = -1
-_DAQP_OK = (1, 2)  # optimal, soft optimal
+_REFERENCE = ReferenceTolerances()
 
 
 def solve_qp(
@@ -25,35 +25,22 @@ def solve_qp(
     """Solve the QP at one parameter with DAQP (dual active-set, Arnström et al. 2022).
 
     Returns the minimiser and its active set (constraints with a positive multiplier, sorted),
-    or None if the QP is infeasible at ``theta``. The parameter box is not checked. If DAQP
-    fails (it can cycle on degenerate problems), :class:`ReferenceQP` solves the QP instead;
-    only if that cannot certify an exact solution either is RuntimeError raised.
+    or None if the QP is infeasible at ``theta``. The parameter box is not checked. ``tol`` is
+    DAQP's primal tolerance. If DAQP fails (it can cycle on degenerate problems),
+    :class:`ReferenceQP` solves the QP instead (see
+    :class:`~tiltgen.explicit.checked_daqp.CheckedQP`); only if that cannot certify an exact
+    solution either is RuntimeError raised.
     """
     theta = np.asarray(theta, dtype=np.float64).reshape(mpqp.nth)
     f = mpqp.F @ theta
-    bupper = mpqp.w + mpqp.S @ theta
     if mpqp.nc == 0:
         return np.linalg.solve(mpqp.H, -f), ()
-    blower = np.full(mpqp.nc, -1e30)
-    sense = np.zeros(mpqp.nc, dtype=np.int32)
     # DAQP wants writable buffers; the MPQP's arrays are read-only.
-    z, _, exitflag, info = daqp.solve(
-        np.array(mpqp.H), f, np.array(mpqp.G), bupper, blower, sense, primal_tol=tol
+    qp = CheckedQP(
+        np.array(mpqp.H), np.array(mpqp.G), lambda: ReferenceQP(mpqp.H, mpqp.G), daqp_tol=tol
     )
-    if exitflag == _DAQP_INFEASIBLE:
-        return None
-    if exitflag in _DAQP_OK:
-        active = tuple(int(i) for i in np.flatnonzero(np.asarray(info["lam"]) > 0))
-        return np.asarray(z, dtype=np.float64), active
-    sol = ReferenceQP(mpqp.H, mpqp.G).solve(f, bupper)
-    if sol is None:
-        return None
-    if not sol.exact:
-        raise RuntimeError(
-            f"DAQP failed on the QP at theta (exitflag {exitflag}) and the "
-            "reference solver could not certify a solution"
-        )
-    return sol.z, sol.active
+    sol = qp.solve(f, mpqp.w + mpqp.S @ theta)
+    return None if sol is None else (sol.z, sol.active)
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,13 +66,14 @@ class ReferenceQP:
     Used to referee partitions and as the fallback when DAQP cycles.
     """
 
-    def __init__(self, H: np.ndarray, G: np.ndarray) -> None:
+    def __init__(self, H: np.ndarray, G: np.ndarray, tol: ReferenceTolerances = _REFERENCE) -> None:
+        self.tol = tol
         self.H = np.asarray(H, dtype=np.float64)
         self.G = np.asarray(G, dtype=np.float64).reshape(-1, self.H.shape[0])
         self.settings = clarabel.DefaultSettings()
         self.settings.verbose = False
-        self.settings.tol_gap_abs = self.settings.tol_gap_rel = 1e-10
-        self.settings.tol_feas = 1e-10
+        self.settings.tol_gap_abs = self.settings.tol_gap_rel = tol.clarabel
+        self.settings.tol_feas = tol.clarabel
         self.P = sp.csc_matrix(np.triu(self.H))
         self.A = sp.csc_matrix(self.G)
 
@@ -100,7 +88,7 @@ class ReferenceQP:
             return None
         z_ip = np.asarray(sol.x, dtype=np.float64)
         scale = 1.0 + np.abs(h)
-        if np.max(self.G @ z_ip - h) > 1e-5 * np.max(scale):
+        if np.max(self.G @ z_ip - h) > self.tol.infeasible * np.max(scale):
             return None
         polished = self._polish(z_ip, q, h, scale)
         if polished is None:
@@ -119,8 +107,8 @@ class ReferenceQP:
         until the KKT conditions hold (multipliers by NNLS, which copes with dependent rows).
         """
         H, G = self.H, self.G
-        tol = 1e-9 * np.max(scale)
-        work = set(np.flatnonzero(h - G @ z_ip <= 1e-7 * scale).tolist())
+        tol = self.tol.violation * np.max(scale)
+        work = set(np.flatnonzero(h - G @ z_ip <= self.tol.active * scale).tolist())
         for _ in range(2 * G.shape[0] + 10):
             act = np.array(sorted(work), dtype=np.intp)
             z = self._equality_qp(q, h, act)
@@ -134,7 +122,7 @@ class ReferenceQP:
             if act.size == 0:
                 return z, lam
             lam_act, resid = scipy.optimize.nnls(G[act].T, -grad)
-            if resid <= 1e-9 * max(1.0, float(np.linalg.norm(grad))):
+            if resid <= self.tol.stationarity * max(1.0, float(np.linalg.norm(grad))):
                 lam[act] = lam_act
                 return z, lam
             lsq = np.linalg.lstsq(G[act].T, -grad, rcond=None)[0]

@@ -28,12 +28,12 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
-import daqp
 import numpy as np
-import scipy.optimize
 
+from tiltgen.explicit.checked_daqp import INF, ClosestPoint, FallbackLP
 from tiltgen.explicit.partition import Partition
 from tiltgen.explicit.polytope import reverse_row_pairs
+from tiltgen.explicit.tolerances import CheckTolerances, TreeTolerances
 
 __all__ = [
     "CompactPartition",
@@ -44,21 +44,14 @@ __all__ = [
     "default_nu",
 ]
 
-#: Laws whose first moves differ by at most this (relative to the largest move over the box)
-#: anywhere in the box are one law: the solver's round-off between active sets, not a difference.
-LAW_RTOL = 1e-10
-# Hyperplanes are deduplicated after rounding to this many decimals (rows are unit norm).
-_HYPERPLANE_DECIMALS = 9
-# A region goes to a side of a split only if it reaches this far (relative to the box) beyond
-# the hyperplane: thinner slivers lie within the firmware's containment tolerance anyway.
-_SIDE_RTOL = 1e-9
-# Two rows closer than this (unit normals, offsets over the box scale) are the same facet.
-_MATCH_TOL = 1e-6
+_TOLERANCES = TreeTolerances()
+# The effort of the split heuristic, not tolerances:
 _RAYS = 16  # sample directions per region for the split heuristic (in +- pairs)
 _MAX_CANDIDATES = 256  # hyperplanes scored per node (a seeded subset beyond that)
 _LOOKAHEAD = 3  # best estimated splits applied exactly at each node
-_DAQP_OK = (1, 2)
-_DAQP_PRIMAL_TOL = 1e-11
+_SCORE_CHUNK = 64  # candidate hyperplanes scored per vectorised pass
+# Laws are grouped for the exact comparison by rounding to this many times their tolerance.
+_LAW_KEY = 1e3
 
 
 class TreeTooLargeError(ValueError):
@@ -111,9 +104,10 @@ class CompactPartition:
 
 
 def compact_partition(
-    partition: Partition, nu: int | None = None, law_rtol: float = LAW_RTOL
+    partition: Partition, nu: int | None = None, tol: TreeTolerances = _TOLERANCES
 ) -> CompactPartition:
-    """Deduplicate the first-move laws and drop the box rows of ``partition`` (see module doc)."""
+    """Deduplicate the first-move laws (equal within ``tol.law_rtol``) and drop the box rows of
+    ``partition`` (see module doc)."""
     nu = default_nu(partition, nu)
     nr, nth = partition.n_regions, partition.theta_lb.shape[0]
     if nr == 0:
@@ -122,10 +116,10 @@ def compact_partition(
     theta_abs = np.maximum(np.abs(partition.theta_lb), np.abs(partition.theta_ub))
     weights = np.append(theta_abs, 1.0)  # |K theta + c| <= sum |K_j| |theta_j|max + |c|
     u_scale = max(1.0, float(np.max(np.abs(laws) @ weights)))
-    tol = law_rtol * u_scale
+    law_tol = tol.law_rtol * u_scale
     # Candidate groups by coarse rounding, then an exact bound within each group: a rounding
     # boundary can split equal laws (less compression) but never merge different ones.
-    keys = np.round(laws.reshape(nr, -1) / (1e3 * tol)).astype(np.int64)
+    keys = np.round(laws.reshape(nr, -1) / (_LAW_KEY * law_tol)).astype(np.int64)
     _, group = np.unique(keys, axis=0, return_inverse=True)
     region_law = np.full(nr, -1, dtype=np.int64)
     reps: list[int] = []
@@ -134,7 +128,7 @@ def compact_partition(
     for i in range(nr):
         for k in group_reps.setdefault(int(group[i]), []):
             gap = float(np.max(np.abs(laws[i] - laws[reps[k]]) @ weights))
-            if gap <= tol:
+            if gap <= law_tol:
                 region_law[i] = k
                 err = max(err, gap)
                 break
@@ -142,7 +136,7 @@ def compact_partition(
             region_law[i] = len(reps)
             group_reps[int(group[i])].append(len(reps))
             reps.append(i)
-    keep = ~_box_rows(partition)
+    keep = ~_box_rows(partition, tol)
     counts = np.bincount(_region_of_row(partition)[keep], minlength=nr)
     rows = np.hstack([partition.A, partition.b[:, None]])[keep]
     return CompactPartition(
@@ -157,19 +151,24 @@ def compact_partition(
     )
 
 
-def _box_rows(partition: Partition) -> np.ndarray:
-    """Which rows of ``partition.A theta <= b`` are a face of the box ``theta_lb, theta_ub``."""
+def _box_rows(partition: Partition, tol: TreeTolerances) -> np.ndarray:
+    """Which rows of ``partition.A theta <= b`` are a face of the box ``theta_lb, theta_ub``
+    (within ``tol.box_face``)."""
     A, b = partition.A, partition.b
     nth = A.shape[1]
-    scale = max(1.0, float(np.max(np.abs(np.r_[partition.theta_lb, partition.theta_ub]))))
     j = np.argmax(np.abs(A), axis=1)
     sign = np.sign(A[np.arange(len(b)), j])
-    unit = np.abs(np.abs(A[np.arange(len(b)), j]) - 1.0) <= 1e-12
+    unit = np.abs(np.abs(A[np.arange(len(b)), j]) - 1.0) <= tol.box_face
     if nth > 1:
-        off = np.abs(A).sum(axis=1) - np.abs(A[np.arange(len(b)), j]) <= 1e-12
+        off = np.abs(A).sum(axis=1) - np.abs(A[np.arange(len(b)), j]) <= tol.box_face
         unit &= off
     face = np.where(sign > 0, partition.theta_ub[j], -partition.theta_lb[j])
-    return unit & (np.abs(b - face) <= 1e-12 * scale)
+    return unit & (np.abs(b - face) <= tol.box_face * _box_scale(partition))
+
+
+def _box_scale(partition: Partition) -> float:
+    """The scale of the parameter box, ``max(1, |theta_lb|, |theta_ub|)``."""
+    return max(1.0, float(np.max(np.abs(np.r_[partition.theta_lb, partition.theta_ub]))))
 
 
 def _region_of_row(partition: Partition) -> np.ndarray:
@@ -265,7 +264,7 @@ def build_tree(
     *,
     nu: int | None = None,
     seed: int = 0,
-    law_rtol: float = LAW_RTOL,
+    tol: TreeTolerances = _TOLERANCES,
     max_region_visits: int | None = None,
 ) -> SearchTree:
     """Build the search tree of Tøndel, Johansen & Bemporad (2003) over the distinct laws.
@@ -285,8 +284,8 @@ def build_tree(
     :class:`TreeTooLargeError` is raised instead of building on.
     """
     start = time.perf_counter()
-    tables = compact_partition(partition, nu, law_rtol)
-    builder = _Builder(partition, tables, np.random.default_rng(seed), max_region_visits)
+    tables = compact_partition(partition, nu, tol)
+    builder = _Builder(partition, tables, np.random.default_rng(seed), tol, max_region_visits)
     tree = builder.run()
     return SearchTree(tables=tables, **tree, build_seconds=time.perf_counter() - start)
 
@@ -301,173 +300,37 @@ class _Node:
     children: tuple[int, int] = (-1, -1)
 
 
-class _Builder:
-    """State of one tree construction (hyperplane catalogue, sample points, LP counter)."""
+class _Hyperplanes:
+    """The catalogue of candidate splits: the partition's non-box facets in sign-canonical form,
+    deduplicated, with per (kept) row its region, hyperplane and side, and the partition's outer
+    boundary (see :func:`_boundary_rows`)."""
 
-    def __init__(
-        self,
-        partition: Partition,
-        tables: CompactPartition,
-        rng: np.random.Generator,
-        max_region_visits: int | None = None,
-    ):
+    def __init__(self, partition: Partition, tol: TreeTolerances) -> None:
         self.p = partition
-        self.max_region_visits = max_region_visits
-        self.region_visits = 0
-        self.tables = tables
-        self.rng = rng
         nth = partition.theta_lb.shape[0]
-        scale = max(1.0, float(np.max(np.abs(np.r_[partition.theta_lb, partition.theta_ub]))))
-        self.side_tol = _SIDE_RTOL * scale
-        self.lp_solves = 0
         rows = np.hstack([partition.A, partition.b[:, None]])
-        region_of_row = _region_of_row(partition)
-        keep = ~_box_rows(partition)
+        keep = ~_box_rows(partition, tol)
         # Sign-canonical form: the first clearly non-zero coefficient of h is positive.
-        first = np.argmax(np.abs(rows[:, :nth]) > 1e-9, axis=1)
+        first = np.argmax(np.abs(rows[:, :nth]) > tol.sign, axis=1)
         sign = np.sign(rows[np.arange(len(rows)), first])
         canon = rows * sign[:, None]
-        key = np.round(canon / np.append(np.ones(nth), scale), _HYPERPLANE_DECIMALS)
+        unit = np.append(np.ones(nth), _box_scale(partition))
+        key = np.round(canon / unit, tol.hyperplane_decimals)
         _, first_row, inverse = np.unique(key[keep], axis=0, return_index=True, return_inverse=True)
         self.hyperplanes = canon[keep][first_row]
-        self.row_region = region_of_row[keep]
+        self.row_region = _region_of_row(partition)[keep]
         self.row_hp = inverse.ravel()
         self.row_sign = sign[keep].astype(np.int64)
-        self.samples = [self._ray_points(i) for i in range(partition.n_regions)]
-        self.outer_rows, self.row_outer = _boundary_rows(partition, keep)
+        self.outer_rows, self.row_outer = _boundary_rows(partition, keep, tol)
 
-    def _ray_points(self, i: int) -> np.ndarray:
-        """The interior point of region ``i`` and points 9/10 of the way to its boundary along
-        seeded random directions (in +- pairs)."""
-        A, b = self.p.region(i)
-        p0 = self.p.interior_points[i]
-        nth = p0.shape[0]
-        half = self.rng.standard_normal((_RAYS // 2, nth))
-        D = np.vstack([half, -half])
-        D /= np.linalg.norm(D, axis=1, keepdims=True)
-        AD = A @ D.T
-        slack = (b - A @ p0)[:, None]
-        with np.errstate(divide="ignore"):
-            t = np.where(AD > 1e-12, slack / np.where(AD > 1e-12, AD, 1.0), np.inf).min(axis=0)
-        t = np.where(np.isfinite(t), t, 0.0)
-        return np.vstack([p0, p0 + 0.9 * t[:, None] * D])
-
-    def _cell(self, node: _Node) -> tuple[np.ndarray, np.ndarray]:
+    def cell(self, node: _Node) -> tuple[np.ndarray, np.ndarray]:
         """The cell of ``node`` as ``A theta <= b`` (its path's hyperplanes, box excluded)."""
-        nth = self.p.theta_lb.shape[0]
         if not node.cell_hp:
-            return np.zeros((0, nth)), np.zeros(0)
+            return np.zeros((0, self.p.theta_lb.shape[0])), np.zeros(0)
         hd = self.hyperplanes[node.cell_hp] * np.asarray(node.cell_side)[:, None]
         return hd[:, :-1], hd[:, -1]
 
-    def run(self) -> dict[str, object]:
-        nodes = [_Node(np.arange(self.p.n_regions), [], [], 0)]
-        queue = deque([0])
-        unresolved = 0
-        while queue:
-            k = queue.popleft()
-            node = nodes[k]
-            laws = np.unique(self.tables.region_law[node.regions])
-            if laws.size <= 1:
-                continue
-            self.region_visits += node.regions.size
-            if self.max_region_visits is not None and self.region_visits > self.max_region_visits:
-                raise TreeTooLargeError(
-                    f"tree construction stopped after {self.region_visits} region visits "
-                    f"(max_region_visits={self.max_region_visits}) at depth {node.depth}, "
-                    f"{len(nodes)} nodes, {self.lp_solves} LPs: splits keep cutting most "
-                    f"regions ({node.regions.size} of {self.p.n_regions} at this node)"
-                )
-            candidates = self._choose(node)
-            if not candidates:
-                unresolved += 1
-                continue
-            # The estimate picks a few; the exact splits decide among them.
-            L = self._law_indicator(node.regions)
-            tried = []
-            for j in candidates:
-                parts = self._split(node, j)
-                sides = [np.isin(node.regions, part)[None, :] for part in parts]
-                tried.append((tuple(_split_scores(*sides, L, np.array([j]))[0]), parts))
-            (*_, j), parts = min(tried, key=lambda t: t[0])
-            j = int(j)
-            node.hyperplane = j
-            node.children = (len(nodes), len(nodes) + 1)
-            for side, regions in zip((1, -1), parts, strict=True):
-                nodes.append(
-                    _Node(regions, [*node.cell_hp, j], [*node.cell_side, side], node.depth + 1)
-                )
-                queue.append(len(nodes) - 1)
-        return self._flatten(nodes, unresolved)
-
-    def _flatten(self, nodes: list[_Node], unresolved: int) -> dict[str, object]:
-        """Number internal nodes and leaves breadth-first (creation order is breadth-first)."""
-        internal = [k for k, n in enumerate(nodes) if n.hyperplane >= 0]
-        leaves = [k for k, n in enumerate(nodes) if n.hyperplane < 0]
-        index = np.zeros(len(nodes), dtype=np.int64)
-        index[internal] = np.arange(len(internal))
-        index[leaves] = len(internal) + np.arange(len(leaves))
-        used, hp_index = np.unique(
-            np.array([nodes[k].hyperplane for k in internal], dtype=np.int64), return_inverse=True
-        )
-        children = np.array([index[list(nodes[k].children)] for k in internal], dtype=np.int64)
-        leaf_regions, leaf_law, leaf_checks = [], [], []
-        mine = np.zeros(self.p.n_regions, dtype=bool)
-        for k in leaves:
-            regions = nodes[k].regions
-            if regions.size == 0:
-                # Nothing to find here: the always-violated row 0, the nearest region's law.
-                regions = np.array([self._nearest_region(nodes[k])])
-                leaf_checks.append(np.zeros(1, dtype=np.int64))
-            else:
-                mine[:] = False
-                mine[regions] = True
-                checks = self.row_outer[mine[self.row_region]]
-                leaf_checks.append(np.unique(checks[checks > 0]))
-            law = self.tables.region_law[regions]
-            # An unresolved leaf keeps its lowest law and the regions with it.
-            regions = regions[law == law.min()]
-            leaf_regions.append(np.sort(regions))
-            leaf_law.append(int(law.min()))
-        return {
-            "hyperplanes": self.hyperplanes[used].reshape(-1, self.hyperplanes.shape[1]),
-            "node_hyperplane": np.asarray(hp_index, dtype=np.int64).reshape(-1),
-            "node_children": children.reshape(-1, 2),
-            "leaf_law": np.array(leaf_law, dtype=np.int64),
-            "leaf_offsets": np.concatenate([[0], np.cumsum([r.size for r in leaf_regions])]),
-            "leaf_regions": np.concatenate(leaf_regions).astype(np.int64),
-            "outer_rows": self.outer_rows,
-            "leaf_check_offsets": np.concatenate([[0], np.cumsum([c.size for c in leaf_checks])]),
-            "leaf_checks": np.concatenate(leaf_checks).astype(np.int64),
-            "leaf_depth": np.array([nodes[k].depth for k in leaves], dtype=np.int64),
-            "lp_solves": self.lp_solves,
-            "region_visits": self.region_visits,
-            "unresolved_leaves": unresolved,
-        }
-
-    def _nearest_region(self, node: _Node) -> int:
-        """The region with the smallest largest violation at a point of ``node``'s cell."""
-        A, b = self._cell(node)
-        centre = 0.5 * (self.p.theta_lb + self.p.theta_ub)
-        point = self._point(A, b, centre, box=True)
-        point = centre if point is None else point
-        viol = self.p.A @ point - self.p.b
-        worst = np.full(self.p.n_regions, -np.inf)
-        np.maximum.at(worst, _region_of_row(self.p), viol)
-        return int(np.argmin(worst))
-
-    def _points_in_cell(self, node: _Node) -> tuple[np.ndarray, np.ndarray]:
-        """Sample points of ``node``'s regions inside its cell, and their owners' positions."""
-        A, b = self._cell(node)
-        pts, owner = [], []
-        for pos, r in enumerate(node.regions):
-            P = self.samples[r]
-            P = P[np.all(P @ A.T <= b + self.side_tol, axis=1)] if A.shape[0] else P
-            pts.append(P)
-            owner.append(np.full(P.shape[0], pos))
-        return np.vstack(pts), np.concatenate(owner)
-
-    def _facet_signs(self, regions: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    def facet_signs(self, regions: np.ndarray, candidates: np.ndarray) -> np.ndarray:
         """(candidates, regions): +1 if the candidate is a facet with the region below it
         (``h theta <= d`` on the region), -1 if above, 0 if it is no facet of the region."""
         pos_c = np.full(self.hyperplanes.shape[0], -1)
@@ -479,15 +342,152 @@ class _Builder:
         F[pos_c[self.row_hp[sel]], pos_r[self.row_region[sel]]] = self.row_sign[sel]
         return F
 
-    def _choose(self, node: _Node) -> list[int]:
+    def leaf_checks(self, regions: np.ndarray) -> np.ndarray:
+        """The outer rows (indices into ``outer_rows``) of the ``regions``' facets."""
+        mine = np.zeros(self.p.n_regions, dtype=bool)
+        mine[regions] = True
+        checks = self.row_outer[mine[self.row_region]]
+        return np.unique(checks[checks > 0])
+
+
+class _Samples:
+    """Sample points per region: its interior point and points 9/10 of the way to its boundary
+    along seeded random directions (in +- pairs), and the points the exact splits find."""
+
+    def __init__(self, partition: Partition, rng: np.random.Generator, tol: TreeTolerances):
+        self.points = [_ray_points(partition, i, rng, tol.ray) for i in range(partition.n_regions)]
+
+    def __getitem__(self, region: int) -> np.ndarray:
+        return self.points[region]
+
+    def add(self, region: int, point: np.ndarray) -> None:
+        """One more sample point of ``region``."""
+        self.points[region] = np.vstack([self.points[region], point])
+
+    def in_cell(
+        self, regions: np.ndarray, A: np.ndarray, b: np.ndarray, margin: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The sample points of ``regions`` in the cell ``A theta <= b + margin``, and their
+        owners' positions in ``regions``."""
+        pts, owner = [], []
+        for pos, r in enumerate(regions):
+            P = self.points[r]
+            P = P[np.all(P @ A.T <= b + margin, axis=1)] if A.shape[0] else P
+            pts.append(P)
+            owner.append(np.full(P.shape[0], pos))
+        return np.vstack(pts), np.concatenate(owner)
+
+
+def _ray_points(partition: Partition, i: int, rng: np.random.Generator, ray: float) -> np.ndarray:
+    """The interior point of region ``i`` and points 9/10 of the way to its boundary along
+    ``_RAYS`` seeded random directions (rows with ``a'd <= ray`` do not stop a ray)."""
+    A, b = partition.region(i)
+    p0 = partition.interior_points[i]
+    half = rng.standard_normal((_RAYS // 2, p0.shape[0]))
+    D = np.vstack([half, -half])
+    D /= np.linalg.norm(D, axis=1, keepdims=True)
+    AD = A @ D.T
+    slack = (b - A @ p0)[:, None]
+    with np.errstate(divide="ignore"):
+        t = np.where(AD > ray, slack / np.where(AD > ray, AD, 1.0), np.inf).min(axis=0)
+    t = np.where(np.isfinite(t), t, 0.0)
+    return np.vstack([p0, p0 + 0.9 * t[:, None] * D])
+
+
+class _Splitter:
+    """The exact split of a node's regions by a hyperplane, with the LPs it takes.
+
+    A region goes to a side if it has a sample point there with a margin of ``side_tol`` to every
+    row of the region, the cell and the side, or a point of the region, the cell and the side
+    shrunk by twice that margin exists (DAQP, checked within ``side_tol``; HiGHS's largest margin
+    where DAQP fails or its answer fails the check): intersections thinner than that (touching
+    faces, slivers) carry no volume and would only keep laws apart forever.
+    """
+
+    def __init__(
+        self,
+        partition: Partition,
+        hyperplanes: _Hyperplanes,
+        samples: _Samples,
+        tol: TreeTolerances,
+    ) -> None:
+        self.p, self.hyperplanes, self.samples = partition, hyperplanes, samples
+        self.side_tol = tol.side_rtol * _box_scale(partition)
+        check = CheckTolerances(daqp=tol.daqp, daqp_sing=None, feasible=self.side_tol, highs=None)
+        lp = FallbackLP(bounds=(partition.theta_lb, partition.theta_ub), margin=True)
+        self.points = ClosestPoint(partition.theta_lb.shape[0], check, lp)
+
+    @property
+    def lp_solves(self) -> int:
+        return self.points.n_daqp
+
+    def split(self, node: _Node, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """The regions of ``node`` below (``h theta <= d``) and above hyperplane ``j``."""
+        h, d = self.hyperplanes.hyperplanes[j, :-1], self.hyperplanes.hyperplanes[j, -1]
+        A_cell, b_cell = self.hyperplanes.cell(node)
+        m = self.side_tol
+        F = self.hyperplanes.facet_signs(node.regions, np.array([j]))[0]
+        below, above = [], []
+        for pos, r in enumerate(node.regions):
+            P = self.samples[r]
+            P = P[np.all(P @ A_cell.T <= b_cell - m, axis=1)]
+            s = P @ h - d
+            A_r, b_r = self.p.region(r)
+            for side, out in ((1, below), (-1, above)):
+                if F[pos] == -side:
+                    continue  # the region's own facet: it lies on the other side
+                if np.any(side * s < -m):
+                    out.append(r)
+                    continue
+                # Tightened by twice the margin so that the checked answer keeps one.
+                A = np.vstack([A_r, A_cell, side * h])
+                b = np.concatenate([b_r, b_cell, [side * d]]) - 2.0 * m
+                point = self.points.closest(self.p.interior_points[r], A, b, np.full(b.size, -INF))
+                if point is not None:
+                    self.samples.add(r, point)
+                    out.append(r)
+        return np.array(below, dtype=np.int64), np.array(above, dtype=np.int64)
+
+    def nearest_region(self, node: _Node) -> int:
+        """The region with the smallest largest violation at a point of ``node``'s cell."""
+        A, b = self.hyperplanes.cell(node)
+        lb, ub = self.p.theta_lb, self.p.theta_ub
+        centre = 0.5 * (lb + ub)
+        # The box as simple bounds ahead of the cell's rows.
+        upper, lower = np.concatenate([ub, b]), np.concatenate([lb, np.full(b.size, -INF)])
+        point = self.points.closest(centre, A, upper, lower)
+        point = centre if point is None else point
+        viol = self.p.A @ point - self.p.b
+        worst = np.full(self.p.n_regions, -np.inf)
+        np.maximum.at(worst, _region_of_row(self.p), viol)
+        return int(np.argmin(worst))
+
+
+class _Estimate:
+    """The split heuristic: candidate hyperplanes scored on the regions' sample points."""
+
+    def __init__(
+        self,
+        tables: CompactPartition,
+        hyperplanes: _Hyperplanes,
+        samples: _Samples,
+        rng: np.random.Generator,
+        side_tol: float,
+    ) -> None:
+        self.tables, self.hyperplanes, self.samples = tables, hyperplanes, samples
+        self.rng, self.side_tol = rng, side_tol
+
+    def choose(self, node: _Node) -> list[int]:
         """The best few hyperplanes to split ``node`` on by the estimate, best first (none if
         no facet is left to split on)."""
-        mine = np.isin(self.row_region, node.regions)
-        candidates = np.setdiff1d(np.unique(self.row_hp[mine]), node.cell_hp)
+        hyperplanes = self.hyperplanes
+        mine = np.isin(hyperplanes.row_region, node.regions)
+        candidates = np.setdiff1d(np.unique(hyperplanes.row_hp[mine]), node.cell_hp)
         if candidates.size == 0:
             return []
-        pts, owner = self._points_in_cell(node)
-        L = self._law_indicator(node.regions)
+        A, b = hyperplanes.cell(node)
+        pts, owner = self.samples.in_cell(node.regions, A, b, self.side_tol)
+        L = self.law_indicator(node.regions)
         subset = candidates
         if candidates.size > _MAX_CANDIDATES:
             subset = np.sort(self.rng.choice(candidates, _MAX_CANDIDATES, replace=False))
@@ -496,7 +496,7 @@ class _Builder:
             scores = self._score(node, candidates, pts, owner, L)
         return [int(j) for j in scores[:_LOOKAHEAD, -1]]
 
-    def _law_indicator(self, regions: np.ndarray) -> np.ndarray:
+    def law_indicator(self, regions: np.ndarray) -> np.ndarray:
         """(regions, distinct laws among them): 1 where the region has the law."""
         _, law_pos = np.unique(self.tables.region_law[regions], return_inverse=True)
         L = np.zeros((regions.size, law_pos.max() + 1 if regions.size else 0))
@@ -519,89 +519,124 @@ class _Builder:
         empty = np.diff(np.append(starts, owner.size)) == 0
         starts = np.minimum(starts, owner.size - 1)
         pts = pts[order]
+        side_tol = self.side_tol
         scores = []
-        for lo in range(0, candidates.size, 64):
-            chunk = candidates[lo : lo + 64]
-            hd = self.hyperplanes[chunk]
+        for lo in range(0, candidates.size, _SCORE_CHUNK):
+            chunk = candidates[lo : lo + _SCORE_CHUNK]
+            hd = self.hyperplanes.hyperplanes[chunk]
             s = pts @ hd[:, :-1].T - hd[:, -1]
-            plus = np.logical_or.reduceat(s > self.side_tol, starts, axis=0).T
-            minus = np.logical_or.reduceat(s < -self.side_tol, starts, axis=0).T
+            plus = np.logical_or.reduceat(s > side_tol, starts, axis=0).T
+            minus = np.logical_or.reduceat(s < -side_tol, starts, axis=0).T
             plus[:, empty] = minus[:, empty] = True
-            F = self._facet_signs(node.regions, chunk)
+            F = self.hyperplanes.facet_signs(node.regions, chunk)
             plus = (plus & (F != 1)) | (F == -1)
             minus = (minus & (F != -1)) | (F == 1)
             scores.append(_split_scores(minus, plus, L, chunk))
         scores = np.vstack(scores)
         return scores[np.lexsort(scores.T[::-1])]
 
-    def _split(self, node: _Node, j: int) -> tuple[np.ndarray, np.ndarray]:
-        """The regions of ``node`` below (``h theta <= d``) and above hyperplane ``j``, exactly.
 
-        A region goes to a side if it has a point there with a margin of ``side_tol`` to every
-        row of the region, the cell and the side: intersections thinner than that (touching
-        faces, slivers) carry no volume and would only keep laws apart forever.
-        """
-        h, d = self.hyperplanes[j, :-1], self.hyperplanes[j, -1]
-        A_cell, b_cell = self._cell(node)
-        m = self.side_tol
-        F = self._facet_signs(node.regions, np.array([j]))[0]
-        below, above = [], []
-        for pos, r in enumerate(node.regions):
-            P = self.samples[r]
-            P = P[np.all(P @ A_cell.T <= b_cell - m, axis=1)]
-            s = P @ h - d
-            A_r, b_r = self.p.region(r)
-            for side, out in ((1, below), (-1, above)):
-                if F[pos] == -side:
-                    continue  # the region's own facet: it lies on the other side
-                if np.any(side * s < -m):
-                    out.append(r)
-                    continue
-                # Tightened by twice the margin so that the checked answer keeps one.
-                A = np.vstack([A_r, A_cell, side * h])
-                b = np.concatenate([b_r, b_cell, [side * d]]) - 2.0 * m
-                point = self._point(A, b, self.p.interior_points[r])
-                if point is not None:
-                    self.samples[r] = np.vstack([self.samples[r], point])
-                    out.append(r)
-        return np.array(below, dtype=np.int64), np.array(above, dtype=np.int64)
+class _Builder:
+    """One tree construction: nodes split breadth-first until each cell meets one law."""
 
-    def _point(
-        self, A: np.ndarray, b: np.ndarray, target: np.ndarray, box: bool = False
-    ) -> np.ndarray | None:
-        """A point of ``{A theta <= b}`` (and of the box if ``box``), the closest to ``target``
-        by DAQP; its answer is checked, and decided by a HiGHS LP when it fails the check."""
-        self.lp_solves += 1
-        nth = target.shape[0]
-        lb, ub = self.p.theta_lb, self.p.theta_ub
-        upper = np.concatenate([ub, b]) if box else b
-        lower = np.concatenate([lb, np.full(b.size, -1e30)]) if box else np.full(b.size, -1e30)
-        x, _, flag, _ = daqp.solve(
-            np.eye(nth),
-            -target,
-            A,
-            upper,
-            lower,
-            np.zeros(upper.size, dtype=np.int32),
-            primal_tol=_DAQP_PRIMAL_TOL,
+    def __init__(
+        self,
+        partition: Partition,
+        tables: CompactPartition,
+        rng: np.random.Generator,
+        tol: TreeTolerances,
+        max_region_visits: int | None = None,
+    ):
+        self.p = partition
+        self.max_region_visits = max_region_visits
+        self.region_visits = 0
+        self.tables = tables
+        self.hyperplanes = _Hyperplanes(partition, tol)
+        samples = _Samples(partition, rng, tol)
+        self.splitter = _Splitter(partition, self.hyperplanes, samples, tol)
+        self.estimate = _Estimate(tables, self.hyperplanes, samples, rng, self.splitter.side_tol)
+
+    def run(self) -> dict[str, object]:
+        """Split the nodes breadth-first; the tree's arrays (see :class:`SearchTree`)."""
+        nodes = [_Node(np.arange(self.p.n_regions), [], [], 0)]
+        queue = deque([0])
+        unresolved = 0
+        while queue:
+            node = nodes[queue.popleft()]
+            if np.unique(self.tables.region_law[node.regions]).size <= 1:
+                continue
+            self._count_visits(node, len(nodes))
+            candidates = self.estimate.choose(node)
+            if not candidates:
+                unresolved += 1
+                continue
+            # The estimate picks a few; the exact splits decide among them.
+            L = self.estimate.law_indicator(node.regions)
+            tried = []
+            for j in candidates:
+                parts = self.splitter.split(node, j)
+                sides = [np.isin(node.regions, part)[None, :] for part in parts]
+                tried.append((tuple(_split_scores(*sides, L, np.array([j]))[0]), parts))
+            (*_, j), parts = min(tried, key=lambda t: t[0])
+            node.hyperplane = int(j)
+            node.children = (len(nodes), len(nodes) + 1)
+            for side, regions in zip((1, -1), parts, strict=True):
+                cell_hp, cell_side = [*node.cell_hp, int(j)], [*node.cell_side, side]
+                nodes.append(_Node(regions, cell_hp, cell_side, node.depth + 1))
+                queue.append(len(nodes) - 1)
+        return self._flatten(nodes, unresolved)
+
+    def _count_visits(self, node: _Node, n_nodes: int) -> None:
+        """Count the regions of ``node`` as visited; TreeTooLargeError past the budget."""
+        self.region_visits += node.regions.size
+        if self.max_region_visits is not None and self.region_visits > self.max_region_visits:
+            raise TreeTooLargeError(
+                f"tree construction stopped after {self.region_visits} region visits "
+                f"(max_region_visits={self.max_region_visits}) at depth {node.depth}, "
+                f"{n_nodes} nodes, {self.splitter.lp_solves} LPs: splits keep cutting most "
+                f"regions ({node.regions.size} of {self.p.n_regions} at this node)"
+            )
+
+    def _flatten(self, nodes: list[_Node], unresolved: int) -> dict[str, object]:
+        """Number internal nodes and leaves breadth-first (creation order is breadth-first)."""
+        internal = [k for k, n in enumerate(nodes) if n.hyperplane >= 0]
+        leaves = [k for k, n in enumerate(nodes) if n.hyperplane < 0]
+        index = np.zeros(len(nodes), dtype=np.int64)
+        index[internal] = np.arange(len(internal))
+        index[leaves] = len(internal) + np.arange(len(leaves))
+        used, hp_index = np.unique(
+            np.array([nodes[k].hyperplane for k in internal], dtype=np.int64), return_inverse=True
         )
-        tol = self.side_tol
-        if flag in _DAQP_OK:
-            x = np.asarray(x)
-            if np.all(A @ x <= b + tol) and (not box or np.all((x >= lb - tol) & (x <= ub + tol))):
-                return x
-        elif flag == -1:
-            return None
-        res = scipy.optimize.linprog(
-            np.r_[np.zeros(nth), -1.0],
-            A_ub=np.hstack([A, np.ones((A.shape[0], 1))]),
-            b_ub=b,
-            bounds=[(lo, hi) for lo, hi in zip(lb, ub, strict=True)] + [(None, 1.0)],
-            method="highs",
-        )
-        if res.status == 0 and -res.fun >= -tol:
-            return np.asarray(res.x[:-1])
-        return None
+        children = np.array([index[list(nodes[k].children)] for k in internal], dtype=np.int64)
+        leaf_regions, leaf_law, leaf_checks = [], [], []
+        for k in leaves:
+            regions = nodes[k].regions
+            if regions.size == 0:
+                # Nothing to find here: the always-violated row 0, the nearest region's law.
+                regions = np.array([self.splitter.nearest_region(nodes[k])])
+                leaf_checks.append(np.zeros(1, dtype=np.int64))
+            else:
+                leaf_checks.append(self.hyperplanes.leaf_checks(regions))
+            law = self.tables.region_law[regions]
+            # An unresolved leaf keeps its lowest law and the regions with it.
+            leaf_regions.append(np.sort(regions[law == law.min()]))
+            leaf_law.append(int(law.min()))
+        hyperplanes = self.hyperplanes.hyperplanes
+        return {
+            "hyperplanes": hyperplanes[used].reshape(-1, hyperplanes.shape[1]),
+            "node_hyperplane": np.asarray(hp_index, dtype=np.int64).reshape(-1),
+            "node_children": children.reshape(-1, 2),
+            "leaf_law": np.array(leaf_law, dtype=np.int64),
+            "leaf_offsets": np.concatenate([[0], np.cumsum([r.size for r in leaf_regions])]),
+            "leaf_regions": np.concatenate(leaf_regions).astype(np.int64),
+            "outer_rows": self.hyperplanes.outer_rows,
+            "leaf_check_offsets": np.concatenate([[0], np.cumsum([c.size for c in leaf_checks])]),
+            "leaf_checks": np.concatenate(leaf_checks).astype(np.int64),
+            "leaf_depth": np.array([nodes[k].depth for k in leaves], dtype=np.int64),
+            "lp_solves": self.splitter.lp_solves,
+            "region_visits": self.region_visits,
+            "unresolved_leaves": unresolved,
+        }
 
 
 def _split_scores(
@@ -619,24 +654,25 @@ def _split_scores(
     )
 
 
-def _boundary_rows(partition: Partition, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _boundary_rows(
+    partition: Partition, keep: np.ndarray, tol: TreeTolerances
+) -> tuple[np.ndarray, np.ndarray]:
     """The distinct facets of the partition's outer boundary, and per kept row its index there.
 
     The union of the regions is the feasible parameter set, which is convex: a hyperplane that
     carries a facet of it has the whole set on one side, so no region can have that facet facing
     the other way, while an inner facet is the reverse of its neighbour's. A (non-box) row is
-    therefore outer if and only if no region has its reverse (within ``_MATCH_TOL``, see
+    therefore outer if and only if no region has its reverse (within ``tol.match``, see
     :func:`~tiltgen.explicit.polytope.reverse_row_pairs`). Returns ``outer`` = ``[a | b]`` rows,
     ``outer[0] = [0 | -1]`` being never satisfied, and ``row_outer`` (per kept row: its index
     in ``outer``, 0 for inner rows).
     """
     nth = partition.theta_lb.shape[0]
-    scale = max(1.0, float(np.max(np.abs(np.r_[partition.theta_lb, partition.theta_ub]))))
-    unit = np.append(np.ones(nth), scale)
+    unit = np.append(np.ones(nth), _box_scale(partition))
     rows = np.hstack([partition.A, partition.b[:, None]])[keep] / unit
     outer = np.ones(len(rows), dtype=bool)
-    outer[reverse_row_pairs(rows, _MATCH_TOL)[0]] = False
-    key = np.round(rows[outer], _HYPERPLANE_DECIMALS)
+    outer[reverse_row_pairs(rows, tol.match)[0]] = False
+    key = np.round(rows[outer], tol.hyperplane_decimals)
     _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
     row_outer = np.zeros(len(rows), dtype=np.int64)
     row_outer[outer] = 1 + inverse.ravel()

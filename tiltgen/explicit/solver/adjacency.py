@@ -6,10 +6,13 @@ pairs are the pairs of facet rows ``[a | b]`` that are opposite (found by
 :func:`~tiltgen.explicit.polytope.reverse_row_pairs`, box faces excluded). A facet may have any
 number of them: one region's facet can be shared by several regions on the other side, and rows of
 regions far apart can lie on one hyperplane too. A candidate pair is adjacent when the two facets
-contain one ball of radius ``ADJACENCY_MIN_RADIUS`` within the common hyperplane; that is decided
-exactly (intervals) for one and two free parameters, and beyond by a containment test at cheap
-points (facet witnesses from the solver), then, where that does not decide, by one least-distance
-problem on the hyperplane per pair (DAQP, answers checked, an LP where they cannot be trusted).
+contain one ball of radius ``lowdim`` (the solver's tolerance for full-dimensional regions, see
+:class:`~tiltgen.explicit.tolerances.Tolerances`) within the common hyperplane: regions touching
+along a ridge (a lower-dimensional set) have none, and neither have slivers thinner than a region
+can be. That is decided exactly (intervals) for one and two free parameters, and beyond by a
+containment test at cheap points (facet witnesses from the solver), then, where that does not
+decide, by one least-distance problem on the hyperplane per pair (DAQP, answers checked, an LP
+where they cannot be trusted: :mod:`tiltgen.explicit.checked_daqp`).
 
 Everything is measured in the parameter box normalised to ``[-1, 1]`` per free parameter, with
 unit rows, as in the solver.
@@ -17,36 +20,22 @@ unit rows, as in the solver.
 
 from __future__ import annotations
 
-import daqp
+from collections.abc import Iterator
+from typing import NamedTuple
+
 import numpy as np
-import scipy.optimize
 
+from tiltgen.explicit.checked_daqp import ClosestPoint, FallbackLP
 from tiltgen.explicit.polytope import concatenated_ranges, reverse_row_pairs
+from tiltgen.explicit.tolerances import AdjacencyTolerances, Tolerances
 
-__all__ = ["ADJACENCY_MATCH_TOL", "ADJACENCY_MIN_RADIUS", "facet_adjacency"]
+__all__ = ["facet_adjacency"]
 
-# Facet rows [a | b] of two regions within this of each other's negative are candidates.
-ADJACENCY_MATCH_TOL = 1e-6
-# A shared piece must contain a ball of this radius within the hyperplane: regions touching
-# along a ridge (a lower-dimensional set) have none, and neither have slivers thinner than the
-# solver's own tolerance for full-dimensional regions.
-ADJACENCY_MIN_RADIUS = 1e-7
-# Laws that differ by more than this (relative to the largest |z| over the box) somewhere on a
-# common hyperplane cannot belong to adjacent regions of a continuous solution.
-_LAW_CONTINUITY_RTOL = 1e-6
-# A row whose part within the hyperplane is shorter than this is parallel to it.
-_PARALLEL = 1e-9
-_FEASIBLE = 1e-9  # largest row violation accepted from DAQP
-_INF = 1e30
-# HiGHS on the small LPs behind DAQP: no presolve (it costs more than it saves there), and
-# tolerances well below the radius the verdicts turn on.
-_LP_OPTIONS = {
-    "presolve": False,
-    "primal_feasibility_tolerance": 1e-10,
-    "dual_feasibility_tolerance": 1e-10,
-}
+_DEFAULT = Tolerances()
+# Speed tuning, not tolerances:
 _ENTRIES = 1 << 18  # (pair, row) entries per vectorised containment test
 _GROUPED = 1 << 21  # beyond this many (pair, row) entries containment is tested by region
+_LAW_PAIRS = 1 << 14  # candidate pairs per vectorised law comparison
 
 
 def facet_adjacency(
@@ -59,6 +48,7 @@ def facet_adjacency(
     candidates: np.ndarray | None = None,
     hints: np.ndarray | None = None,
     laws: tuple[np.ndarray, np.ndarray] | None = None,
+    tol: Tolerances = _DEFAULT,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact adjacency of the regions ``A[r] theta <= b[r]`` (rows of region ``i`` in
     ``row_offsets[i]:row_offsets[i+1]``, minimal H-representations): ``(adjacency, offsets)``
@@ -68,7 +58,7 @@ def facet_adjacency(
     the box faces). ``hints`` (rows x nth, NaN where unknown) are points on each row's facet,
     tried first (both rows' of a pair and their midpoint). ``laws = (K, c)`` of a continuous
     solution (an mp-QP's) rule out pairs whose laws differ on the common hyperplane (on a shared
-    piece they are equal, and so on its whole hyperplane).
+    piece they are equal, and so on its whole hyperplane). ``tol`` is the solver's tolerances.
     """
     row_offsets = np.asarray(row_offsets, dtype=np.int64)
     theta_lb, theta_ub = np.asarray(theta_lb, float), np.asarray(theta_ub, float)
@@ -76,37 +66,19 @@ def facet_adjacency(
     region = np.repeat(np.arange(nr), np.diff(row_offsets))
     At, bt, center, half, free = _normalised_rows(np.asarray(A, float), np.asarray(b, float),
                                                   theta_lb, theta_ub)  # fmt: skip
-    nf = At.shape[1]
-    rows = np.einsum("ij,ij->i", At, At) > 0.5  # rows on fixed parameters only have a = 0
-    rows &= ~((np.abs(At).max(axis=1, initial=0.0) >= 1.0 - 1e-12) & (np.abs(bt - 1.0) <= 1e-9))
-    if candidates is not None:
-        rows &= np.asarray(candidates, dtype=bool)
-    idx = rows.nonzero()[0]
-    u, v = reverse_row_pairs(np.hstack([At[idx], bt[idx, None]]), ADJACENCY_MATCH_TOL)
-    u, v = idx[u], idx[v]
-    once = region[u] < region[v]  # each pair once, and never a region with itself
-    u, v = u[once], v[once]
+    u, v = _candidate_pairs(At, bt, region, candidates, tol.adjacency)
     if laws is not None and u.size:
-        keep = _laws_agree(u, region[u], region[v], At, bt, laws, center, half, free)
+        keep = _laws_agree(u, region[u], region[v], At, bt, laws, center, half, free, tol.adjacency)
         u, v = u[keep], v[keep]
-    facets = _Facets(At, bt, region, row_offsets)
-    if nf <= 2:
-        adjacent = facets.overlap_on_line(u, v)
+    facets = _FacetRows(At, bt, region, row_offsets)
+    if At.shape[1] <= 2:
+        adjacent = _overlap_on_line(facets, u, v, tol)
     else:
-        adjacent = np.zeros(u.size, dtype=bool)
         ht = None
         if hints is not None:
             with np.errstate(invalid="ignore"):
                 ht = ((np.asarray(hints, float) - center) / np.where(free, half, 1.0))[:, free]
-        if ht is not None and u.size:
-            # Both rows' points and their midpoint, in one pass (NaN points certify nothing).
-            points = np.concatenate((ht[u], ht[v], 0.5 * (ht[u] + ht[v])))
-            uuu, vvv = np.concatenate((u, u, u)), np.concatenate((v, v, v))
-            adjacent = facets.ball_at(points, uuu, vvv).reshape(3, u.size).any(axis=0)
-        todo = (~adjacent).nonzero()[0]
-        if todo.size:
-            targets = None if ht is None else ht[u[todo]]
-            adjacent[todo] = facets.shared_by_ldp(u[todo], v[todo], targets)
+        adjacent = _shared_facets(facets, u, v, ht, tol)
     neighbours: list[set[int]] = [set() for _ in range(nr)]
     for i, j in zip(region[u[adjacent]].tolist(), region[v[adjacent]].tolist(), strict=True):
         neighbours[i].add(j)
@@ -117,11 +89,21 @@ def facet_adjacency(
     return flat, offsets
 
 
+class _Normalised(NamedTuple):
+    """Rows ``At t <= bt`` in the free parameters ``t`` of ``theta = center + half * t``, unit
+    norm (zero rows left zero), and the mask of free parameters."""
+
+    At: np.ndarray
+    bt: np.ndarray
+    center: np.ndarray
+    half: np.ndarray
+    free: np.ndarray
+
+
 def _normalised_rows(
     A: np.ndarray, b: np.ndarray, theta_lb: np.ndarray, theta_ub: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rows ``a't <= b`` in the free parameters ``t`` of ``theta = center + half * t``, unit norm
-    (zero rows left zero), and ``center``, ``half`` and the mask of free parameters."""
+) -> _Normalised:
+    """The rows ``A theta <= b`` in the normalised free parameters (:class:`_Normalised`)."""
     free = theta_ub > theta_lb
     center = np.where(free, 0.5 * (theta_lb + theta_ub), theta_lb)
     half = np.where(free, 0.5 * (theta_ub - theta_lb), 0.0)
@@ -129,7 +111,30 @@ def _normalised_rows(
     bt = b - A @ center
     norms = np.sqrt(np.einsum("ij,ij->i", At, At))
     scale = np.where(norms > 0.0, norms, 1.0)
-    return At / scale[:, None], bt / scale, center, half, free
+    return _Normalised(At / scale[:, None], bt / scale, center, half, free)
+
+
+def _candidate_pairs(
+    At: np.ndarray,
+    bt: np.ndarray,
+    region: np.ndarray,
+    candidates: np.ndarray | None,
+    tol: AdjacencyTolerances,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs of opposite rows ``(u, v)`` (within ``tol.match``) of two regions, each pair
+    once with ``region[u] < region[v]``; box faces and ``candidates``' complement left out."""
+    rows = np.einsum("ij,ij->i", At, At) > 0.5  # rows on fixed parameters only have a = 0
+    box_face = (np.abs(At).max(axis=1, initial=0.0) >= 1.0 - tol.box_normal) & (
+        np.abs(bt - 1.0) <= tol.box_offset
+    )
+    rows &= ~box_face
+    if candidates is not None:
+        rows &= np.asarray(candidates, dtype=bool)
+    idx = rows.nonzero()[0]
+    u, v = reverse_row_pairs(np.hstack([At[idx], bt[idx, None]]), tol.match)
+    u, v = idx[u], idx[v]
+    once = region[u] < region[v]  # each pair once, and never a region with itself
+    return u[once], v[once]
 
 
 def _laws_agree(
@@ -142,32 +147,42 @@ def _laws_agree(
     center: np.ndarray,
     half: np.ndarray,
     free: np.ndarray,
+    tol: AdjacencyTolerances,
 ) -> np.ndarray:
     """Per candidate pair (row ``u`` of region ``i``, a row of region ``j``): whether the laws
-    agree on row ``u``'s hyperplane ``a't = b``. In ``t``, ``z = Kt t + ct``; with
-    ``D = Kt_i - Kt_j`` and ``d = ct_i - ct_j`` the difference on the hyperplane is
-    ``(D - (D a) a') t + (D a) b + d``, bounded over the box by the row sums of the first term
-    plus the second."""
+    agree on row ``u``'s hyperplane ``a't = b`` within ``tol.law_rtol``. In ``t``,
+    ``z = Kt t + ct``; with ``D = Kt_i - Kt_j`` and ``d = ct_i - ct_j`` the difference on the
+    hyperplane is ``(D - (D a) a') t + (D a) b + d``, bounded over the box by the row sums of the
+    first term plus the second."""
     K, c = (np.asarray(x, dtype=float) for x in laws)
     Kt = (K * half)[:, :, free]
     ct = c + K @ center
     scale = np.abs(ct).max(axis=1, initial=0.0) + np.abs(Kt).sum(axis=2).max(axis=1, initial=0.0)
-    tol = _LAW_CONTINUITY_RTOL * max(1.0, float(scale.max(initial=0.0)))
+    bound = tol.law_rtol * max(1.0, float(scale.max(initial=0.0)))
     keep = np.zeros(u.size, dtype=bool)
-    step = 1 << 14
-    for lo in range(0, u.size, step):
-        uu, ii, jj = u[lo : lo + step], i[lo : lo + step], j[lo : lo + step]
+    for lo in range(0, u.size, _LAW_PAIRS):
+        uu, ii, jj = (x[lo : lo + _LAW_PAIRS] for x in (u, i, j))
         D, d = Kt[ii] - Kt[jj], ct[ii] - ct[jj]
         a = At[uu]
         Da = np.einsum("pzf,pf->pz", D, a)
         rest = D - Da[:, :, None] * a[:, None, :]
         gap = np.abs(rest).sum(axis=2) + np.abs(Da * bt[uu][:, None] + d)
-        keep[lo : lo + uu.size] = gap.max(axis=1, initial=0.0) <= tol
+        keep[lo : lo + uu.size] = gap.max(axis=1, initial=0.0) <= bound
     return keep
 
 
-class _Facets:
-    """The normalised rows of all regions, and the tests whether two facets share a ball."""
+class _PairRows(NamedTuple):
+    """A chunk of candidate pairs: their slice of the pairs, per entry the row and the pair, and
+    where each pair's segment of entries starts."""
+
+    pairs: slice
+    rows: np.ndarray
+    pair: np.ndarray
+    bounds: np.ndarray
+
+
+class _FacetRows:
+    """The normalised rows of all regions, and the rows that bound two facets of a pair."""
 
     def __init__(
         self, At: np.ndarray, bt: np.ndarray, region: np.ndarray, row_offsets: np.ndarray
@@ -175,16 +190,10 @@ class _Facets:
         self.At, self.bt, self.region, self.row_offsets = At, bt, region, row_offsets
         self.sizes = np.diff(row_offsets)
         self.nf = At.shape[1]
-        self.eye = np.eye(max(self.nf - 1, 1))
-        # A point of the box on a hyperplane that meets it is within 2 sqrt(nf) of the foot of
-        # the origin on it: a bound on the LPs' coordinates on the hyperplane.
-        self.reach = 2.0 * np.sqrt(self.nf) + 1.0
-        self._bounds: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
-    def _entries(self, u: np.ndarray, v: np.ndarray):
-        """Chunks of pairs as (pair slice, per entry: row and pair, segment starts): the rows of
-        ``u``'s region but ``u`` and of ``v``'s region but ``v``, pair after pair (``u`` and ``v``
-        rows of two different regions)."""
+    def entries(self, u: np.ndarray, v: np.ndarray) -> Iterator[_PairRows]:
+        """Chunks of pairs: the rows of ``u``'s region but ``u`` and of ``v``'s region but ``v``,
+        pair after pair (``u`` and ``v`` rows of two different regions)."""
         offsets = self.row_offsets
         i, j = self.region[u], self.region[v]
         ends = np.cumsum(self.sizes[i] + self.sizes[j])
@@ -200,96 +209,158 @@ class _Facets:
             pair = np.repeat(np.arange(lo, hi), seg[0::2] + seg[1::2])
             keep = (q != u[pair]) & (q != v[pair])
             # Each pair's segment loses exactly its two own rows.
-            yield slice(lo, hi), q[keep], pair[keep], bounds[0::2] - 2 * np.arange(hi - lo)
+            yield _PairRows(
+                slice(lo, hi), q[keep], pair[keep], bounds[0::2] - 2 * np.arange(hi - lo)
+            )
             lo = hi
 
-    def ball_at(self, points: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Per pair: whether ``points`` (projected onto row ``u``'s hyperplane) has slack at least
-        ``ADJACENCY_MIN_RADIUS`` in every row of both facets (the rows of ``u``'s region but
-        ``u`` and of ``v``'s but ``v``): then the ball of that radius about it within the
-        hyperplane lies in both (a row's part within the hyperplane is at most unit)."""
-        At, bt = self.At, self.bt
-        a = At[u]
-        x = points - (np.einsum("ij,ij->i", a, points) - bt[u])[:, None] * a
-        sizes = np.diff(self.row_offsets)
-        if int(sizes[self.region[u]].sum() + sizes[self.region[v]].sum()) <= _GROUPED:
-            out = np.zeros(u.size, dtype=bool)
-            for pairs, q, pair, bounds in self._entries(u, v):
-                slack = bt[q] - np.einsum("ij,ij->i", At[q], x[pair])
-                out[pairs] = _segment_min(slack, bounds, pair.size) >= ADJACENCY_MIN_RADIUS
-            return out
-        # Many pairs: region by region, one matrix product for all points on its facets.
-        out = np.ones(u.size, dtype=bool)
-        offsets = self.row_offsets
-        for rows in (u, v):
-            side = self.region[rows]
-            order = np.argsort(side, kind="stable")
-            first = np.flatnonzero(np.diff(side[order], prepend=-1))
-            for lo, hi in zip(first.tolist(), [*first[1:].tolist(), order.size], strict=True):
-                P = order[lo:hi]
-                r0, r1 = offsets[side[P[0]]], offsets[side[P[0]] + 1]
-                slack = bt[r0:r1, None] - At[r0:r1] @ x[P].T
-                slack[rows[P] - r0, np.arange(P.size)] = np.inf
-                out[P] &= slack.min(axis=0) >= ADJACENCY_MIN_RADIUS
-        return out
 
-    def overlap_on_line(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Per pair, exactly for one or two free parameters: whether the facets (intervals of
-        the line ``a't = b``, or its point) share an interval of length ``2 ADJACENCY_MIN_RADIUS``
-        (for one parameter: whether the point satisfies both regions' other rows)."""
-        At, bt, nf = self.At, self.bt, self.nf
-        out = np.zeros(u.size, dtype=bool)
-        if not u.size:
-            return out
-        a = At[u]
-        x0 = bt[u][:, None] * a  # the foot of the origin on the hyperplane
-        d = np.column_stack([-a[:, 1], a[:, 0]]) if nf == 2 else np.zeros((u.size, 1))
-        for pairs, q, pair, bounds in self._entries(u, v):
-            Aq = At[q]
-            slope = np.einsum("ij,ij->i", Aq, d[pair])  # row q along the line: slope s <= room
-            room = bt[q] - np.einsum("ij,ij->i", Aq, x0[pair])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                limit = room / slope
-            # Rows with |slope| <= _PARALLEL bound nothing, and block the line if room < 0;
-            # per pair the least upper bound, greatest lower bound and any blocking row.
-            bound = np.stack(
-                (
-                    np.where(slope > _PARALLEL, limit, np.inf),
-                    np.where(slope < -_PARALLEL, -limit, np.inf),
-                    np.where((np.abs(slope) <= _PARALLEL) & (room < -_FEASIBLE), -1.0, 0.0),
-                )
+def _overlap_on_line(
+    facets: _FacetRows, u: np.ndarray, v: np.ndarray, tol: Tolerances
+) -> np.ndarray:
+    """Per pair, exactly for one or two free parameters: whether the facets (intervals of the
+    line ``a't = b``, or its point) share an interval of length ``2 lowdim`` (for one parameter:
+    whether the point satisfies both regions' other rows)."""
+    At, bt, nf = facets.At, facets.bt, facets.nf
+    parallel, feasible = tol.adjacency.parallel, tol.checks.feasible
+    out = np.zeros(u.size, dtype=bool)
+    if not u.size:
+        return out
+    a = At[u]
+    x0 = bt[u][:, None] * a  # the foot of the origin on the hyperplane
+    d = np.column_stack([-a[:, 1], a[:, 0]]) if nf == 2 else np.zeros((u.size, 1))
+    for pairs, q, pair, bounds in facets.entries(u, v):
+        Aq = At[q]
+        slope = np.einsum("ij,ij->i", Aq, d[pair])  # row q along the line: slope s <= room
+        room = bt[q] - np.einsum("ij,ij->i", Aq, x0[pair])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            limit = room / slope
+        # Rows with |slope| <= parallel bound nothing, and block the line if room < 0; per pair
+        # the least upper bound, greatest lower bound and any blocking row.
+        bound = np.stack(
+            (
+                np.where(slope > parallel, limit, np.inf),
+                np.where(slope < -parallel, -limit, np.inf),
+                np.where((np.abs(slope) <= parallel) & (room < -feasible), -1.0, 0.0),
             )
-            hi, minus_lo, blocked = _segment_min(bound, bounds, pair.size)
-            length = 2.0 * ADJACENCY_MIN_RADIUS if nf == 2 else 0.0
-            out[pairs] = (blocked >= 0.0) & (hi + minus_lo >= length)
-        return out
+        )
+        hi, minus_lo, blocked = _segment_min(bound, bounds, pair.size)
+        length = 2.0 * tol.lowdim if nf == 2 else 0.0
+        out[pairs] = (blocked >= 0.0) & (hi + minus_lo >= length)
+    return out
 
-    def shared_by_ldp(self, u: np.ndarray, v: np.ndarray, targets: np.ndarray | None) -> np.ndarray:
+
+def _shared_facets(
+    facets: _FacetRows, u: np.ndarray, v: np.ndarray, ht: np.ndarray | None, tol: Tolerances
+) -> np.ndarray:
+    """Per pair, for three or more free parameters: whether the facets share a ball of radius
+    ``lowdim``, shown at the hint points ``ht`` (rows x nf, NaN where unknown) of both rows and
+    their midpoint where that suffices, else by an LDP on the hyperplane."""
+    adjacent = np.zeros(u.size, dtype=bool)
+    if ht is not None and u.size:
+        # Both rows' points and their midpoint, in one pass (NaN points certify nothing).
+        points = np.concatenate((ht[u], ht[v], 0.5 * (ht[u] + ht[v])))
+        uuu, vvv = np.concatenate((u, u, u)), np.concatenate((v, v, v))
+        adjacent = _ball_at(facets, points, uuu, vvv, tol.lowdim).reshape(3, u.size).any(axis=0)
+    todo = (~adjacent).nonzero()[0]
+    if todo.size:
+        targets = None if ht is None else ht[u[todo]]
+        adjacent[todo] = _HyperplaneLDP(facets, tol).shared(u[todo], v[todo], targets)
+    return adjacent
+
+
+def _ball_at(
+    facets: _FacetRows, points: np.ndarray, u: np.ndarray, v: np.ndarray, radius: float
+) -> np.ndarray:
+    """Per pair: whether ``points`` (projected onto row ``u``'s hyperplane) has slack at least
+    ``radius`` in every row of both facets (the rows of ``u``'s region but ``u`` and of ``v``'s
+    but ``v``): then the ball of that radius about it within the hyperplane lies in both (a row's
+    part within the hyperplane is at most unit). The rows of all pairs at once, or for many
+    pairs region by region."""
+    a = facets.At[u]
+    x = points - (np.einsum("ij,ij->i", a, points) - facets.bt[u])[:, None] * a
+    sizes, region = facets.sizes, facets.region
+    if int(sizes[region[u]].sum() + sizes[region[v]].sum()) <= _GROUPED:
+        return _ball_at_pairs(facets, x, u, v, radius)
+    return _ball_at_by_region(facets, x, u, v, radius)
+
+
+def _ball_at_pairs(
+    facets: _FacetRows, x: np.ndarray, u: np.ndarray, v: np.ndarray, radius: float
+) -> np.ndarray:
+    """:func:`_ball_at` at the projected points ``x`` with the rows of all pairs gathered."""
+    At, bt = facets.At, facets.bt
+    out = np.zeros(u.size, dtype=bool)
+    for pairs, q, pair, bounds in facets.entries(u, v):
+        slack = bt[q] - np.einsum("ij,ij->i", At[q], x[pair])
+        out[pairs] = _segment_min(slack, bounds, pair.size) >= radius
+    return out
+
+
+def _ball_at_by_region(
+    facets: _FacetRows, x: np.ndarray, u: np.ndarray, v: np.ndarray, radius: float
+) -> np.ndarray:
+    """:func:`_ball_at` at the projected points ``x``, region by region: one matrix product for
+    all points on its facets."""
+    At, bt, offsets = facets.At, facets.bt, facets.row_offsets
+    out = np.ones(u.size, dtype=bool)
+    for rows in (u, v):
+        side = facets.region[rows]
+        order = np.argsort(side, kind="stable")
+        first = np.flatnonzero(np.diff(side[order], prepend=-1))
+        for lo, hi in zip(first.tolist(), [*first[1:].tolist(), order.size], strict=True):
+            P = order[lo:hi]
+            r0, r1 = offsets[side[P[0]]], offsets[side[P[0]] + 1]
+            slack = bt[r0:r1, None] - At[r0:r1] @ x[P].T
+            slack[rows[P] - r0, np.arange(P.size)] = np.inf
+            out[P] &= slack.min(axis=0) >= radius
+    return out
+
+
+class _HyperplaneLDP:
+    """Whether two facets share a ball, by least-distance problems on their hyperplane.
+
+    On the hyperplane, ``t = x0 + N y`` (``x0`` the foot of the origin, ``N`` an orthonormal
+    basis of ``a``'s complement from the Householder reflection ``H = I - 2 w w' / w'w``,
+    ``w = a + sign(a_0) e_0``, which maps ``a`` to ``-sign(a_0) e_0``), the other rows become
+    ``(A_q N) y <= b_q - A_q x0`` and are scaled to unit norm, so the ball is the set shrunk by
+    the radius: the feasibility LDPs of the solver's own candidates, with its checks
+    (:meth:`~tiltgen.explicit.checked_daqp.ClosestPoint.interior_point`).
+    """
+
+    def __init__(self, facets: _FacetRows, tol: Tolerances) -> None:
+        self.facets, self.tol = facets, tol
+        # A point of the box on a hyperplane that meets it is within 2 sqrt(nf) of the foot of
+        # the origin on it: a bound on the LPs' coordinates on the hyperplane. HiGHS's presolve
+        # costs more than it saves on these small LPs.
+        reach = 2.0 * np.sqrt(facets.nf) + 1.0
+        self.reach = reach
+        self.points = ClosestPoint(
+            facets.nf - 1, tol.checks, FallbackLP(bounds=(-reach, reach), presolve=False)
+        )
+        self.radius_lp = FallbackLP(bounds=(-reach, reach), margin=True, presolve=False)
+
+    def shared(self, u: np.ndarray, v: np.ndarray, targets: np.ndarray | None) -> np.ndarray:
         """Per pair: whether the facets of rows ``u`` and ``v`` share a ball of radius
-        ``ADJACENCY_MIN_RADIUS`` within row ``u``'s hyperplane.
+        ``lowdim`` within row ``u``'s hyperplane, the LDPs started from ``targets`` (rows, NaN
+        where unknown; None: the foot of the origin).
 
-        On the hyperplane, ``t = x0 + N y`` (``x0`` the foot of the origin, ``N`` an orthonormal
-        basis of ``a``'s complement from the Householder reflection ``H = I - 2 w w' / w'w``,
-        ``w = a + sign(a_0) e_0``, which maps ``a`` to ``-sign(a_0) e_0``), the other rows become
-        ``(A_q N) y <= b_q - A_q x0`` and are scaled to unit norm, so the ball is the set shrunk
-        by the radius: the feasibility LDPs of the solver's own candidates, with its checks (a
-        set found empty is tested again unshrunk, and from a point of it; an LP decides what DAQP
-        leaves open). The rows of all pairs are transformed at once (rows parallel to the
-        hyperplane are constants: they empty the set or drop out), then one pair after the
-        other is tested (one LDP for most).
+        The rows of all pairs are transformed at once (rows parallel to the hyperplane are
+        constants: they empty the set or drop out), then one pair after the other is tested
+        (one LDP for most).
         """
-        At, bt = self.At, self.bt
+        At, bt, parallel = self.facets.At, self.facets.bt, self.tol.adjacency.parallel
         out = np.zeros(u.size, dtype=bool)
         a = At[u]
         x0 = bt[u][:, None] * a
         w = a.copy()
         w[:, 0] += np.where(a[:, 0] >= 0.0, 1.0, -1.0)
         scale = 1.0 / (1.0 + np.abs(a[:, 0]))  # 2 / w'w for unit a
-        starts = np.zeros((u.size, self.nf - 1))
+        starts = np.zeros((u.size, self.facets.nf - 1))
         if targets is not None:
             z = np.where(np.isfinite(targets), targets, x0) - x0  # (H z)[1:] on the hyperplane
             starts = z[:, 1:] - (scale * np.einsum("ij,ij->i", z, w))[:, None] * w[:, 1:]
-        for pairs, q, pair, bounds in self._entries(u, v):
+        for pairs, q, pair, bounds in self.facets.entries(u, v):
             Aq = At[q]
             C = (
                 Aq[:, 1:]
@@ -297,9 +368,10 @@ class _Facets:
             )
             norms = np.sqrt(np.einsum("ij,ij->i", C, C))
             room = bt[q] - np.einsum("ij,ij->i", Aq, x0[pair])
-            parallel = norms <= _PARALLEL
-            blocked = -_segment_min(-(parallel & (room < -_FEASIBLE)).astype(float), bounds, q.size)
-            keep = ~parallel
+            flat = norms <= parallel
+            blocking = (flat & (room < -self.tol.checks.feasible)).astype(float)
+            blocked = -_segment_min(-blocking, bounds, q.size)
+            keep = ~flat
             C = C[keep] / norms[keep, None]
             room = room[keep] / norms[keep]
             # The pairs' segments once parallel rows are out.
@@ -310,63 +382,29 @@ class _Facets:
             ):
                 if blocked[k - pairs.start] > 0.0:
                     continue
-                out[k] = hi == lo or self._shared(C[lo:hi], room[lo:hi], starts[k])
+                out[k] = hi == lo or self._contains_ball(C[lo:hi], room[lo:hi], starts[k])
         return out
 
-    def _shared(self, C: np.ndarray, room: np.ndarray, start: np.ndarray) -> bool:
-        """Whether ``{C y <= room - ADJACENCY_MIN_RADIUS}`` (unit rows) is non-empty."""
-        shrunk = room - ADJACENCY_MIN_RADIUS
-        if self._closest(C, shrunk, start) is not None:
-            return True
-        near = self._closest(C, room, start)
-        if near is None:
-            return False
-        if self._closest(C, shrunk, near) is not None:
-            return True
+    def _contains_ball(self, C: np.ndarray, room: np.ndarray, start: np.ndarray) -> bool:
+        """Whether ``{C y <= room - lowdim}`` (unit rows) is non-empty."""
+        radius = self.tol.lowdim
+        return self.points.interior_point(C, room, radius, start, self._last_resort) is not None
+
+    def _last_resort(
+        self, C: np.ndarray, room: np.ndarray, shrunk: np.ndarray
+    ) -> np.ndarray | None:
+        """The decision where DAQP finds the shrunk set empty but not the unshrunk one: a point
+        of ``{C y + r <= room}`` with ``r`` at least ``lowdim`` (up to ``radius_rtol``) from the
+        LP ``max r`` (unit rows: ``r`` is the radius within the hyperplane), or None."""
+        radius = self.tol.lowdim
         # Touching along a ridge: two rows that are nearly opposite, c_q = -c_p + e, hold the set
         # to a slab of width room_p + room_q + |e| reach (|y| <= reach), too thin for the ball.
         gap = np.sqrt(np.maximum(2.0 + 2.0 * (C @ C.T), 0.0))  # |c_p + c_q|
-        if (room[:, None] + room[None, :] + gap * self.reach).min() < 2.0 * ADJACENCY_MIN_RADIUS:
-            return False
-        # max r  s.t.  C y + r <= room  (unit rows: r is the radius within the hyperplane)
-        res = scipy.optimize.linprog(
-            np.append(np.zeros(C.shape[1]), -1.0),
-            A_ub=np.hstack([C, np.ones((C.shape[0], 1))]),
-            b_ub=room,
-            bounds=[(-self.reach, self.reach)] * C.shape[1] + [(None, 1.0)],
-            method="highs",
-            options=_LP_OPTIONS,
-        )
-        return bool(res.status == 0 and -res.fun >= ADJACENCY_MIN_RADIUS * (1.0 - 1e-6))
-
-    def _closest(self, C: np.ndarray, upper: np.ndarray, target: np.ndarray) -> np.ndarray | None:
-        """The point of ``{C y <= upper}`` closest to ``target`` by DAQP, None if DAQP finds the
-        set empty; an answer that violates a row gets the LP of :meth:`shared_by_ldp` instead
-        (returned as None here only if that LP finds no point)."""
-        m = upper.size
-        if m not in self._bounds:
-            self._bounds[m] = (np.full(m, -_INF), np.zeros(m, dtype=np.int32))  # never written
-        lower, sense = self._bounds[m]
-        x, _, flag, _ = daqp.solve(
-            self.eye, -target, C, upper, lower, sense, primal_tol=1e-11, sing_tol=1e-14
-        )
-        if flag == -1:
+        if (room[:, None] + room[None, :] + gap * self.reach).min() < 2.0 * radius:
             return None
-        if flag in (1, 2):
-            x = np.asarray(x)
-            if (C @ x - upper).max(initial=0.0) <= _FEASIBLE:
-                return x
-        res = scipy.optimize.linprog(
-            np.append(np.zeros(C.shape[1]), 1.0),
-            A_ub=np.hstack([C, -np.ones((C.shape[0], 1))]),
-            b_ub=upper,
-            bounds=[(-self.reach, self.reach)] * C.shape[1] + [(0.0, None)],
-            method="highs",
-            options=_LP_OPTIONS,
-        )
-        if res.status == 0 and res.fun <= _FEASIBLE:
-            return np.asarray(res.x[:-1])
-        return None
+        accept = -radius * (1.0 - self.tol.adjacency.radius_rtol)
+        no_lower = self.points.no_lower(room.size)
+        return self.points.lp_point(C, room, no_lower, lp=self.radius_lp, accept=accept)
 
 
 def _segment_min(values: np.ndarray, bounds: np.ndarray, n: int) -> np.ndarray:

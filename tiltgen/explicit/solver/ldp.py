@@ -18,9 +18,9 @@ import numpy as np
 from scipy.linalg import lapack
 
 from tiltgen.explicit.mpqp import MPQP, MPQPError
+from tiltgen.explicit.tolerances import LDPTolerances
 
-# A row of M with norm below this (relative to the largest) does not involve z.
-_ZERO_ROW = 1e-10
+_DEFAULT = LDPTolerances()
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,7 +100,7 @@ class LDPForm:
         return K, c.reshape(laws.shape[:2])
 
 
-def to_ldp(mpqp: MPQP) -> LDPForm:
+def to_ldp(mpqp: MPQP, tol: LDPTolerances = _DEFAULT) -> LDPForm:
     """The normalised mp-LDP of ``mpqp`` (raises MPQPError if no parameter can be feasible)."""
     L = np.linalg.cholesky(mpqp.H)
     free = mpqp.theta_ub > mpqp.theta_lb
@@ -113,10 +113,10 @@ def to_ldp(mpqp: MPQP) -> LDPForm:
     D = mpqp.S + mpqp.G @ HF
     E = np.hstack([D[:, free] * scale[free], (mpqp.w + D @ center)[:, None]])
     norms = np.linalg.norm(M, axis=1)
-    involve = norms > _ZERO_ROW * max(1.0, float(norms.max(initial=0.0)))
+    involve = norms > tol.zero_row * max(1.0, float(norms.max(initial=0.0)))
     M = M[involve] / norms[involve, None]
     Eldp = E[involve] / norms[involve, None]
-    param_A, param_b = _parameter_rows(-E[~involve, :-1], E[~involve, -1])
+    param_A, param_b = _parameter_rows(-E[~involve, :-1], E[~involve, -1], tol)
     LM = _lapack(lapack.dtrtrs, L.T, M.T, lower=0)
     K0 = -np.hstack([HF[:, free] * scale[free], (HF @ center)[:, None]])
     return LDPForm(
@@ -146,11 +146,14 @@ def _lapack(
     return x
 
 
-def _parameter_rows(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _parameter_rows(
+    A: np.ndarray, b: np.ndarray, tol: LDPTolerances
+) -> tuple[np.ndarray, np.ndarray]:
     """Unit-norm parameter constraints ``A t <= b``, without the ones the box implies."""
     norms = np.linalg.norm(A, axis=1)
-    flat = norms <= 1e-12 * max(1.0, float(np.abs(b).max(initial=0.0)))
-    if np.any(b[flat] < -1e-9 * max(1.0, float(np.abs(b).max(initial=0.0)))):
+    scale = max(1.0, float(np.abs(b).max(initial=0.0)))
+    flat = norms <= tol.flat_row * scale
+    if np.any(b[flat] < -tol.flat_violation * scale):
         raise MPQPError("the QP is infeasible for every parameter (a constraint without z fails)")
     A, b = A[~flat] / norms[~flat, None], b[~flat] / norms[~flat]
     # max over the box [-1, 1]^nf of a't is |a|_1: such a row can never bind.

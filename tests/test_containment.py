@@ -1,0 +1,90 @@
+"""The containment strategies of the exploration give the answers of the plain loop over regions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tiltgen.explicit import examples
+from tiltgen.explicit.partition import Partition
+from tiltgen.explicit.solver import containment, solve
+from tiltgen.explicit.solver.containment import Pairs, PlainContainment, TunedContainment
+from tiltgen.explicit.solver.region_store import Region, RegionStore
+
+TOL = 2e-7
+
+PROBLEMS = {
+    "hand_2d": examples.hand_2d,
+    "dual_degenerate": examples.dual_degenerate,
+    "double_integrator_N5": lambda: examples.double_integrator(5),
+    "random_4x2_unstable": lambda: examples.random_system(4, 2, 3, seed=2, unstable=True),
+    "near_rows": examples.near_parameter_rows,
+}
+
+
+@pytest.fixture(scope="module", params=list(PROBLEMS), ids=list(PROBLEMS))
+def partition(request) -> Partition:
+    return solve(PROBLEMS[request.param](), progress=False)
+
+
+def _store(part: Partition) -> RegionStore:
+    """The partition's regions as the exploration stores them (containment is the same in any
+    coordinates)."""
+    store = RegionStore(part.theta_lb.size)
+    for i in range(part.n_regions):
+        A, b = part.region(i)
+        store.add(Region(part.active_set(i), A, b, np.zeros((1, 1)), part.interior_points[i]))
+    return store
+
+
+def _points(part: Partition, n: int, seed: int) -> np.ndarray:
+    """Random points of the box (a share of them outside every region for the MPC examples) and
+    the regions' interior points."""
+    rng = np.random.default_rng(seed)
+    box = rng.uniform(part.theta_lb, part.theta_ub, size=(n, part.theta_lb.size))
+    return np.vstack([box, part.interior_points])
+
+
+@pytest.mark.parametrize("n", [5, 63, 64, 500])
+def test_in_any_strategies_match_the_plain_loop(partition: Partition, n: int) -> None:
+    store = _store(partition)
+    points = _points(partition, n, seed=n)
+    plain = PlainContainment(store, TOL).in_any(points)
+    assert plain[-partition.n_regions :].all()  # the interior points
+    for strategy in (containment.any_by_region, containment.any_all_rows):
+        np.testing.assert_array_equal(strategy(store, points, TOL), plain, strategy.__name__)
+    np.testing.assert_array_equal(TunedContainment(store, TOL).in_any(points), plain)
+    empty = np.zeros((0, partition.theta_lb.size))
+    assert TunedContainment(store, TOL).in_any(empty).shape == (0,)
+
+
+@pytest.mark.parametrize("n_pairs", [3, 7, 8, 200, 20_000])
+def test_in_pairs_strategies_match_the_plain_loop(partition: Partition, n_pairs: int) -> None:
+    store = _store(partition)
+    points = _points(partition, 300, seed=n_pairs)
+    rng = np.random.default_rng(n_pairs)
+    index = rng.integers(0, points.shape[0], size=n_pairs)
+    regions = rng.integers(0, len(store), size=n_pairs)
+    # Every other pair is a region and its interior point, so that both answers occur.
+    index[::2] = points.shape[0] - len(store) + regions[::2]
+    pairs = Pairs(index, regions)
+    plain = PlainContainment(store, TOL).in_pairs(points, pairs)
+    assert plain.any() and (n_pairs < 8 or not plain.all())
+    for strategy in (containment.pairs_gathered, containment.pairs_by_region):
+        np.testing.assert_array_equal(strategy(store, points, pairs, TOL), plain, strategy.__name__)
+    np.testing.assert_array_equal(TunedContainment(store, TOL).in_pairs(points, pairs), plain)
+
+
+def test_covered_near_finds_only_containing_regions(partition: Partition) -> None:
+    """Near an active set, a point is found covered only by a region that contains it, and
+    always by its own region."""
+    store = _store(partition)
+    points = _points(partition, 400, seed=1)
+    plain = PlainContainment(store, TOL)
+    rng = np.random.default_rng(2)
+    actives = [store.regions[j].active for j in rng.integers(0, len(store), size=400)]
+    actives += [r.active for r in store.regions]  # the interior points' own sets
+    for test in (plain, TunedContainment(store, TOL)):
+        near = containment.covered_near(store, test, points, actives)
+        assert not (near & ~plain.in_any(points)).any()
+        assert near[-len(store) :].all()

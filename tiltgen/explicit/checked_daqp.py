@@ -1,0 +1,311 @@
+"""DAQP calls whose answers are checked, with the solvers that decide where DAQP cannot.
+
+DAQP (the dual active-set solver of Arnström, Bemporad & Axehill, IEEE TAC 2022) is fast on the
+many small problems of the explicit solver but not infallible: on nearly empty, badly conditioned
+sets it can report optimality at a point that violates a row by O(1), or cycle, and its verdict
+"empty" on thin sets can depend on the target. So:
+
+* :class:`ClosestPoint`: the point of ``{lower <= A x <= upper}`` closest to a target, DAQP's
+  answer checked against the rows; a HiGHS LP (:class:`FallbackLP`) decides where DAQP fails or
+  its answer fails the check;
+* :meth:`ClosestPoint.interior_point`: whether a set shrunk by a radius is empty, tested from the
+  target, then unshrunk and from a point of it, then decided by an LP;
+* :class:`CheckedQP`: the optimal active set of a QP at one parameter; a DAQP failure is never
+  read as infeasibility but solved again by the reference solver.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, NamedTuple
+
+import daqp
+import numpy as np
+import scipy.optimize
+
+from tiltgen.explicit.tolerances import CheckTolerances
+
+if TYPE_CHECKING:
+    from tiltgen.explicit.qp import ReferenceQP
+
+__all__ = ["INF", "SOLVED", "CheckedQP", "ClosestPoint", "DAQPExit", "FallbackLP", "QPSolution"]
+
+INF = 1e30  # DAQP's "no bound" (its DAQP_INF); also the empty bound of the solver's reductions
+
+
+class DAQPExit(enum.IntEnum):
+    """DAQP's exit flags."""
+
+    SOFT_OPTIMAL = 2
+    OPTIMAL = 1
+    INFEASIBLE = -1
+    CYCLING = -2
+    UNBOUNDED = -3
+    ITERATION_LIMIT = -4
+    NONCONVEX = -5
+    OVERDETERMINED_INITIAL = -6
+
+
+SOLVED = frozenset((DAQPExit.OPTIMAL, DAQPExit.SOFT_OPTIMAL))
+
+
+@dataclass(frozen=True, eq=False)
+class FallbackLP:
+    """The HiGHS LP that decides ``{lower <= A x <= upper}`` where DAQP's answer cannot be used.
+
+    Its value is the least largest violation over ``x`` within ``bounds`` (per coordinate, or
+    one pair for all; simple bounds of the DAQP call are intersected with them): with
+    ``margin=False`` from ``min s s.t. A x - s <= upper, s >= 0`` (any feasible point), with
+    ``margin=True`` as ``-r`` from ``max r s.t. A x + r <= upper, r <= 1`` (a central point). The
+    point is accepted if that value (``recheck``: its own violation) is at most the call's
+    tolerance. The methods are tried in turn; if none solves the LP, ``strict`` raises, else the
+    set counts as empty. ``presolve=False`` spares small LPs a presolve that costs more than it
+    saves.
+    """
+
+    bounds: tuple[float | np.ndarray, float | np.ndarray] = (-np.inf, np.inf)
+    margin: bool = False
+    methods: tuple[str, ...] = ("highs",)
+    presolve: bool = True
+    strict: bool = False
+    recheck: bool = False
+
+    def point(
+        self,
+        A: np.ndarray,
+        upper: np.ndarray,
+        lower: np.ndarray,
+        accept: float,
+        highs: float | None,
+    ) -> np.ndarray | None:
+        """The LP's point of ``{lower <= (x; A x) <= upper}`` (leading simple bounds as in DAQP)
+        if its value is at most ``accept``, else None; ``highs`` is HiGHS's feasibility
+        tolerance (None: its default)."""
+        n, ms = A.shape[1], upper.size - A.shape[0]
+        lo = np.broadcast_to(np.asarray(self.bounds[0], dtype=float), (n,)).copy()
+        hi = np.broadcast_to(np.asarray(self.bounds[1], dtype=float), (n,)).copy()
+        if ms:
+            lo[:ms] = np.maximum(lo[:ms], np.where(lower[:ms] <= -INF, -np.inf, lower[:ms]))
+            hi[:ms] = np.minimum(hi[:ms], np.where(upper[:ms] >= INF, np.inf, upper[:ms]))
+        has_upper, has_lower = upper[ms:] < INF, lower[ms:] > -INF
+        rows = np.vstack([A[has_upper], -A[has_lower]])
+        rhs = np.concatenate([upper[ms:][has_upper], -lower[ms:][has_lower]])
+        sign = 1.0 if self.margin else -1.0
+        extra = (-np.inf, 1.0) if self.margin else (0.0, np.inf)
+        options: dict[str, object] = {} if self.presolve else {"presolve": False}
+        if highs is not None:
+            options["primal_feasibility_tolerance"] = options["dual_feasibility_tolerance"] = highs
+        for method in self.methods:
+            res = scipy.optimize.linprog(
+                np.r_[np.zeros(n), -sign],
+                A_ub=np.hstack([rows, np.full((rows.shape[0], 1), sign)]),
+                b_ub=rhs,
+                bounds=np.vstack([np.column_stack([lo, hi]), extra]),
+                method=method,
+                options=options,
+            )
+            if res.status == 0:
+                break
+        else:
+            if self.strict:
+                raise RuntimeError(f"HiGHS failed on a feasibility LP: {res.message}")
+            return None
+        x = np.asarray(res.x[:-1])
+        value = violation(A, upper, lower, x) if self.recheck else res.fun
+        return x if value <= accept else None
+
+
+def violation(
+    A: np.ndarray,
+    upper: np.ndarray,
+    lower: np.ndarray,
+    x: np.ndarray,
+    lower_rows: Sequence[int] | None = None,
+) -> float:
+    """Largest violation of ``lower <= (x; A x) <= upper`` at ``x`` (leading simple bounds as in
+    DAQP), 0 if none; only the rows ``lower_rows`` (None: all) have a finite lower bound, which
+    spares the other rows' part of the check."""
+    values = A @ x
+    if upper.size > values.size:
+        values = np.concatenate((x[: upper.size - values.size], values))
+    # ndarray methods rather than np.max: this runs once per LDP, where numpy's wrapper counts.
+    short = (lower - values).max(initial=0.0) if lower_rows is None else 0.0
+    for i in lower_rows or ():
+        short = max(short, lower[i] - values[i])
+    return float(max(np.subtract(values, upper, out=values).max(initial=0.0), short))
+
+
+class ClosestPoint:
+    """Checked DAQP calls for the point of ``{lower <= A x <= upper}`` closest to a target, in
+    ``n`` dimensions (``min 1/2 |x - target|^2``, a least-distance problem).
+
+    ``n_daqp`` counts the DAQP calls and ``n_lp`` the LPs solved instead or after them.
+    """
+
+    def __init__(self, n: int, tol: CheckTolerances, lp: FallbackLP) -> None:
+        self.eye = np.eye(n)
+        self.tol = tol
+        self.lp = lp
+        self._settings = {
+            name: value
+            for name, value in (("primal_tol", tol.daqp), ("sing_tol", tol.daqp_sing))
+            if value is not None
+        }
+        self._lowers: dict[int, np.ndarray] = {}
+        self._senses: dict[int, np.ndarray] = {}
+        self.n_daqp = 0
+        self.n_lp = 0
+
+    def closest(
+        self,
+        target: np.ndarray,
+        A: np.ndarray,
+        upper: np.ndarray,
+        lower: np.ndarray | None = None,
+        *,
+        lower_rows: Sequence[int] | None = None,
+    ) -> np.ndarray | None:
+        """The point of ``{lower <= (x; A x) <= upper}`` closest to ``target``, None if empty.
+
+        ``lower=None`` means no lower bounds; ``lower_rows`` names the only rows with a finite
+        one (it shortens the check). DAQP's verdict "infeasible" stands; an optimal answer is
+        checked against every row (within ``tol.feasible``); the LP decides the rest.
+        """
+        self.n_daqp += 1
+        if lower is None:
+            lower, lower_rows = self.no_lower(upper.size), ()
+        x, _, flag, _ = daqp.solve(
+            self.eye, -target, A, upper, lower, self._sense(upper.size), **self._settings
+        )
+        if flag == DAQPExit.INFEASIBLE:
+            return None
+        if flag in SOLVED:
+            x = np.asarray(x)
+            if violation(A, upper, lower, x, lower_rows) <= self.tol.feasible:
+                return x
+        return self.lp_point(A, upper, lower)
+
+    def interior_point(
+        self,
+        A: np.ndarray,
+        b: np.ndarray,
+        radius: float,
+        target: np.ndarray,
+        decide: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray | None] | None = None,
+    ) -> np.ndarray | None:
+        """A point of ``{A x <= b - radius}`` (unit rows: the centres of balls of ``radius`` in
+        ``{A x <= b}``), the closest to ``target``, or None if it is empty.
+
+        DAQP's verdict "empty" on thin sets depends on the target: on the 3-mass example it
+        declared sets of inscribed radius 2e-8 empty from targets far away and not from near
+        ones, which lost regions. So where the unshrunk set is not empty, the shrunk one is
+        tested again from a point of it and, if still empty, ``decide(A, b, shrunk)`` has the
+        last word (default: the LP on the shrunk set).
+        """
+        shrunk = b - radius
+        x = self.closest(target, A, shrunk)
+        if x is not None:
+            return x
+        near = self.closest(target, A, b)
+        if near is None:
+            return None
+        x = self.closest(near, A, shrunk)
+        if x is not None:
+            return x
+        if decide is not None:
+            return decide(A, b, shrunk)
+        return self.lp_point(A, shrunk, self.no_lower(b.size))
+
+    def lp_point(
+        self,
+        A: np.ndarray,
+        upper: np.ndarray,
+        lower: np.ndarray,
+        *,
+        lp: FallbackLP | None = None,
+        accept: float | None = None,
+    ) -> np.ndarray | None:
+        """The point of :meth:`FallbackLP.point` (by default this checker's LP, accepted within
+        ``tol.feasible``), counted in ``n_lp``."""
+        self.n_lp += 1
+        accept = self.tol.feasible if accept is None else accept
+        return (lp or self.lp).point(A, upper, lower, accept, self.tol.highs)
+
+    def no_lower(self, m: int) -> np.ndarray:
+        """``m`` lower bounds of -INF (cached, never written)."""
+        lower = self._lowers.get(m)
+        if lower is None:
+            lower = self._lowers[m] = np.full(m, -INF)
+        return lower
+
+    def _sense(self, m: int) -> np.ndarray:
+        """DAQP's constraint types for ``m`` plain inequalities (cached, never written)."""
+        sense = self._senses.get(m)
+        if sense is None:
+            sense = self._senses[m] = np.zeros(m, dtype=np.int32)
+        return sense
+
+
+class QPSolution(NamedTuple):
+    """A QP's minimiser and its active set (constraints with a positive multiplier, sorted)."""
+
+    z: np.ndarray
+    active: tuple[int, ...]
+
+
+class CheckedQP:
+    """``min 1/2 z'Hz + f'z  s.t.  G z <= h`` for varying ``f`` and ``h`` by DAQP.
+
+    DAQP's "infeasible" stands; where DAQP fails otherwise (it can cycle on degenerate problems)
+    the reference solver, set up by ``reference()`` on first use (its sparse set-up costs more
+    than a small problem's whole solve, and DAQP rarely fails), solves the QP again (counted in
+    ``n_fallback``): its answer if it certifies an exact solution or infeasibility, else
+    RuntimeError. ``daqp_tol`` and ``sing_tol`` are DAQP's primal and singularity tolerances
+    (None: its defaults).
+    """
+
+    def __init__(
+        self,
+        H: np.ndarray,
+        G: np.ndarray,
+        reference: Callable[[], ReferenceQP],
+        *,
+        daqp_tol: float | None = None,
+        sing_tol: float | None = None,
+    ) -> None:
+        self.H, self.G = H, G
+        self.lower = np.full(G.shape[0], -INF)
+        self.sense = np.zeros(G.shape[0], dtype=np.int32)
+        self._reference = reference
+        self._solver: ReferenceQP | None = None
+        self._settings = {
+            name: value
+            for name, value in (("primal_tol", daqp_tol), ("sing_tol", sing_tol))
+            if value is not None
+        }
+        self.n_fallback = 0
+
+    def solve(self, f: np.ndarray, h: np.ndarray) -> QPSolution | None:
+        """The minimiser and active set for ``f`` and ``h``, None if the QP is infeasible."""
+        z, _, flag, info = daqp.solve(
+            self.H, f, self.G, h, self.lower, self.sense, **self._settings
+        )
+        if flag == DAQPExit.INFEASIBLE:
+            return None
+        if flag in SOLVED:
+            active = (np.asarray(info["lam"]) > 0).nonzero()[0].tolist()
+            return QPSolution(np.asarray(z, dtype=np.float64), tuple(active))
+        self.n_fallback += 1
+        if self._solver is None:
+            self._solver = self._reference()
+        sol = self._solver.solve(f, h)
+        if sol is None:
+            return None
+        if not sol.exact:
+            raise RuntimeError(
+                f"DAQP failed on a QP (exit flag {flag}) and the reference solver could not "
+                "certify an exact solution"
+            )
+        return QPSolution(sol.z, sol.active)
