@@ -10,7 +10,7 @@ Layout of ``metrics.json`` (``schema`` :data:`SCHEMA`, ``schema_version`` :data:
          "mse": {output: m^2 or rad^2},                    # Table 1
          "total_variation": {input: N or N m},             # Table 2
          "law_time_us": {"min", "mean", "p99", "max"},     # Table 3
-         "no_solution_steps", "negative_status": {code: steps},
+         "no_solution_steps", "inside_box_steps", "negative_status": {code: steps},
          "constraint_violations": {"steps", "state", "input", "by_state": {state: samples}},
          "max_position_error_m", "final_position_error_m", "max_load_angle_rad",
          "diverged", "wall_seconds"}}},
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from firmware_sim.experiments import CASES, Run
+from firmware_sim.experiments import CASES, Run, inside_box
 from firmware_sim.loop import Trajectory
 from firmware_sim.plots import write_figures
 from tiltgen.artifacts import atomic_open, save_npz
@@ -122,6 +122,7 @@ def run_entry(run: Run, config: Config) -> dict[str, Any]:
         "total_variation": finite_dict(m.total_variation),
         "law_time_us": law_time_us(run.law_seconds),
         "no_solution_steps": len(negative),
+        "inside_box_steps": int(inside_box(run.x_a, np.asarray(config.mpc.parameter_box)).sum()),
         "negative_status": {str(c): int(n) for c, n in zip(codes, counts, strict=True)},
         "constraint_violations": {
             "steps": violations.steps,
@@ -201,6 +202,7 @@ def markdown_table(corner: str, rows: dict[str, list[Any]], labels: Sequence[str
 
 SUMMARY_ROWS = {
     "steps without a solution (status < 0)": lambda e: e["no_solution_steps"],
+    "steps with x_a inside the partition box": lambda e: e["inside_box_steps"],
     "steps violating a bound": lambda e: e["constraint_violations"]["steps"],
     "steps with the state outside mpc.state_min/max": lambda e: e["constraint_violations"]["state"],
     "steps with the input outside u_min/u_max": lambda e: e["constraint_violations"]["input"],

@@ -203,8 +203,8 @@ def _fly_all(
 def _load_synth(directory: Path, design: Any = None) -> tuple[Any, MPQP]:
     """The partition and mp-QP of a ``synth`` output, refused (exit 2) unless every region
     passes its KKT certificate and the content is what synth wrote; with a ``design``, also
-    unless they were made from its configuration and mp-QP (to 1e-9: the mp-QP is reproducible
-    across machines to that, not to the last bit)."""
+    unless its mp-QP is the design's (to 1e-9: the mp-QP is reproducible across machines to
+    that, not to the last bit; the simulation settings may differ)."""
     from tiltgen.explicit.partition import load_partition
     from tiltgen.explicit.verify import require_sound
 
@@ -213,9 +213,7 @@ def _load_synth(directory: Path, design: Any = None) -> tuple[Any, MPQP]:
     if not mpqp_file.exists():
         raise MPQPError(f"{mpqp_file}: missing (tiltgen synth writes it beside partition.npz)")
     mpqp = load_mpqp(mpqp_file)
-    if design is not None:
-        if partition.meta.get("config_hash") != design.config.hash:
-            raise MPQPError(f"{directory}: partition was made for another configuration")
+    if design is not None:  # other disturbances or cases fly the same mp-QP
         ours = design.mpqp()
         for name, value in ours.arrays().items():
             theirs = getattr(mpqp, name)

@@ -27,7 +27,7 @@ Vec4 = tuple[float, float, float, float]
 Vec10 = tuple[float, float, float, float, float, float, float, float, float, float]
 Mat3 = tuple[Vec3, Vec3, Vec3]
 
-PRESETS = ("default", "heavy-load")
+PRESETS = ("default", "heavy-load", "strong-disturbances")
 """Built-in configurations shipped in ``tiltgen/design/configs/<name>.toml``."""
 
 
