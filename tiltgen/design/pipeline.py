@@ -3,16 +3,17 @@ error model -> terminal cost -> condensed mp-QP. Each field is the output of one
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from tiltgen.design.condense import CondensedMPC, condense
 from tiltgen.design.config import Config
 from tiltgen.design.equilibrium import Equilibrium, solve_equilibrium
 from tiltgen.design.error_model import ErrorModel, build_error_model
-from tiltgen.design.model import TiltrotorModel, build_model
+from tiltgen.design.model import NU, TiltrotorModel, build_model
 from tiltgen.design.reference import Reference, build_reference
 from tiltgen.design.terminal_cost import TerminalCost, terminal_cost
-from tiltgen.explicit.mpqp import MPQP
+from tiltgen.explicit.mpqp import MPQP, FirmwareSpec
 
 
 @dataclass(frozen=True)
@@ -28,14 +29,19 @@ class Design:
     condensed: CondensedMPC
 
     def mpqp(self) -> MPQP:
-        """The solver-neutral mp-QP, tagged with the configuration it came from."""
-        return self.condensed.mpqp(
-            {
-                "config": self.config.name,
-                "config_hash": self.config.hash,
-                "terminal_gain": self.terminal.K[: self.condensed.bounds.u_tilde_min.size].tolist(),
-            }
+        """The solver-neutral mp-QP, tagged with the configuration it came from, with the
+        firmware's spec: the first move u_tilde of eq. (17) clamped to the input-error bounds
+        of eq. (13), the terminal gain of eq. (10) as the fallback."""
+        bounds = self.condensed.bounds
+        spec = FirmwareSpec(
+            nu=NU,
+            u_lb=bounds.u_tilde_min,
+            u_ub=bounds.u_tilde_max,
+            fallback_gain=self.terminal.K,
+            tag=f"{self.config.name} {self.config.hash}",
         )
+        meta = {"config": self.config.name, "config_hash": self.config.hash}
+        return dataclasses.replace(self.condensed.mpqp(meta), firmware=spec)
 
 
 def design(config: Config) -> Design:

@@ -23,6 +23,7 @@ from tiltgen.errors import InputError
 
 __all__ = [
     "MPQP",
+    "FirmwareSpec",
     "MPQPError",
     "load_mpqp",
     "save_mpqp",
@@ -45,6 +46,84 @@ class MPQPError(InputError):
 
 
 @dataclass(frozen=True, eq=False)
+class FirmwareSpec:
+    """What the firmware needs beyond the QP, produced by the design: the controller's output is
+    the first ``nu`` entries of z; ``u_lb <= u <= u_ub`` are the bounds every output is clamped
+    to (the fallback's too); ``fallback_gain`` (nu x nth, optional) gives u = K x where the law
+    cannot be certified; ``tag`` names the configuration (name and hash) in the C."""
+
+    nu: int
+    u_lb: np.ndarray
+    u_ub: np.ndarray
+    fallback_gain: np.ndarray | None = None
+    tag: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "u_lb", _vector("firmware u_lb", self.u_lb))
+        object.__setattr__(self, "u_ub", _vector("firmware u_ub", self.u_ub))
+        if self.fallback_gain is not None:
+            gain = _vector("firmware fallback_gain", self.fallback_gain, ndim=2)
+            object.__setattr__(self, "fallback_gain", gain)
+
+    def check(self, nz: int, nth: int) -> None:
+        """Raise :class:`MPQPError` unless the spec fits an mp-QP of ``nz`` variables and ``nth``
+        parameters."""
+        if isinstance(self.nu, bool) or not isinstance(self.nu, int) or not 1 <= self.nu <= nz:
+            raise MPQPError(f"firmware nu must be an integer in 1..{nz}, got {self.nu!r}")
+        if self.u_lb.shape != (self.nu,) or self.u_ub.shape != (self.nu,):
+            raise MPQPError(f"firmware u_lb and u_ub must have {self.nu} entries")
+        if np.any(self.u_lb > self.u_ub):
+            raise MPQPError("firmware u_lb must not exceed u_ub")
+        gain = self.fallback_gain
+        if gain is not None and gain.shape != (self.nu, nth):
+            raise MPQPError(f"firmware fallback_gain must be {self.nu} x {nth}, got {gain.shape}")
+
+    def to_json(self) -> dict[str, Any]:
+        gain = None if self.fallback_gain is None else self.fallback_gain.tolist()
+        return {
+            "nu": self.nu,
+            "u_lb": self.u_lb.tolist(),
+            "u_ub": self.u_ub.tolist(),
+            "fallback_gain": gain,
+            "tag": self.tag,
+        }
+
+    @classmethod
+    def from_json(cls, value: Any) -> FirmwareSpec:
+        """The spec stored by :func:`save_mpqp`; MPQPError (one line) if it is malformed."""
+        if not isinstance(value, dict) or set(value) != {
+            "nu",
+            "u_lb",
+            "u_ub",
+            "fallback_gain",
+            "tag",
+        }:
+            raise MPQPError(
+                "meta firmware must be an object with nu, u_lb, u_ub, fallback_gain, tag"
+            )
+        if not isinstance(value["tag"], str):
+            raise MPQPError("meta firmware tag must be a string")
+        return cls(**value)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The numbers of the spec, for the mp-QP's content hash."""
+        gain = np.zeros((0,)) if self.fallback_gain is None else self.fallback_gain
+        return np.array([self.nu], dtype=np.float64), self.u_lb, self.u_ub, gain
+
+
+def _vector(name: str, value: Any, ndim: int = 1) -> np.ndarray:
+    """A read-only finite float64 array of ``ndim`` dimensions, or MPQPError."""
+    try:
+        out = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise MPQPError(f"{name} is not a numeric array: {exc}") from None
+    if out.ndim != ndim or not np.all(np.isfinite(out)):
+        raise MPQPError(f"{name} must be a finite array of {ndim} dimension(s)")
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
 class MPQP:
     """min_z 1/2 z'Hz + (F theta)'z  s.t.  G z <= w + S theta,  theta_lb <= theta <= theta_ub.
 
@@ -60,6 +139,7 @@ class MPQP:
     theta_lb: np.ndarray
     theta_ub: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
+    firmware: FirmwareSpec | None = None
 
     def __post_init__(self) -> None:
         for name in ARRAY_FIELDS:
@@ -73,6 +153,8 @@ class MPQP:
             object.__setattr__(self, name, value)
         object.__setattr__(self, "meta", dict(self.meta))
         self.validate()
+        if self.firmware is not None:
+            self.firmware.check(self.nz, self.nth)
         H = 0.5 * (self.H + self.H.T)
         H.setflags(write=False)
         object.__setattr__(self, "H", H)
@@ -144,8 +226,10 @@ class MPQP:
         return {name: getattr(self, name) for name in ARRAY_FIELDS}
 
     def content_hash(self) -> str:
-        """Hash of the arrays (not of ``meta``), to tie a partition to its input."""
-        return hash_arrays(*(getattr(self, name) for name in ARRAY_FIELDS))
+        """Hash of the arrays and the firmware spec (not of ``meta``), to tie a partition and
+        its firmware to their input."""
+        spec = self.firmware.arrays() if self.firmware is not None else ()
+        return hash_arrays(*(getattr(self, name) for name in ARRAY_FIELDS), *spec)
 
     def replace(self, **changes: Any) -> MPQP:
         """A copy with some fields changed (validated again)."""
@@ -168,6 +252,8 @@ def save_mpqp(mpqp: MPQP, path: str | Path) -> None:
     meta.setdefault("nth", mpqp.nth)
     meta.setdefault("nc", mpqp.nc)
     meta["mpqp_hash"] = mpqp.content_hash()
+    if mpqp.firmware is not None:
+        meta["firmware"] = mpqp.firmware.to_json()
     save_npz(path, mpqp.arrays(), meta)
 
 
@@ -175,6 +261,8 @@ def load_mpqp(path: str | Path) -> MPQP:
     """Read an mp-QP written by :func:`save_mpqp`; raise :class:`MPQPError` if it is unusable."""
     arrays, meta = load_npz(Path(path), ARRAY_FIELDS, "an mp-QP", MPQPError)
     try:
-        return MPQP(**arrays, meta=meta)
+        spec = meta.pop("firmware", None)
+        firmware = None if spec is None else FirmwareSpec.from_json(spec)
+        return MPQP(**arrays, meta=meta, firmware=firmware)
     except MPQPError as exc:
         raise MPQPError(f"{path}: {exc}") from None
