@@ -91,16 +91,9 @@ class FirmwareSpec:
     @classmethod
     def from_json(cls, value: Any) -> FirmwareSpec:
         """The spec stored by :func:`save_mpqp`; MPQPError (one line) if it is malformed."""
-        if not isinstance(value, dict) or set(value) != {
-            "nu",
-            "u_lb",
-            "u_ub",
-            "fallback_gain",
-            "tag",
-        }:
-            raise MPQPError(
-                "meta firmware must be an object with nu, u_lb, u_ub, fallback_gain, tag"
-            )
+        fields = ("nu", "u_lb", "u_ub", "fallback_gain", "tag")
+        if not isinstance(value, dict) or set(value) != set(fields):
+            raise MPQPError(f"meta firmware must be an object with {', '.join(fields)}")
         if not isinstance(value["tag"], str):
             raise MPQPError("meta firmware tag must be a string")
         return cls(**value)
