@@ -17,6 +17,7 @@ __all__ = [
     "CheckTolerances",
     "CoverageTolerances",
     "LDPTolerances",
+    "ReductionTolerances",
     "ReferenceTolerances",
     "Tolerances",
     "TreeTolerances",
@@ -92,6 +93,20 @@ class LDPTolerances:
 
 
 @dataclass(frozen=True)
+class ReductionTolerances:
+    """The rows dropped before the exploration (:mod:`tiltgen.explicit.solver.reduction`), in the
+    normalised mp-LDP (unit ``M`` rows, ``t`` in ``[-1, 1]^nf``)."""
+
+    # Rows [M_i | E_i] this close (relative to their largest entry) are one row: as close as the
+    # solver's ``zero``, below which a row's difference vanishes for the solver anyway.
+    duplicate: float = 1e-10
+    # A row whose largest value over the feasible (u, t) stays this far below its bound is dropped
+    # (far above the LP's tolerances, so that it is never active).
+    redundant: float = 1e-6
+    highs: float = 1e-10  # HiGHS's primal and dual feasibility tolerances in those LPs
+
+
+@dataclass(frozen=True)
 class ReferenceTolerances:
     """:class:`~tiltgen.explicit.qp.ReferenceQP`: Clarabel's interior point and its polish; the
     violations are relative to ``1 + |h|``."""
@@ -147,5 +162,6 @@ class Tolerances:
     coverage: CoverageTolerances = field(default_factory=CoverageTolerances)
     adjacency: AdjacencyTolerances = field(default_factory=AdjacencyTolerances)
     ldp: LDPTolerances = field(default_factory=LDPTolerances)
+    reduction: ReductionTolerances = field(default_factory=ReductionTolerances)
     reference: ReferenceTolerances = field(default_factory=ReferenceTolerances)
     tree: TreeTolerances = field(default_factory=TreeTolerances)

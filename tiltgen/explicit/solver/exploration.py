@@ -41,6 +41,7 @@ from tiltgen.explicit.solver.coverage import Coverage, Probe
 from tiltgen.explicit.solver.facets import Facets
 from tiltgen.explicit.solver.laws import region_laws
 from tiltgen.explicit.solver.ldp import LDPForm, to_ldp
+from tiltgen.explicit.solver.reduction import reduce_rows
 from tiltgen.explicit.solver.region_rows import DUAL, PRIMAL
 from tiltgen.explicit.solver.region_store import Region, RegionStore
 from tiltgen.explicit.solver.subproblems import Candidate, Status, Subproblems
@@ -62,6 +63,8 @@ class SolverSettings:
     # Exact adjacency in Partition.adjacency (see .adjacency); off leaves it empty. It takes a
     # small share of small problems' solves and a large one of the tiltrotor's.
     adjacency: bool = True
+    # Duplicate and strictly redundant rows dropped first (see .reduction).
+    reduce_rows: bool = True
 
 
 class _Queued(NamedTuple):
@@ -185,6 +188,9 @@ def solve(
         progress = sys.stderr.isatty()
     t_start = time.perf_counter()
     ldp = to_ldp(mpqp, settings.tolerances.ldp)
+    reduction = None
+    if settings.reduce_rows:
+        ldp, reduction = reduce_rows(ldp, settings.tolerances.reduction)
     if ldp.nf == 0:
         raise MPQPError("the parameter box has zero width in every direction")
     with tqdm(desc="regions", unit="reg", disable=not progress, leave=False) as bar:
@@ -218,6 +224,7 @@ def solve(
         "seconds_exploration": t_explore,
         "seconds_coverage": t_total - t_explore,
         "seconds_total": t_total,
+        "row_reduction": None if reduction is None else reduction._asdict(),
         "settings": asdict(settings),
         "daqp_version": getattr(daqp, "__version__", "unknown"),
     }
