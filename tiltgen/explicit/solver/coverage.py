@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from tiltgen.explicit.solver.containment import TunedContainment, covered_near
-from tiltgen.explicit.solver.cuts import InfeasibleCuts
+from tiltgen.explicit.solver.cuts import Cuts, InfeasibleCuts
 
 if TYPE_CHECKING:
     from tiltgen.explicit.solver.exploration import Explorer
@@ -54,6 +54,10 @@ class Coverage:
         self.containment = TunedContainment(explorer.store, 2.0 * tol.lowdim)
         self.cuts = InfeasibleCuts(explorer.ldp.nf, tol.coverage)
         self.n_cut_probes = 0  # infeasible witnesses made into cuts
+
+    def restore(self, n_cut_probes: int, cuts: Cuts) -> None:
+        """The cuts made so far, from a checkpoint."""
+        self.n_cut_probes, self.cuts.cuts = n_cut_probes, cuts
 
     def seed_point(self, t: np.ndarray) -> bool:
         """Queue the QP's active set at ``t``; whether that set is new (False if infeasible)."""

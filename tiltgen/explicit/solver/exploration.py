@@ -26,26 +26,43 @@ from __future__ import annotations
 import sys
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import NamedTuple
+from typing import TYPE_CHECKING
 
 import daqp
 import numpy as np
-from tqdm import tqdm
 
 from tiltgen.explicit.checked_daqp import INF, ClosestPoint, FallbackLP
 from tiltgen.explicit.mpqp import MPQP, MPQPError
 from tiltgen.explicit.partition import Partition
 from tiltgen.explicit.solver.adjacency import facet_adjacency
+from tiltgen.explicit.solver.checkpoint import (
+    CheckpointState,
+    CoverState,
+    load_checkpoint,
+    save_checkpoint,
+)
 from tiltgen.explicit.solver.coverage import Coverage, Probe
-from tiltgen.explicit.solver.facets import Facets
+from tiltgen.explicit.solver.evaluation import (
+    ChunkResult,
+    Evaluator,
+    Outcome,
+    Queued,
+    RegionFacets,
+    SerialEvaluator,
+)
 from tiltgen.explicit.solver.laws import region_laws
 from tiltgen.explicit.solver.ldp import LDPForm, to_ldp
 from tiltgen.explicit.solver.reduction import reduce_rows
 from tiltgen.explicit.solver.region_rows import DUAL, PRIMAL
 from tiltgen.explicit.solver.region_store import Region, RegionStore
-from tiltgen.explicit.solver.subproblems import Candidate, Status, Subproblems
+from tiltgen.explicit.solver.run_control import RunControl
+from tiltgen.explicit.solver.subproblems import Status, Subproblems
 from tiltgen.explicit.tolerances import Tolerances
+
+if TYPE_CHECKING:
+    from tiltgen.explicit.solver.distributed import Cluster
 
 # Where DAQP cannot find a start point, HiGHS decides; if it fails too, no claim is made.
 _START_LP = FallbackLP(strict=True)
@@ -67,29 +84,33 @@ class SolverSettings:
     reduce_rows: bool = True
 
 
-class _Queued(NamedTuple):
-    """An active set waiting to be tested, a parameter near its expected region, and whether a
-    LICQ violation expands it into its subsets."""
-
-    active: tuple[int, ...]
-    hint: np.ndarray
-    expand: bool
-
-
 class Explorer:
-    """The frontier of active sets still to be tested, the regions found and their witnesses."""
+    """The frontier of active sets still to be tested, the regions found and their witnesses.
 
-    def __init__(self, ldp: LDPForm, settings: SolverSettings, bar: tqdm) -> None:
+    The partition is owned here; an :class:`~.evaluation.Evaluator` tests the candidates, in
+    this process or on workers, in chunks of bounded size.
+    """
+
+    def __init__(
+        self, ldp: LDPForm, settings: SolverSettings, evaluator: Evaluator, control: RunControl
+    ) -> None:
         self.ldp = ldp
         self.settings = settings
         self.sub = Subproblems(ldp, settings.tolerances)
-        self.queue: deque[_Queued] = deque()
+        self.evaluator = evaluator
+        self.control = control
+        self.queue: deque[Queued] = deque()
+        self.pending: deque[tuple[list[Queued], object]] = deque()  # chunks handed out
         self.seen: set[int] = set()
         self.store = RegionStore(ldp.nf)
         self.probes: list[Probe] = []
         self.infeasible_probes: list[Probe] = []  # witnesses where the QP is infeasible
         self.status_counts = {s.value: 0 for s in Status}
-        self.bar = bar
+        self.n_ldp = self.n_lp = 0
+        # What a checkpoint must match (the mp-QP, the settings) and what it needs beyond the
+        # explorer (the coverage loop's state, once it began).
+        self.key: dict = {}
+        self.checkpoint_extra: Callable[[], CoverState | None] = lambda: None
 
     def push(self, active: tuple[int, ...], hint: np.ndarray, expand: bool = True) -> bool:
         """Queue ``active`` unless it was queued before; whether it is new.
@@ -106,53 +127,73 @@ class Explorer:
         if mask in self.seen:
             return False
         self.seen.add(mask)
-        self.queue.append(_Queued(active, hint, expand))
+        self.queue.append(Queued(active, hint, expand))
         return True
 
     def run(self) -> None:
         """Test queued active sets until the frontier is empty.
 
-        The queue is taken a whole frontier at a time and tested as one batch (see
-        :meth:`Subproblems.evaluate_batch`); what a set queues goes behind the frontier, so the
-        order of regions is the one of testing the sets one by one.
+        Chunks are taken from the head of the queue and their outcomes applied in the same
+        order; what a set queues goes to the tail, so the order of regions is the one of testing
+        the sets one by one, whatever the chunk sizes and however many chunks are in flight.
         """
-        while self.queue:
-            batch = list(self.queue)
-            self.queue.clear()
-            cands = self.sub.evaluate_batch([q.active for q in batch], [q.hint for q in batch])
-            regions = [c for c in cands if c.status is Status.REGION]
-            if len(self.store) + len(regions) > self.settings.max_regions:
-                raise MPQPError(f"more than {self.settings.max_regions} regions: stopped")
-            facets = iter(self.sub.facets_batch(regions))
-            for queued, cand in zip(batch, cands, strict=True):
-                self.status_counts[cand.status.value] += 1
-                if cand.status is Status.REGION:
-                    self._add_region(cand, next(facets))
-                else:
-                    self._push_around(queued, cand)
+        while self.queue or self.pending:
+            while self.queue and len(self.pending) < self.evaluator.depth:
+                size = self.evaluator.chunk_size(len(self.queue))
+                chunk = [self.queue.popleft() for _ in range(min(size, len(self.queue)))]
+                handle = self.evaluator.submit([q.active for q in chunk], [q.hint for q in chunk])
+                self.pending.append((chunk, handle))
+            chunk, handle = self.pending[0]
+            result = self.evaluator.result(handle)
+            self._apply(chunk, result)
+            self.pending.popleft()
+            self.control.after_chunk(len(self.store), self.frontier, self.save_checkpoint)
 
-    def _push_around(self, queued: _Queued, cand: Candidate) -> None:
+    @property
+    def frontier(self) -> int:
+        """Candidates queued or in flight."""
+        return len(self.queue) + sum(len(chunk) for chunk, _ in self.pending)
+
+    def save_checkpoint(self) -> None:
+        """Write the state to the control's checkpoint file (chunks in flight queued again)."""
+        save_checkpoint(self.control.checkpoint, self, self.checkpoint_extra())
+
+    def _apply(self, chunk: list[Queued], result: ChunkResult) -> None:
+        """Record the outcomes of a chunk: regions and the sets they and the others lead to."""
+        new = sum(o.status is Status.REGION for o in result.outcomes)
+        if len(self.store) + new > self.settings.max_regions:
+            raise MPQPError(f"more than {self.settings.max_regions} regions: stopped")
+        if self.control.too_many(len(self.store) + new):
+            limit = f"--max-regions {self.control.max_regions}"
+            self.control.stop(limit, len(self.store), self.save_checkpoint)
+        self.n_ldp += result.counts.ldp
+        self.n_lp += result.counts.lp
+        for queued, outcome in zip(chunk, result.outcomes, strict=True):
+            self.status_counts[outcome.status.value] += 1
+            if outcome.region is not None:
+                self._add_region(queued.active, outcome.region)
+            else:
+                self._push_around(queued, outcome)
+
+    def _push_around(self, queued: Queued, outcome: Outcome) -> None:
         """Queue the sets a candidate that is no region leads to: the subsets of a set violating
         LICQ (one level deep), the lexicographically right toggles of a rejected one."""
         active, hint = queued.active, queued.hint
-        if cand.status is Status.LICQ_BROKEN and queued.expand:
+        if outcome.status is Status.LICQ_BROKEN and queued.expand:
             for k in range(len(active)):
                 self.push(active[:k] + active[k + 1 :], hint, expand=False)
-        elif cand.status is Status.LEX_REJECTED:
-            for i in cand.weak_add:
+        elif outcome.status is Status.LEX_REJECTED:
+            for i in outcome.weak_add:
                 self.push(tuple(sorted((*active, i))), hint)
-            for j in cand.weak_drop:
+            for j in outcome.weak_drop:
                 self.push(tuple(x for x in active if x != j), hint)
 
-    def _add_region(self, cand: Candidate, facets: Facets) -> None:
-        """Record a region (``cand`` with its :class:`~.facets.Facets`) and queue the sets across
-        its facets."""
-        rows = facets.rows
-        active = cand.active
-        index = self.store.add(Region(active, cand.A[rows], cand.b[rows], facets.center))
+    def _add_region(self, active: tuple[int, ...], facets: RegionFacets) -> None:
+        """Record a region (``active`` with its facets) and queue the sets across its facets."""
+        index = self.store.add(Region(active, facets.A, facets.b, facets.center))
         # Beyond each facet the set differing by the facet's constraint; the witness is checked
         # against it later, and only where it is not inside that region is the QP solved there.
-        kinds, indices = cand.kinds[rows].tolist(), cand.index[rows].tolist()
+        kinds, indices = facets.kinds.tolist(), facets.index.tolist()
         for facet, (kind, i) in enumerate(zip(kinds, indices, strict=True)):
             if kind == PRIMAL:
                 neighbour = tuple(sorted((*active, i)))
@@ -163,29 +204,33 @@ class Explorer:
             witness = facets.witnesses[facet]
             self.probes.append(Probe(index, witness, neighbour, facet=facet, on=facets.on[facet]))
             self.push(neighbour, witness)
-        self.bar.update(1)
-        if index % 64 == 0:
-            self.bar.set_postfix(frontier=len(self.queue), tested=len(self.seen), refresh=False)
 
 
 def solve(
-    mpqp: MPQP, *, progress: bool | None = None, settings: SolverSettings | None = None
+    mpqp: MPQP,
+    *,
+    progress: bool | None = None,
+    settings: SolverSettings | None = None,
+    control: RunControl | None = None,
+    cluster: Cluster | None = None,
 ) -> Partition:
     """Explicit solution of ``mpqp`` over its parameter box: the exact critical regions.
 
     Returns a :class:`~tiltgen.explicit.partition.Partition` whose regions are full-dimensional, in
     minimal H-representation, cover the feasible parameters and do not overlap; lower-
     dimensional regions are dropped. The regions come in a deterministic order (breadth-first
-    from the active set at the box centre), with exact adjacency. ``progress=None`` shows a
-    progress bar only when stderr is a terminal. Raises
+    from the active set at the box centre), with exact adjacency; the same whatever ``cluster``
+    evaluates the candidates (None: this process; see :mod:`.distributed`). ``progress=None``
+    shows a progress bar only when stderr is a terminal; ``control`` (limits, checkpoints,
+    progress lines, resume; see :class:`.run_control.RunControl`) overrides it. Raises
     :class:`~tiltgen.explicit.mpqp.MPQPError` if the QP is infeasible for every parameter in the
-    box. ``meta["seconds_total"]`` covers the
-    whole solve: exploration, coverage checks, assembly and the adjacency
-    (``meta["seconds_adjacency"]``).
+    box, :class:`.run_control.SolveStopped` if a limit of ``control`` stopped it.
+    ``meta["seconds_total"]`` covers the whole solve: exploration, coverage checks, assembly and
+    the adjacency (``meta["seconds_adjacency"]``).
     """
     settings = settings or SolverSettings()
-    if progress is None:
-        progress = sys.stderr.isatty()
+    if control is None:
+        control = RunControl(progress=sys.stderr.isatty() if progress is None else progress)
     t_start = time.perf_counter()
     ldp = to_ldp(mpqp, settings.tolerances.ldp)
     reduction = None
@@ -193,14 +238,25 @@ def solve(
         ldp, reduction = reduce_rows(ldp, settings.tolerances.reduction)
     if ldp.nf == 0:
         raise MPQPError("the parameter box has zero width in every direction")
-    with tqdm(desc="regions", unit="reg", disable=not progress, leave=False) as bar:
-        ex = Explorer(ldp, settings, bar)
-        start, active = _start_point(ldp, ex.sub, settings.tolerances)
-        if active is not None:
-            ex.push(active, start)
-        ex.run()
+    evaluator = (cluster or _IN_PROCESS).evaluator(ldp, settings.tolerances)
+    try:
+        ex = Explorer(ldp, settings, evaluator, control)
+        ex.key = {"mpqp_hash": mpqp.content_hash(), "settings": asdict(settings)}
+        state = load_checkpoint(control.checkpoint, ex) if control.resume else None
+        control.begin(len(ex.store))
+        if state is None:
+            start, active = _start_point(ldp, ex.sub, settings.tolerances)
+            if active is not None:
+                ex.push(active, start)
+        cover = _CoverLoop(ex, state)
+        if cover.resumed is None:
+            ex.run()
         t_explore = time.perf_counter() - t_start
-        rounds, open_probes, open_samples = _cover(ex, np.random.default_rng(settings.seed))
+        rounds, open_probes, open_samples = cover.run()
+        control.end(len(ex.store), 0)
+    finally:
+        control.close()
+        evaluator.close()
     if not len(ex.store):
         raise MPQPError(
             "the feasible parameter set has no interior in the box (no full-dimensional region)"
@@ -215,8 +271,8 @@ def solve(
         "n_regions": len(ex.store),
         "candidates_tested": len(ex.seen),
         "candidate_status": ex.status_counts,
-        "ldp_solves": ex.sub.n_ldp,
-        "ldp_fallbacks": ex.sub.n_fallback,
+        "ldp_solves": ex.n_ldp,
+        "ldp_fallbacks": ex.n_lp,
         "qp_fallbacks": ex.sub.n_qp_fallback,
         "repair_rounds": rounds,
         "unresolved_witnesses": open_probes,
@@ -224,6 +280,7 @@ def solve(
         "seconds_exploration": t_explore,
         "seconds_coverage": t_total - t_explore,
         "seconds_total": t_total,
+        "resumed": state is not None,
         "row_reduction": None if reduction is None else reduction._asdict(),
         "settings": asdict(settings),
         "daqp_version": getattr(daqp, "__version__", "unknown"),
@@ -232,27 +289,66 @@ def solve(
     return _assemble(ex, ldp, mpqp, meta)
 
 
-def _cover(ex: Explorer, rng: np.random.Generator) -> tuple[int, int, int]:
-    """Explore until the witnesses and ``coverage_samples`` seeded random parameters are covered
-    or the repair rounds are used up; the repair rounds taken and the witnesses and samples left
-    uncovered."""
-    settings, coverage = ex.settings, Coverage(ex)
-    open_samples = rng.uniform(-1.0, 1.0, size=(settings.coverage_samples, ex.ldp.nf))
-    rounds = 0
-    while True:
-        # Witnesses and samples outside every region seed the QP's active set there; when that
-        # finds nothing new, repair rounds search around them more widely. Regions are only ever
-        # added, so a covered sample stays covered.
-        open_probes, new = coverage.resolve_probes()
-        open_samples = coverage.uncovered(open_samples)
-        for t in open_samples:
-            new |= coverage.seed_point(t)
-        if not new and (open_probes or open_samples.size) and rounds < settings.repair_rounds:
-            rounds += 1
-            new = coverage.repair(open_probes, open_samples, rng)
-        if not new:
-            return rounds, len(open_probes), int(open_samples.shape[0])
-        ex.run()
+class _InProcess:
+    """The default :class:`.distributed.Cluster`: candidates evaluated in this process."""
+
+    def evaluator(self, ldp: LDPForm, tol: Tolerances) -> Evaluator:
+        return SerialEvaluator(ldp, tol)
+
+
+_IN_PROCESS = _InProcess()
+
+
+class _CoverLoop:
+    """Exploration until the witnesses and ``coverage_samples`` seeded random parameters are
+    covered or the repair rounds are used up, resumable from a checkpoint: its state (rounds,
+    samples still open, the generator, the cuts) goes into every checkpoint written meanwhile.
+    """
+
+    def __init__(self, ex: Explorer, state: CheckpointState | None) -> None:
+        self.ex, self.coverage = ex, Coverage(ex)
+        self.rng = np.random.default_rng(ex.settings.seed)
+        self.resumed = None if state is None or state.cover is None else state
+        if self.resumed is None:
+            self.rounds, self.open_samples = 0, None
+        else:
+            cover = self.resumed.cover
+            self.rounds, self.open_samples = cover.rounds, cover.open_samples
+            self.rng.bit_generator.state = cover.rng
+            self.coverage.restore(cover.n_cut_probes, cover.cuts)
+
+    def state(self) -> CoverState | None:
+        """What a checkpoint needs of the loop; None before the loop began."""
+        if self.open_samples is None:
+            return None
+        c = self.coverage
+        rng = self.rng.bit_generator.state
+        return CoverState(self.rounds, self.open_samples, rng, c.n_cut_probes, c.cuts.cuts)
+
+    def run(self) -> tuple[int, int, int]:
+        """The repair rounds taken and the witnesses and samples left uncovered."""
+        ex, settings, coverage = self.ex, self.ex.settings, self.coverage
+        ex.checkpoint_extra = self.state
+        if self.resumed is not None:
+            ex.run()
+        else:
+            shape = (settings.coverage_samples, ex.ldp.nf)
+            self.open_samples = self.rng.uniform(-1.0, 1.0, size=shape)
+        while True:
+            # Witnesses and samples outside every region seed the QP's active set there; when
+            # that finds nothing new, repair rounds search around them more widely. Regions are
+            # only ever added, so a covered sample stays covered.
+            open_probes, new = coverage.resolve_probes()
+            self.open_samples = coverage.uncovered(self.open_samples)
+            for t in self.open_samples:
+                new |= coverage.seed_point(t)
+            if not new and (open_probes or self.open_samples.size):
+                if self.rounds < settings.repair_rounds:
+                    self.rounds += 1
+                    new = coverage.repair(open_probes, self.open_samples, self.rng)
+            if not new:
+                return self.rounds, len(open_probes), int(self.open_samples.shape[0])
+            ex.run()
 
 
 def _start_point(

@@ -1,0 +1,136 @@
+"""Candidate active sets evaluated in bounded chunks: what one chunk gives back to the owner of
+the partition, computed in this process (:class:`SerialEvaluator`) or on workers
+(:mod:`.distributed`).
+
+A candidate's outcome depends on its active set and hint alone (the stacked computations give
+the candidates of testing them one by one, whatever the chunk), so the owner may cut the frontier
+into chunks of any size and hand them to any number of workers: the partition is the one of
+testing the sets one by one in queue order. An outcome keeps only what the owner needs (a
+region's facet rows, not the stacks it was computed from), so the memory of a chunk in flight is
+bounded by the chunk.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple, Protocol
+
+import numpy as np
+
+from tiltgen.explicit.solver.ldp import LDPForm
+from tiltgen.explicit.solver.subproblems import Status, Subproblems
+from tiltgen.explicit.tolerances import Tolerances
+
+
+class Queued(NamedTuple):
+    """An active set waiting to be tested, a parameter near its expected region, and whether a
+    LICQ violation expands it into its subsets."""
+
+    active: tuple[int, ...]
+    hint: np.ndarray
+    expand: bool
+
+
+class RegionFacets(NamedTuple):
+    """A region's facets: rows ``A t <= b`` (unit), their ``kinds`` and ``index`` (LDP row, or
+    parameter/box row number), per facet the witness beyond it (NaN for box facets) and the
+    point on it that witness was taken from, and a central interior point."""
+
+    A: np.ndarray
+    b: np.ndarray
+    kinds: np.ndarray
+    index: np.ndarray
+    witnesses: np.ndarray
+    on: np.ndarray
+    center: np.ndarray
+
+
+class Outcome(NamedTuple):
+    """The verdict on one candidate; ``weak_add`` and ``weak_drop`` for LEX_REJECTED (see
+    :class:`.subproblems.Candidate`), ``region`` for REGION."""
+
+    status: Status
+    weak_add: tuple[int, ...] = ()
+    weak_drop: tuple[int, ...] = ()
+    region: RegionFacets | None = None
+
+
+class Counts(NamedTuple):
+    """Work done for a chunk: feasibility and facet LDPs, and those decided by an LP instead."""
+
+    ldp: int
+    lp: int
+
+
+class ChunkResult(NamedTuple):
+    """The outcomes of a chunk, in the order of its candidates, and the work they took."""
+
+    outcomes: list[Outcome]
+    counts: Counts
+
+
+def evaluate_chunk(
+    sub: Subproblems, actives: Sequence[tuple[int, ...]], hints: Sequence[np.ndarray]
+) -> ChunkResult:
+    """Test the candidates ``actives`` (hints ``hints``) and find the facets of the regions."""
+    ldp0, lp0 = sub.n_ldp, sub.n_fallback
+    cands = sub.evaluate_batch(actives, hints)
+    regions = [c for c in cands if c.status is Status.REGION]
+    facets = iter(sub.facets_batch(regions))
+    outcomes = []
+    for cand in cands:
+        if cand.status is Status.REGION:
+            f = next(facets)
+            rows = f.rows
+            region = RegionFacets(
+                cand.A[rows], cand.b[rows], cand.kinds[rows], cand.index[rows],
+                f.witnesses, f.on, f.center,
+            )  # fmt: skip
+            outcomes.append(Outcome(cand.status, region=region))
+        else:
+            outcomes.append(Outcome(cand.status, cand.weak_add, cand.weak_drop))
+    return ChunkResult(outcomes, Counts(sub.n_ldp - ldp0, sub.n_fallback - lp0))
+
+
+class Evaluator(Protocol):
+    """Evaluates chunks of candidates, up to ``depth`` of them in flight at once."""
+
+    depth: int
+
+    def chunk_size(self, queued: int) -> int:
+        """The number of candidates of the next chunk, with ``queued`` waiting."""
+        ...
+
+    def submit(self, actives: list[tuple[int, ...]], hints: list[np.ndarray]) -> object:
+        """Start evaluating a chunk; a handle for :meth:`result`."""
+        ...
+
+    def result(self, handle: object) -> ChunkResult:
+        """The result of a submitted chunk (waits for it)."""
+        ...
+
+    def close(self) -> None:
+        """Release what the evaluator holds (workers' copies of the problem)."""
+        ...
+
+
+class SerialEvaluator:
+    """:class:`Evaluator` in this process: one chunk at a time, of the stacked batch size."""
+
+    depth = 1
+
+    def __init__(self, ldp: LDPForm, tol: Tolerances) -> None:
+        self.sub = Subproblems(ldp, tol)
+
+    def chunk_size(self, queued: int) -> int:
+        return self.sub.batch
+
+    def submit(self, actives: list[tuple[int, ...]], hints: list[np.ndarray]) -> object:
+        return actives, hints
+
+    def result(self, handle: object) -> ChunkResult:
+        actives, hints = handle  # type: ignore[misc]
+        return evaluate_chunk(self.sub, actives, hints)
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,133 @@
+"""Long solves a user can manage: limits that stop the exploration with a checkpoint, periodic
+checkpoints, and a progress line (regions, frontier, rate, memory) on stderr, as a bar on a
+terminal and as a log line every few seconds elsewhere (CI, a cluster's job log).
+
+The owner of the partition calls :meth:`RunControl.after_chunk` between two chunks of candidates:
+the state is then consistent (every chunk handed out but not yet taken back is queued again in a
+checkpoint, see :mod:`.checkpoint`).
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+from tqdm import tqdm
+
+__all__ = ["RunControl", "SolveStopped"]
+
+
+class SolveStopped(Exception):
+    """The solve was stopped by a limit; the checkpoint (if one was asked for) holds its state."""
+
+    def __init__(self, reason: str, regions: int, checkpoint: Path | None) -> None:
+        where = f"; checkpoint {checkpoint} (resume with --resume)" if checkpoint else ""
+        super().__init__(f"stopped: {reason} after {regions} regions{where}")
+        self.reason, self.regions, self.checkpoint = reason, regions, checkpoint
+
+
+def peak_memory_bytes() -> int:
+    """The peak resident memory of this process (Linux reports kB, macOS bytes)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak if sys.platform == "darwin" else peak * 1024)
+
+
+@dataclass
+class RunControl:
+    """Limits, checkpoints and progress of one solve.
+
+    ``max_regions`` and ``time_limit`` (seconds) stop the exploration between chunks with
+    :class:`SolveStopped`, after writing the checkpoint. A checkpoint goes to ``checkpoint``
+    (None: none) every ``checkpoint_regions`` new regions or ``checkpoint_seconds``, whichever
+    comes first. With ``progress``, a bar if ``stream`` (default stderr) is a terminal, else a
+    line every ``progress_seconds`` and one at the end. ``resume`` starts from the checkpoint.
+    """
+
+    max_regions: int | None = None
+    time_limit: float | None = None
+    checkpoint: Path | None = None
+    checkpoint_regions: int = 5000
+    checkpoint_seconds: float = 300.0
+    progress: bool = True
+    progress_seconds: float = 5.0
+    stream: TextIO | None = None
+    resume: bool = False
+    started: float = field(default_factory=time.perf_counter)
+    _bar: tqdm | None = field(default=None, repr=False)
+    _last_line: float = field(default=-float("inf"), repr=False)
+    _last_checkpoint: tuple[int, float] = field(default=(0, 0.0), repr=False)
+
+    @property
+    def out(self) -> TextIO:
+        return self.stream or sys.stderr
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.started
+
+    def begin(self, regions: int) -> None:
+        """Start the progress display (``regions`` already found, on a resume)."""
+        self._last_checkpoint = (regions, self.elapsed())
+        if self.progress and self.out.isatty():
+            self._bar = tqdm(desc="regions", unit="reg", initial=regions, leave=False,
+                             file=self.out)  # fmt: skip
+
+    def too_many(self, regions: int) -> bool:
+        """Whether ``regions`` would exceed ``max_regions``."""
+        return self.max_regions is not None and regions > self.max_regions
+
+    def after_chunk(self, regions: int, frontier: int, save: Callable[[], None]) -> None:
+        """Between two chunks: the progress, a checkpoint when due (``save`` writes it), and
+        the time limit (raises :class:`SolveStopped` after saving)."""
+        now = self.elapsed()
+        self._show(regions, frontier, now)
+        if self.time_limit is not None and now > self.time_limit:
+            self.stop(f"time limit {self.time_limit:g} s", regions, save)
+        done, when = self._last_checkpoint
+        due = regions - done >= self.checkpoint_regions or now - when >= self.checkpoint_seconds
+        if self.checkpoint is not None and due:
+            save()
+            self._last_checkpoint = (regions, now)
+
+    def stop(self, reason: str, regions: int, save: Callable[[], None]) -> None:
+        """Write the checkpoint (if asked for) and raise :class:`SolveStopped`."""
+        if self.checkpoint is not None:
+            save()
+        self.close()
+        raise SolveStopped(reason, regions, self.checkpoint)
+
+    def end(self, regions: int, frontier: int) -> None:
+        """The last progress line."""
+        self._last_line = -float("inf")
+        self._show(regions, frontier, self.elapsed())
+        self.close()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def _show(self, regions: int, frontier: int, now: float) -> None:
+        if not self.progress:
+            return
+        if self._bar is not None:
+            self._bar.update(regions - self._bar.n)
+            self._bar.set_postfix(frontier=frontier, refresh=False)
+        elif now - self._last_line >= self.progress_seconds:
+            self._last_line = now
+            self.out.write(progress_line(regions, frontier, now) + "\n")
+            self.out.flush()
+
+
+def progress_line(regions: int, frontier: int, seconds: float) -> str:
+    """``synth: R regions, frontier F, X regions/s, M MB peak, S s``."""
+    rate = regions / seconds if seconds > 0 else 0.0
+    mb = peak_memory_bytes() / 1e6
+    return (
+        f"synth: {regions} regions, frontier {frontier}, {rate:.0f} regions/s, "
+        f"{mb:.0f} MB peak, {seconds:.0f} s"
+    )
