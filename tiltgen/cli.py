@@ -226,13 +226,15 @@ def _load_synth(directory: Path, design: Any = None) -> tuple[Any, MPQP]:
     return partition, mpqp
 
 
-def _synthesise(problem: MPQP) -> Any:
-    """:func:`~tiltgen.explicit.solver.solve`, then every region's KKT certificate: a solution
-    that fails its own check is refused (exit 2) instead of written."""
+def _synthesise(problem: MPQP, control: Any = None, cluster: Any = None) -> Any:
+    """:func:`~tiltgen.explicit.solver.solve` (with ``control``, see
+    :class:`~tiltgen.explicit.solver.run_control.RunControl`, on ``cluster``, None: in this
+    process), then every region's KKT certificate: a solution that fails its own check is
+    refused (exit 2) instead of written."""
     from tiltgen.explicit.solver import solve
     from tiltgen.explicit.verify import check_regions
 
-    partition = solve(problem)
+    partition = solve(problem, control=control, cluster=cluster)
     check = check_regions(partition, problem)
     if not check.passed:
         eig = np.linalg.eigvalsh(problem.H)
@@ -393,22 +395,80 @@ def mpqp_cmd(config_path: Path | None, preset: str, out: Path) -> None:
 )
 @config_options
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
-def synth(mpqp_path: Path | None, config_path: Path | None, preset: str, out: Path) -> None:
+@click.option(
+    "--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+    help="Worker processes on this machine (a Dask LocalCluster); 1: in this process.",
+)  # fmt: skip
+@click.option("--scheduler", help="Address of a running Dask scheduler to evaluate on instead.")
+@click.option(
+    "--max-regions", type=click.IntRange(min=1),
+    help="Stop (exit 3, checkpoint kept) before the partition would exceed this many regions.",
+)  # fmt: skip
+@click.option(
+    "--time-limit", type=float, callback=_positive_finite,
+    help="Stop (exit 3, checkpoint kept) after this many seconds of solving.",
+)  # fmt: skip
+@click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.npz.")
+def synth(
+    mpqp_path: Path | None,
+    config_path: Path | None,
+    preset: str,
+    out: Path,
+    jobs: int,
+    scheduler: str | None,
+    max_regions: int | None,
+    time_limit: float | None,
+    resume: bool,
+) -> None:
     """Solve an mp-QP exactly into critical regions: writes OUT/partition.npz and OUT/mpqp.npz
-    (together or not at all), after every region has passed its KKT certificate."""
+    (together or not at all), after every region has passed its KKT certificate.
+
+    The state goes to OUT/checkpoint.npz every 5000 regions or 5 minutes (removed once the
+    partition is written); progress goes to stderr, as a log line every 5 s off a terminal. A
+    run stopped by --max-regions or --time-limit exits with 3 and leaves only the checkpoint;
+    --resume continues it to the partition an uninterrupted run gives (also with other
+    --jobs)."""
     from tiltgen.artifacts import atomic_directory
     from tiltgen.explicit.partition import PARTITION_FILE, save_partition
+    from tiltgen.explicit.solver.checkpoint import CHECKPOINT_FILE
+    from tiltgen.explicit.solver.run_control import RunControl, SolveStopped
 
     check_writable(out, directory=True)
     if mpqp_path is not None:
         problem = load_mpqp(mpqp_path)
     else:
         problem = _design_mpqp(load_config(config_path, preset))
-    partition = _synthesise(problem)
-    with atomic_directory(out, owned=lambda name: name in (MPQP_FILE, PARTITION_FILE)) as stage:
+    out.mkdir(parents=True, exist_ok=True)
+    control = RunControl(
+        max_regions=max_regions,
+        time_limit=time_limit,
+        checkpoint=out / CHECKPOINT_FILE,
+        resume=resume,
+    )
+    try:
+        with _cluster(jobs, scheduler) as cluster:
+            partition = _synthesise(problem, control, cluster)
+    except SolveStopped as exc:
+        for name in (MPQP_FILE, PARTITION_FILE):  # an earlier run's, not this one's
+            (out / name).unlink(missing_ok=True)
+        _fail(str(exc), 3)
+    owned = (MPQP_FILE, PARTITION_FILE, CHECKPOINT_FILE)
+    with atomic_directory(out, owned=lambda name: name in owned) as stage:
         save_mpqp(problem, stage / MPQP_FILE)
         save_partition(partition, stage)
     click.echo(str(out / PARTITION_FILE))
+
+
+def _cluster(jobs: int, scheduler: str | None) -> Any:
+    """The Dask cluster of ``--scheduler`` or ``--jobs`` (imported only then), else a context
+    of None (this process)."""
+    import contextlib
+
+    if scheduler is None and jobs == 1:
+        return contextlib.nullcontext(None)
+    from tiltgen.explicit.solver.distributed import DaskCluster
+
+    return DaskCluster(address=scheduler, jobs=jobs)
 
 
 @main.command("verify")

@@ -31,6 +31,7 @@ if TYPE_CHECKING:
     from tiltgen.explicit.solver.exploration import Explorer
 
 FORMAT = "tiltgen-checkpoint/1"
+CHECKPOINT_FILE = "checkpoint.npz"  # its name in a synth output
 _CUTS = tuple(f"cuts_{name}" for name in Cuts._fields)
 
 

@@ -1,0 +1,147 @@
+"""Large solves: the frontier in bounded chunks, the same partition on Dask workers, stops by a
+limit with a checkpoint and resumes from it, and the progress line off a terminal."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from tiltgen.cli import main
+from tiltgen.explicit import examples
+from tiltgen.explicit.mpqp import save_mpqp
+from tiltgen.explicit.solver import solve
+from tiltgen.explicit.solver.evaluation import SerialEvaluator
+from tiltgen.explicit.solver.ldp import LDPForm
+from tiltgen.explicit.solver.run_control import RunControl, SolveStopped
+from tiltgen.explicit.tolerances import Tolerances
+
+
+def _problem():
+    return examples.random_system(4, 2, 3, seed=2, unstable=True)
+
+
+@pytest.fixture(scope="module")
+def serial():
+    return solve(_problem(), progress=False)
+
+
+class _Recording:
+    """A cluster whose evaluator hands out chunks of at most ``size`` candidates, ``depth`` at
+    a time, and records the largest chunk and the most candidates in flight."""
+
+    def __init__(self, size: int, depth: int) -> None:
+        self.size, self.depth = size, depth
+        self.largest = self.most_in_flight = 0
+
+    def evaluator(self, ldp: LDPForm, tol: Tolerances):
+        rec, inner = self, SerialEvaluator(ldp, tol)
+        in_flight = []
+
+        class Evaluator:
+            depth = rec.depth
+
+            def chunk_size(self, queued: int) -> int:
+                return rec.size
+
+            def submit(self, actives, hints):
+                rec.largest = max(rec.largest, len(actives))
+                in_flight.append(len(actives))
+                rec.most_in_flight = max(rec.most_in_flight, sum(in_flight))
+                return inner.submit(actives, hints)
+
+            def result(self, handle):
+                in_flight.pop(0)
+                return inner.result(handle)
+
+            def close(self) -> None:
+                pass
+
+        return Evaluator()
+
+
+@pytest.mark.parametrize(("size", "depth"), [(1, 1), (7, 3)])
+def test_frontier_in_bounded_chunks_gives_the_same_partition(serial, size, depth):
+    """However the frontier is cut and however many chunks are in flight, the partition is the
+    one of the default chunks, bit for bit; no chunk exceeds its size and no more than
+    ``size * depth`` candidates are out at once (the bound on the memory of a step)."""
+    rec = _Recording(size, depth)
+    part = solve(_problem(), progress=False, cluster=rec)
+    assert part.content_hash() == serial.content_hash()
+    assert rec.largest == size
+    assert 1 < rec.most_in_flight <= size * depth or size * depth == 1
+
+
+def test_dask_local_cluster_gives_the_serial_partition(serial):
+    """Two worker processes on a LocalCluster: the same regions in the same order."""
+    from tiltgen.explicit.solver.distributed import DaskCluster
+
+    with DaskCluster(jobs=2) as cluster:
+        assert cluster.threads == 2
+        part = solve(_problem(), progress=False, cluster=cluster)
+    assert part.content_hash() == serial.content_hash()
+    assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]
+
+
+def test_stop_and_resume_gives_the_uninterrupted_partition(serial, tmp_path):
+    """Stopped by the region limit, then by a time limit after every chunk (through the
+    coverage loop's exploration too), and resumed each time: the uninterrupted partition."""
+    checkpoint = tmp_path / "checkpoint.npz"
+    with pytest.raises(SolveStopped, match="--max-regions 50"):
+        solve(_problem(), control=RunControl(max_regions=50, checkpoint=checkpoint,
+                                             progress=False))  # fmt: skip
+    assert checkpoint.exists()
+    stops = 0
+    while True:
+        control = RunControl(time_limit=1e-9, checkpoint=checkpoint, resume=True, progress=False)
+        try:
+            part = solve(_problem(), control=control)
+            break
+        except SolveStopped:
+            stops += 1
+    assert stops > 5
+    assert part.content_hash() == serial.content_hash()
+    assert part.meta["resumed"]
+
+
+def test_resume_refuses_another_problem(tmp_path):
+    checkpoint = tmp_path / "checkpoint.npz"
+    with pytest.raises(SolveStopped):
+        solve(_problem(), control=RunControl(max_regions=20, checkpoint=checkpoint,
+                                             progress=False))  # fmt: skip
+    other = examples.random_system(4, 2, 3, seed=3, unstable=True)
+    with pytest.raises(Exception, match="another mp-QP or settings"):
+        solve(other, control=RunControl(checkpoint=checkpoint, resume=True, progress=False))
+
+
+def test_progress_lines_off_a_terminal():
+    """Off a terminal, one line per interval (here every chunk) and a last one at the end."""
+    stream = io.StringIO()
+    part = solve(_problem(), control=RunControl(progress_seconds=0.0, stream=stream))
+    lines = stream.getvalue().splitlines()
+    assert len(lines) > 3
+    assert all(line.startswith("synth: ") and "MB peak" in line for line in lines)
+    assert lines[-1].startswith(f"synth: {part.n_regions} regions, frontier 0,")
+
+
+def test_synth_stopped_by_a_limit_leaves_only_the_checkpoint(tmp_path):
+    """Exit 3, no partition (an earlier run's is removed, not left beside the checkpoint), the
+    progress line on stderr (not a terminal); --resume writes the uninterrupted partition."""
+    path, out = tmp_path / "p.npz", tmp_path / "out"
+    save_mpqp(_problem(), path)
+    runner = CliRunner()
+    assert runner.invoke(main, ["synth", "--mpqp", str(path), "--out", str(out)]).exit_code == 0
+    first = np.load(out / "partition.npz")["b"]
+    stopped = runner.invoke(
+        main, ["synth", "--mpqp", str(path), "--out", str(out), "--max-regions", "40"]
+    )
+    assert stopped.exit_code == 3, stopped.output
+    assert "stopped: --max-regions 40" in stopped.stderr
+    assert "synth: " in stopped.stderr and "frontier" in stopped.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.npz"]
+    resumed = runner.invoke(main, ["synth", "--mpqp", str(path), "--out", str(out), "--resume"])
+    assert resumed.exit_code == 0, resumed.output
+    assert sorted(p.name for p in out.iterdir()) == ["mpqp.npz", "partition.npz"]
+    assert np.array_equal(np.load(out / "partition.npz")["b"], first)
