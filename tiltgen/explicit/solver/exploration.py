@@ -107,6 +107,7 @@ class Explorer:
         self.infeasible_probes: list[Probe] = []  # witnesses where the QP is infeasible
         self.status_counts = {s.value: 0 for s in Status}
         self.n_ldp = self.n_lp = 0
+        self.seconds_owner = 0.0  # applying outcomes, between chunks
         # What a checkpoint must match (the mp-QP, the settings) and what it needs beyond the
         # explorer (the coverage loop's state, once it began).
         self.key: dict = {}
@@ -145,9 +146,12 @@ class Explorer:
                 self.pending.append((chunk, handle))
             chunk, handle = self.pending[0]
             result = self.evaluator.result(handle)
+            t0 = time.perf_counter()
             self._apply(chunk, result)
             self.pending.popleft()
             self.control.after_chunk(len(self.store), self.frontier, self.save_checkpoint)
+            # The owner's own work per chunk: what bounds the speed-up of many workers.
+            self.seconds_owner += time.perf_counter() - t0
 
     @property
     def frontier(self) -> int:
@@ -280,6 +284,7 @@ def solve(
         "seconds_exploration": t_explore,
         "seconds_coverage": t_total - t_explore,
         "seconds_total": t_total,
+        "seconds_owner_bookkeeping": ex.seconds_owner,
         "resumed": state is not None,
         "row_reduction": None if reduction is None else reduction._asdict(),
         "settings": asdict(settings),

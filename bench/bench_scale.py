@@ -1,0 +1,169 @@
+"""Large, unreduced mp-QPs of the tiltrotor's shape, serial against two Dask workers and against
+PPOPT, side by side in one run; then the tiltrotor with control horizon M = 2 on two workers.
+
+The unreduced problems are the condensed QP of eq. (8)-(16) of the default configuration with
+every input and state row kept (24 states, 4 inputs, horizon 5, M = 1 and M = 2; rows on x_a
+alone and rows redundant over the box included), hard constraints. Each solve runs in its own
+process, so that its peak memory is its own: serially, then on a LocalCluster of two workers
+started before the clock (the partitions must be identical). Every partition is verified on
+10^4 samples (:func:`tiltgen.explicit.verify.verify`: holes, wrong laws). PPOPT runs its
+combinatorial_graph algorithm (its fastest on the solver bench) with a time limit of ten times
+our serial time (at least 60 s): a timeout proves the ratio. Memory: the peak resident set of the
+owner process, and of each worker.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from tiltgen.explicit.mpqp import MPQP, load_mpqp, save_mpqp
+from tiltgen.explicit.partition import load_partition, save_partition
+from tiltgen.explicit.verify import verify
+
+PPOPT_ALGORITHM = "combinatorial_graph"
+SAMPLES = 10_000
+JOBS = 2
+
+
+def tiltrotor(control_horizon: int, unreduced: bool) -> MPQP:
+    """The default configuration with ``control_horizon`` moves: its mp-QP as synth solves it,
+    or (``unreduced``) the hard condensed QP with every row."""
+    from tiltgen.design.config import load_config
+    from tiltgen.design.pipeline import design
+
+    config = load_config()
+    config = dataclasses.replace(
+        config, mpc=dataclasses.replace(config.mpc, control_horizon=control_horizon)
+    )
+    d = design(config)
+    if not unreduced:
+        return d.mpqp()
+    qp, box = d.condensed.qp, d.condensed
+    name = f"tiltrotor_unreduced_M{control_horizon}"
+    return MPQP(H=qp.H, F=qp.F.T, G=qp.G, w=qp.W, S=qp.E, theta_lb=box.theta_lb,
+                theta_ub=box.theta_ub, meta={"name": name})  # fmt: skip
+
+
+def child(mpqp_path: str, jobs: int, out: str) -> None:
+    """Subprocess entry: solve (serially for ``jobs`` 0, else on a LocalCluster of ``jobs``
+    workers, started first), save the partition to ``out``, print figures as JSON."""
+    from tiltgen.explicit.solver import solve
+    from tiltgen.explicit.solver.run_control import peak_memory_bytes
+
+    p = load_mpqp(mpqp_path)
+    before = peak_memory_bytes()
+    workers: dict = {}
+    if jobs:
+        from tiltgen.explicit.solver.distributed import DaskCluster
+
+        with DaskCluster(jobs=jobs) as cluster:
+            t0 = time.perf_counter()
+            part = solve(p, progress=False, cluster=cluster)
+            seconds = time.perf_counter() - t0
+            workers = cluster.client.run(peak_memory_bytes)
+    else:
+        t0 = time.perf_counter()
+        part = solve(p, progress=False)
+        seconds = time.perf_counter() - t0
+    save_partition(part, out)
+    figures = {
+        "regions": part.n_regions,
+        "seconds": seconds,
+        "hash": part.content_hash(),
+        "peak": peak_memory_bytes(),
+        "grown": peak_memory_bytes() - before,
+        "workers_peak": sorted(workers.values()),
+        "owner": part.meta["seconds_owner_bookkeeping"],
+        "reduction": part.meta["row_reduction"],
+    }
+    print(json.dumps(figures))
+
+
+def run_child(path: Path, jobs: int, out: Path) -> dict:
+    """:func:`child` in a subprocess."""
+    cmd = [sys.executable, "-m", "bench.bench_scale", "--child", str(path), str(jobs), str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    lines = [line for line in res.stdout.splitlines() if line.startswith("{")]
+    if res.returncode or not lines:
+        raise RuntimeError(f"bench child failed: {res.stderr[-2000:]}")
+    return json.loads(lines[-1])
+
+
+def verdict(path: Path, out: Path) -> str:
+    """Verification of a saved partition on ``SAMPLES`` samples: ``ok`` or what failed."""
+    report = verify(load_partition(out), load_mpqp(path), samples=SAMPLES)
+    counts = f"{report.holes} holes, {report.overlaps_with_different_laws} wrong"
+    return f"{'ok' if report.passed else 'FAIL'} ({counts})"
+
+
+def compare(name: str, p: MPQP, tmp: Path, have_ppopt: bool) -> None:
+    """One bench row: serial, two workers, PPOPT."""
+    from bench.bench_solver import run_ppopt
+
+    path = tmp / f"{name}.npz"
+    save_mpqp(p, path)
+    one = run_child(path, 0, tmp / f"{name}-1")
+    two = run_child(path, JOBS, tmp / f"{name}-{JOBS}")
+    same = "same" if one["hash"] == two["hash"] else "DIFFERENT"
+    timeout = max(60.0, 10.0 * one["seconds"])
+    pp = run_ppopt(path, PPOPT_ALGORITHM, timeout) if have_ppopt else {"status": "n/a"}
+    if pp["status"] == "ok":
+        ratio = pp["seconds"] / one["seconds"]
+        ppopt = f"{pp['regions']} regions {pp['seconds']:.1f} s, ratio {ratio:.1f}"
+    else:
+        ppopt = f"{pp['status']}, ratio > {timeout / one['seconds']:.1f}"
+    per_region = one["grown"] / one["regions"]
+    print(
+        f"{name}: nz {p.nz}, nth {p.nth}, nc {p.nc} (kept {one['reduction']}); "
+        f"{one['regions']} regions; serial {one['seconds']:.1f} s, {JOBS} workers "
+        f"{two['seconds']:.1f} s ({same}), speed-up {one['seconds'] / two['seconds']:.2f}; "
+        f"peak {one['peak'] / 1e6:.0f} MB serial ({per_region / 1e3:.1f} kB/region grown), "
+        f"owner {two['peak'] / 1e6:.0f} MB + workers "
+        f"{', '.join(f'{w / 1e6:.0f}' for w in two['workers_peak'])} MB; owner bookkeeping "
+        f"{1e6 * one['owner'] / one['regions']:.0f} us/region of "
+        f"{1e6 * one['seconds'] / one['regions']:.0f}; verify {verdict(path, tmp / f'{name}-1')}; "
+        f"PPOPT {PPOPT_ALGORITHM}: {ppopt}",
+        flush=True,
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Print the rows."""
+    parser = argparse.ArgumentParser(prog="python -m bench.bench_scale", description=__doc__)
+    parser.add_argument("--child", nargs=3, metavar=("MPQP", "JOBS", "OUT"), help=argparse.SUPPRESS)
+    parser.add_argument("--skip-m2", action="store_true", help="leave out the M = 2 tiltrotor")
+    args = parser.parse_args([] if argv is None and __name__ != "__main__" else argv)
+    if args.child:
+        child(args.child[0], int(args.child[1]), args.child[2])
+        return
+    from bench.bench_solver import ensure_ppopt
+
+    have_ppopt = ensure_ppopt()
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+        for M in (1, 2):
+            compare(f"tiltrotor_unreduced_M{M}", tiltrotor(M, unreduced=True), tmp, have_ppopt)
+        if args.skip_m2 or os.environ.get("TILTGEN_BENCH_SKIP_M2"):
+            return
+        path = tmp / "tiltrotor_M2.npz"
+        save_mpqp(tiltrotor(2, unreduced=False), path)
+        two = run_child(path, JOBS, tmp / "m2")
+        peak = two["peak"] + sum(two["workers_peak"])
+        print(
+            f"tiltrotor M = 2 ({JOBS} workers): {two['regions']} regions in "
+            f"{two['seconds'] / 60:.1f} min, peak {peak / 1e9:.2f} GB (owner + workers); "
+            f"verify {verdict(path, tmp / 'm2')}",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
