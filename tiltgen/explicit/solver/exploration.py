@@ -54,7 +54,7 @@ from tiltgen.explicit.solver.evaluation import (
 )
 from tiltgen.explicit.solver.laws import region_laws
 from tiltgen.explicit.solver.ldp import LDPForm, to_ldp
-from tiltgen.explicit.solver.reduction import reduce_rows
+from tiltgen.explicit.solver.reduction import RowReduction, reduce_rows
 from tiltgen.explicit.solver.region_rows import DUAL, PRIMAL
 from tiltgen.explicit.solver.region_store import Region, RegionStore
 from tiltgen.explicit.solver.run_control import RunControl
@@ -256,7 +256,7 @@ def solve(
         if cover.resumed is None:
             ex.run()
         t_explore = time.perf_counter() - t_start
-        rounds, open_probes, open_samples = cover.run()
+        cover_counts = cover.run()
         control.end(len(ex.store), 0)
     finally:
         control.close()
@@ -266,6 +266,20 @@ def solve(
             "the feasible parameter set has no interior in the box (no full-dimensional region)"
         )
     t_total = time.perf_counter() - t_start
+    meta = _meta(ex, mpqp, (t_explore, t_total), cover_counts, reduction)
+    meta["resumed"] = state is not None
+    return _assemble(ex, ldp, mpqp, meta)
+
+
+def _meta(
+    ex: Explorer,
+    mpqp: MPQP,
+    seconds: tuple[float, float],
+    cover_counts: tuple[int, int, int],
+    reduction: RowReduction | None,
+) -> dict:
+    """The partition's ``meta``: sizes, counters, timings (exploration, total) and settings."""
+    (t_explore, t_total), (rounds, open_probes, open_samples) = seconds, cover_counts
     meta = {
         "solver": "tiltgen.solver (combinatorial adjacency + facet witnesses, lexicographic)",
         "mpqp_hash": mpqp.content_hash(),
@@ -285,13 +299,12 @@ def solve(
         "seconds_coverage": t_total - t_explore,
         "seconds_total": t_total,
         "seconds_owner_bookkeeping": ex.seconds_owner,
-        "resumed": state is not None,
         "row_reduction": None if reduction is None else reduction._asdict(),
-        "settings": asdict(settings),
+        "settings": asdict(ex.settings),
         "daqp_version": getattr(daqp, "__version__", "unknown"),
     }
     meta.update({k: v for k, v in mpqp.meta.items() if k in ("name", "config_hash")})
-    return _assemble(ex, ldp, mpqp, meta)
+    return meta
 
 
 class _InProcess:
