@@ -28,8 +28,6 @@ __all__ = ["Cluster", "DaskCluster"]
 
 # Chunks in flight per worker: one running, one waiting on the worker, one on its way back.
 _IN_FLIGHT = 3
-# Candidates per chunk at least: below that a task's overhead (~1 ms) outweighs its work.
-_MIN_CHUNK = 8
 # Per worker thread: the token of the problem it holds and its subproblems (one solve at a time).
 _LOCAL = threading.local()
 
@@ -89,9 +87,10 @@ class DaskEvaluator:
         self.problem = client.scatter((uuid.uuid4().hex, ldp, tol), broadcast=True)
 
     def chunk_size(self, queued: int) -> int:
-        # Enough chunks for every thread, each at most a few stacked batches.
+        # Enough chunks for every thread, each one to four stacked batches (smaller ones pay the
+        # per-call overheads of numpy and of a task for few candidates).
         share = -(-queued // (self.depth))
-        return max(1, min(4 * self.batch, max(_MIN_CHUNK, share)))
+        return max(1, min(4 * self.batch, max(self.batch, share)))
 
     def submit(self, actives: list[tuple[int, ...]], hints: list[np.ndarray]) -> Future:
         return self.client.submit(_evaluate, self.problem, actives, hints, pure=False)
