@@ -4,7 +4,7 @@ PYTHON ?= python3
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 
-.PHONY: setup lint test demo bench generated clean
+.PHONY: setup lint test demo bench fuzz generated clean
 
 setup: $(STAMP)
 
@@ -24,10 +24,15 @@ test: lint
 demo: setup
 	$(VENV)/bin/tiltgen demo
 
-# Side-by-side ratios in one run, on the default configuration's mp-QP and partition (the C bench
-# adds 20 s closed-loop flights per mass case to the box states).
-bench: setup
+# 10^6 hostile inputs per search under AddressSanitizer and UBSan, in double and (where emit_c
+# accepts it) float: the default configuration's partition and two examples; prints the counts.
+fuzz: setup
 	$(VENV)/bin/tiltgen synth --out out/default
+	$(PY) tests/fuzz_c.py --partition out/default -n 1000000
+
+# Side-by-side ratios in one run, on the default configuration's mp-QP and partition (synthesised
+# by fuzz; the C bench adds 20 s closed-loop flights per mass case to the box states).
+bench: fuzz
 	TILTGEN_BENCH_MPQP=out/default/mpqp.npz TILTGEN_BENCH_PARTITION=out/default \
 	TILTGEN_BENCH_FLIGHT=20 $(PY) -m bench
 

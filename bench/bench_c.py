@@ -30,7 +30,7 @@ from tiltgen.explicit.mpqp import MPQP, load_mpqp
 from tiltgen.explicit.partition import Partition, load_partition
 from tiltgen.explicit.solver import solve
 from tiltgen.firmware.build import compile_executable, section_sizes
-from tiltgen.firmware.codegen import EmitReport, emit_c
+from tiltgen.firmware.codegen import CodegenError, EmitReport, emit_c
 from tiltgen.firmware.search_tree import SearchTree, TreeTooLargeError, build_tree
 
 HARNESS = Path(__file__).with_name("bench_c.c")
@@ -38,7 +38,7 @@ KIB = 1024
 # Targets for the tiltrotor partition.
 FAST_WORST_NS = 1000.0
 SPEEDUP_MIN = 1000.0
-FLOAT_TABLE_MAX = 512 * KIB
+TABLE_MAX = 512 * KIB
 SHRINK_MIN = 50.0
 TREE_BUDGET = 100_000  # region visits (the example takes about 6,000)
 
@@ -154,24 +154,29 @@ def main(argv: list[str] | None = None) -> None:
         reports: dict[tuple[str, str], EmitReport] = {}
         for real in ("float", "double"):
             for search in (*fast, ",".join([*fast, "sequential"])):
-                reports[real, search] = emit_c(
-                    partition,
-                    work / f"{real}_{search.replace(',', '_')}",
-                    real=real,
-                    nu=nu,
-                    search=search,
-                    mpqp=mpqp,
-                    tree=tree,
-                )
-        paper = next(iter(reports.values())).paper_bytes
+                try:
+                    reports[real, search] = emit_c(
+                        partition,
+                        work / f"{real}_{search.replace(',', '_')}",
+                        real=real,
+                        nu=nu,
+                        search=search,
+                        mpqp=mpqp,
+                        tree=tree,
+                    )
+                except CodegenError as exc:  # float on an ill-conditioned problem
+                    print(f"tables {real:<6} {search:<30}: not emitted ({exc})")
+        if (args.real, fast[0]) not in reports:
+            raise SystemExit(f"--real {args.real}: emit_c refused the firmware (see above)")
+        paper = reports["double", fast[0]].paper_bytes
         print(f"paper's layout (double, m_max rows per region): {paper / KIB:.1f} KiB")
         for (real, search), rep in reports.items():
             print(
                 f"tables {real:<6} {search:<30}: {rep.table_bytes / KIB:9.1f} KiB, "
                 f"{paper / rep.table_bytes:8.1f}x smaller than the paper's"
             )
-        for real in ("float", "double"):
-            for search in fast:
+        for real, search in reports:
+            if search in fast:
                 c_dir = work / f"{real}_{search}"
                 print(f"Cortex-M7 {real} {search}: {arm_sizes(c_dir, work)}")
 
@@ -208,7 +213,7 @@ def main(argv: list[str] | None = None) -> None:
         f"p99 {seq['p99'] / best['p99']:.1f}x, max {seq['max'] / best['max']:.1f}x"
     )
 
-    table = reports["float", fast[0]].table_bytes
+    table = reports["double", fast[0]].table_bytes
     which = labels[fast[0]]
     verdicts = [
         (f"{which} worst case <= {FAST_WORST_NS:.0f} ns", best["max"] <= FAST_WORST_NS),
@@ -216,9 +221,9 @@ def main(argv: list[str] | None = None) -> None:
             f"{which} >= {SPEEDUP_MIN:.0f}x faster than the sequential median",
             seq["median"] >= SPEEDUP_MIN * max(best["median"], 1e-9),
         ),
-        (f"float {which} tables <= {FLOAT_TABLE_MAX // KIB} KiB", table <= FLOAT_TABLE_MAX),
+        (f"double {which} tables <= {TABLE_MAX // KIB} KiB", table <= TABLE_MAX),
         (
-            f"float {which} tables >= {SHRINK_MIN:.0f}x smaller than the paper's",
+            f"double {which} tables >= {SHRINK_MIN:.0f}x smaller than the paper's",
             paper >= SHRINK_MIN * table,
         ),
     ]

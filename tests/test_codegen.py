@@ -12,6 +12,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import fuzz_c
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -23,25 +24,15 @@ from tiltgen.explicit import examples
 from tiltgen.explicit.mpqp import MPQP
 from tiltgen.explicit.partition import Partition, save_partition
 from tiltgen.explicit.solver import solve
-from tiltgen.firmware.build import CController, build_extension, compile_executable, section_sizes
+from tiltgen.firmware.build import CController, build_extension, section_sizes
 from tiltgen.firmware.codegen import CodegenError, emit_c
-from tiltgen.firmware.search_tree import build_tree
+from tiltgen.firmware.search_tree import build_tree, compact_partition
 
 SAMPLES = 10_000
 NU = 2
 DOUBLE_TOL = 1e-9  # relative to max(1, |u|)
-# Float tables and arithmetic: a law is good to a few ulp of |K| |x| + |c| (about 20 here).
-FLOAT_TOL = 2e-5
-# The active-set search solves the active set's KKT system in float: its round-off carries the
-# condition of M_AA too.
-FLOAT_TOL_ACTIVE_SET = 1e-4
-# Points at least this deep inside their region (or this far outside every region) must get
-# that region (or OUTSIDE) in float too: well beyond the float containment tolerance.
-FLOAT_MARGIN = 1e-3
-FLOAT_CHECK_EPS = 2e-5  # the float containment tolerance emitted for this partition
 STRICT = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2")
 ARM = ("-mcpu=cortex-m7", "-mfpu=fpv5-d16", "-mfloat-abi=hard")
-DRIVER = Path(__file__).parent / "c" / "fuzz_driver.c"
 
 
 def require(tool: str) -> str:
@@ -68,25 +59,45 @@ def tree(partition: Partition):
 
 
 ALL = "bst,activeset,sequential"
+# A fallback gain for the example (outside the partition u = K_f x, clamped): entries of both
+# signs, so that the largest finite states make partial sums of opposite infinities.
+FALLBACK = np.array([[2.0, -3.0, 0.5, 1.0], [-2.0, 3.0, 1.0, -2.5]])
 
 
 @pytest.fixture(scope="module")
-def emitted(partition: Partition, mpqp: MPQP, tree, tmp_path_factory) -> dict[str, Path]:
-    """One emission per real type, all three searches, input bounds +-1 (the problem's)."""
-    out = {}
-    for real in ("float", "double"):
-        out[real] = tmp_path_factory.mktemp(real)
-        emit_c(
-            partition,
-            out[real],
-            real=real,
-            nu=NU,
-            u_bounds=([-1, -1], [1, 1]),
-            tree=tree,
-            search=ALL,
-            mpqp=mpqp,
-        )
+def float_problem() -> tuple[MPQP, Partition]:
+    """The double integrator (N = 3): conditioned for float (random_4x2 is not)."""
+    mpqp = examples.double_integrator(3)
+    return mpqp, solve(mpqp, progress=False)
+
+
+FLOAT_SEARCH = "bst,sequential"  # emit_c refuses its active-set search in float
+
+
+@pytest.fixture(scope="module")
+def emitted(partition, mpqp, tree, float_problem, tmp_path_factory) -> dict[str, Path]:
+    """The example in double, all three searches and a fallback gain, and the double integrator
+    in float (the nearest region's law outside), input bounds +-1 (the problems')."""
+    out = {"double": tmp_path_factory.mktemp("double"), "float": tmp_path_factory.mktemp("float")}
+    emit_c(
+        partition,
+        out["double"],
+        nu=NU,
+        u_bounds=([-1, -1], [1, 1]),
+        tree=tree,
+        search=ALL,
+        mpqp=mpqp,
+        fallback_gain=FALLBACK,
+    )
+    bounds = ([-1], [1])
+    emit_c(float_problem[1], out["float"], real="float", search=FLOAT_SEARCH, nu=1, u_bounds=bounds)
     return out
+
+
+@pytest.fixture(scope="module")
+def boxes(partition, float_problem) -> dict[str, Partition]:
+    """The partition emitted in each real type."""
+    return {"double": partition, "float": float_problem[1]}
 
 
 @pytest.fixture(scope="module")
@@ -98,44 +109,41 @@ def samples(partition: Partition) -> dict[str, np.ndarray]:
     return {"theta": thetas, "worst": np.maximum.reduceat(viol, partition.row_offsets[:-1], 1)}
 
 
-@pytest.mark.parametrize("real", ["double", "float"])
 @pytest.mark.parametrize("search", ["bst", "activeset", "sequential"])
-def test_c_matches_partition(partition, emitted, samples, real: str, search: str) -> None:
-    ctrl = CController.build(emitted[real])
+def test_c_matches_partition(partition, emitted, samples, search: str) -> None:
+    """Double (float is tests/test_precision.py's)."""
+    ctrl = CController.build(emitted["double"])
     thetas, worst = samples["theta"], samples["worst"]
     status, u = ctrl.evaluate_many(thetas, search)
     # laws[j, i] = first move of region i at thetas[j]
     laws = np.einsum("rij,nj->nri", partition.K[:, :NU], thetas) + partition.c[None, :, :NU]
     nearest = np.argmin(worst, axis=1)
     depth = -worst[np.arange(SAMPLES), nearest]  # > 0: inside region `nearest`
-    margin, tol = (1e-7, DOUBLE_TOL) if real == "double" else (FLOAT_MARGIN, FLOAT_TOL)
-    if real == "float" and search == "activeset":
-        tol = FLOAT_TOL_ACTIVE_SET
-    inside, outside = depth > margin, depth < -margin
+    inside, outside = depth > 1e-7, depth < -1e-7
     assert inside.sum() > SAMPLES // 2 and outside.sum() > 0
     scale = np.maximum(1.0, np.abs(laws[np.arange(SAMPLES), nearest]).max(axis=1))
     # Deep inside: that region's law (and for the sequential search that region's index).
     err = np.abs(u - laws[np.arange(SAMPLES), nearest]).max(axis=1) / scale
     assert np.all(status[inside] >= 0)
-    assert np.max(err[inside]) <= tol
+    assert np.max(err[inside]) <= DOUBLE_TOL
     if search != "bst":  # region indices
         np.testing.assert_array_equal(status[inside], nearest[inside])
-    # Every hit: u is the law of a region containing the point within the tolerance (twice
-    # the firmware's, for the float tree's rounding on the way down).
+    # Every hit: u is the law of a region containing the point within the tolerance.
     hit = status >= 0
-    eps = 1e-8 if real == "double" else 2 * FLOAT_CHECK_EPS
     err_all = np.abs(u[:, None, :] - laws).max(axis=2) / scale[:, None]
-    assert np.all(np.min(np.where(worst <= eps, err_all, np.inf), axis=1)[hit] <= tol)
+    assert np.all(np.min(np.where(worst <= 1e-8, err_all, np.inf), axis=1)[hit] <= DOUBLE_TOL)
     # Clearly outside (box points where the QP is infeasible): OUTSIDE, clamped fallback.
     assert np.all(status[outside] == -1)
     assert np.all(np.abs(u[outside]) <= 1.0)
 
 
 @pytest.mark.parametrize("real", ["double", "float"])
-def test_outside_box_and_nonfinite_statuses(partition: Partition, emitted, real: str) -> None:
+def test_outside_box_and_nonfinite_statuses(boxes, emitted, real: str) -> None:
     ctrl = CController.build(emitted[real])
-    centre = 0.5 * (partition.theta_lb + partition.theta_ub)
-    for search in (None, "bst", "activeset", "sequential"):
+    box = boxes[real]
+    centre = 0.5 * (box.theta_lb + box.theta_ub)
+    top = float(np.finfo(np.float64 if real == "double" else np.float32).max)
+    for search in (None, *ctrl.info.searches):
 
         def evaluate(x: np.ndarray, search: str | None = search) -> tuple[int, np.ndarray]:
             return ctrl.evaluate(x, search)
@@ -144,11 +152,17 @@ def test_outside_box_and_nonfinite_statuses(partition: Partition, emitted, real:
         far[1] = 1e30
         status, u = evaluate(far)
         assert status == -1 and np.all(np.isfinite(u)) and np.all(np.abs(u) <= 1.0)
+        # The largest finite inputs: no inf - inf on the way, u finite and within the bounds.
+        for huge in (np.full(centre.size, top), np.full(centre.size, -top), far * 1e8):
+            status, u = evaluate(huge)
+            assert status == -1 and np.all(np.isfinite(u)) and np.all(np.abs(u) <= 1.0)
+            if real == "double":  # K_f x is beyond the bounds: the bound of its sign
+                np.testing.assert_array_equal(u, np.sign(FALLBACK @ (huge / np.abs(huge).max())))
         for bad in (np.nan, np.inf, -np.inf):
             x = centre.copy()
-            x[2] = bad
-            assert evaluate(x) == (-2, pytest.approx(np.zeros(NU)))
-        status, _ = evaluate(np.zeros(4) * -1.0)  # -0.0 is an ordinary point
+            x[-1] = bad
+            assert evaluate(x) == (-2, pytest.approx(np.zeros(u.size)))
+        status, _ = evaluate(np.zeros(centre.size) * -1.0)  # -0.0 is an ordinary point
         assert status >= 0
 
 
@@ -166,11 +180,10 @@ def test_openmp_sequential_is_deterministic(emitted, samples, monkeypatch) -> No
 
 def test_reemission_is_byte_identical(partition, mpqp, tree, emitted, tmp_path) -> None:
     bounds = ([-1, -1], [1, 1])
-    emit_c(
-        partition, tmp_path, real="float", nu=NU, u_bounds=bounds, tree=tree, search=ALL, mpqp=mpqp
-    )
+    kwargs = {"u_bounds": bounds, "tree": tree, "search": ALL, "fallback_gain": FALLBACK}
+    emit_c(partition, tmp_path, nu=NU, mpqp=mpqp, **kwargs)
     for name in ("empc.h", "empc.c", "empc_data.c"):
-        assert (tmp_path / name).read_bytes() == (emitted["float"] / name).read_bytes()
+        assert (tmp_path / name).read_bytes() == (emitted["double"] / name).read_bytes()
     text = (tmp_path / "empc.h").read_text()
     assert f"tiltgen {codegen.tiltgen.__version__}" in text
     assert f"configuration hash: {partition.meta['mpqp_hash']}" in text
@@ -186,7 +199,7 @@ def test_failed_emission_leaves_no_output(partition: Partition, tree, tmp_path, 
 
     monkeypatch.setattr(codegen.os, "fsync", failing_fsync)
     with pytest.raises(OSError, match="disk full"):
-        emit_c(partition, tmp_path / "out", nu=NU, tree=tree)
+        emit_c(partition, tmp_path / "out", nu=NU, tree=tree, search="bst")
     assert list((tmp_path / "out").iterdir()) == []
 
 
@@ -265,7 +278,7 @@ def test_cortex_m7_compile(emitted, tmp_path, real: str) -> None:
 
 
 def test_single_law_firmware(tmp_path) -> None:
-    emit_c(single_law_partition(), tmp_path, real="double")
+    emit_c(single_law_partition(), tmp_path, search="bst,sequential")
     for src in ("empc.c", "empc_data.c"):
         cmd = [require("gcc"), *STRICT, "-c", str(tmp_path / src), "-o", "/dev/null"]
         subprocess.run(cmd, check=True)
@@ -275,22 +288,22 @@ def test_single_law_firmware(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("real", ["float", "double"])
-def test_sanitized_hostile_inputs(emitted, tmp_path, real: str) -> None:
-    cc = require("gcc")
-    flags = (*STRICT[:-1], "-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all")
+def test_sanitized_hostile_inputs(emitted, boxes, tmp_path, real: str) -> None:
+    """tests/fuzz_c.py at 10^5 inputs per search (make fuzz runs 10^6)."""
+    require("gcc")
     try:
-        exe = compile_executable(
-            [DRIVER, emitted[real] / "empc.c", emitted[real] / "empc_data.c"],
-            emitted[real],
-            tmp_path / "fuzz",
-            cc=cc,
-            cflags=flags,
-        )
+        exe = fuzz_c.build(emitted[real], tmp_path / "fuzz")
     except subprocess.CalledProcessError as exc:
         pytest.fail(f"sanitized build failed:\n{exc.stderr}")
-    run = subprocess.run([str(exe), "100000"], capture_output=True, text=True, timeout=60)
-    assert run.returncode == 0 and run.stderr == "", run.stderr
-    assert "failures 0" in run.stdout
+    points = fuzz_c.seed_points(boxes[real], 2, seed=0)
+    nu = CController.build(emitted[real]).info.nu
+    seeds = fuzz_c.write_seeds(tmp_path / "seeds", boxes[real], nu, ([-1] * nu, [1] * nu), points)
+    counts, findings = fuzz_c.run(exe, seeds, 100_000)
+    assert findings == ""
+    assert set(counts) == {"evaluate", *CController.build(emitted[real]).info.searches}
+    for c in counts.values():
+        assert c["failures"] == 0 and c["samples"] == 100_000
+        assert min(c["inside"], c["outside"], c["nonfinite"]) > 0
 
 
 @pytest.mark.parametrize("search", ["bst", "activeset", "sequential"])
@@ -336,12 +349,12 @@ def test_extension_build_is_cached(emitted, tmp_path) -> None:
 
 
 @pytest.mark.parametrize("real", ["float", "double"])
-def test_numbers_round_trip(emitted, tree, real: str) -> None:
+def test_numbers_round_trip(emitted, boxes, real: str) -> None:
     text = (emitted[real] / "empc_data.c").read_text()
     block = text.split("laws[EMPC_N_LAWS]")[1].split("};\n")[0].split("= {", 1)[1]
     literals = re.findall(r"-?\d[\d.e+-]*f?", block)
     values = np.array([float(v.rstrip("f")) for v in literals])
-    expected = tree.tables.laws.ravel()
+    expected = compact_partition(boxes[real], NU if real == "double" else 1).laws.ravel()
     if real == "float":
         expected = expected.astype(np.float32)
         values = values.astype(np.float32)
@@ -352,7 +365,16 @@ def test_emit_c_cli_stops_a_tree_over_budget_with_exit_2(tmp_path):
     """A tree too large to build is a clear error, not a hang, and writes nothing."""
     save_partition(solve(examples.double_integrator(5), progress=False), tmp_path / "synth")
     out = tmp_path / "c"
-    args = ["emit-c", str(tmp_path / "synth"), "--out", str(out), "--search", "bst"]
+    args = [
+        "emit-c",
+        str(tmp_path / "synth"),
+        "--out",
+        str(out),
+        "--search",
+        "bst",
+        "--real",
+        "double",
+    ]
     result = CliRunner().invoke(main, [*args, "--tree-budget", "1"])
     assert result.exit_code == 2
     assert "no search tree within the budget" in result.output and not out.exists()

@@ -42,3 +42,7 @@ def test_outside_the_partition_the_firmware_applies_the_terminal_gain(design, fi
     assert u == pytest.approx(expected, rel=1e-12, abs=1e-12)
     status, u = firmware.evaluate(np.full(24, np.nan), search)
     assert status == -2 and not u.any()
+    # The largest finite state: K x_a is summed without inf - inf and clamped to a bound.
+    status, u = firmware.evaluate(np.full(24, np.finfo(np.float64).max), search)
+    expected = np.where(design.terminal.K.sum(axis=1) > 0, b.u_tilde_max, b.u_tilde_min)
+    assert status == -1 and np.array_equal(u, expected)

@@ -55,6 +55,7 @@ __all__ = [
     "active_set_tables",
     "distance_eps",
     "locate",
+    "multiplier_rtol",
     "round_up",
     "step_statistics",
 ]
@@ -63,6 +64,8 @@ __all__ = [
 #: independent of the active ones is at least this fraction of the whole (relative Schur
 #: complement); below it, the step is a pure dual step that drops a constraint instead.
 DEPENDENCY_RTOL = {"double": 1e-12, "float": 1e-4}
+#: The unit round-off of each firmware type.
+UNIT_ROUNDOFF = {"double": 2.0**-53, "float": 2.0**-24}
 # Rows equal after scaling to unit norm and rounding to this many decimals are one row.
 _DUPLICATE_DECIMALS = 12
 # Rows whose normal in z is this small relative to the largest act on theta alone.
@@ -260,15 +263,23 @@ def _search_rows(rows: np.ndarray) -> np.ndarray:
 
 
 def distance_eps(tables: ActiveSetTables, real: str) -> float:
-    """The violation (distance in the ``H`` metric) the firmware of type ``real`` accepts: 1e-8
-    in double; in float the round-off of ``r = w + S theta`` over the box, scaled to that
-    distance, four times over (``8 (nth + 1) 2^-24 max_i (|S_i| |theta| + |w_i|) / sqrt(M_ii)``,
-    the 8 covering ``G_i z`` of the same size), rounded up to one significant digit."""
-    if real == "double":
-        return 1e-8
+    """The violation (distance in the ``H`` metric) the firmware of type ``real`` accepts: the
+    round-off of a row's violation ``G_i z_u - w_i - S_i theta`` over the box, twice over (the
+    dot-product bound ``(nz + nth + 1) u max_i (|G_i| |Ku| + |S_i|) |theta| + |w_i|`` of its
+    terms, unit rows, ``u`` the unit round-off), rounded up to one significant digit, and at
+    least the paper's 1e-8."""
     theta_abs = np.maximum(np.abs(tables.theta_lb), np.abs(tables.theta_ub))
-    size = np.abs(tables.S_rows) @ theta_abs + np.abs(tables.w)
-    return round_up(8.0 * 2.0**-24 * (tables.nth + 1) * max(float(size.max(initial=0.0)), 1e-30))
+    size = (np.abs(tables.G_rows) @ np.abs(tables.Ku) + np.abs(tables.S_rows)) @ theta_abs
+    size = float(np.max(size + np.abs(tables.w), initial=0.0))
+    terms = tables.nz + tables.nth + 1
+    return max(1e-8, round_up(2.0 * terms * UNIT_ROUNDOFF[real] * max(size, 1e-30)))
+
+
+def multiplier_rtol(tables: ActiveSetTables, real: str) -> float:
+    """How much the certificate's tolerance grows per unit of the multipliers: the round-off of
+    ``z = z_u - H^-1 G_A' lambda`` and of the KKT solve, ``4 (nz + 1) u`` per unit of
+    ``|lambda|_1`` (unit rows), rounded up to one significant digit."""
+    return round_up(4.0 * (tables.nz + 1) * UNIT_ROUNDOFF[real])
 
 
 def round_up(value: float) -> float:
@@ -288,7 +299,7 @@ def locate(
 
     A constraint may stay violated by ``distance_eps`` in the ``H`` metric of ``z`` (a row
     acting on ``theta`` alone by ``eps`` in its own units); ``real`` selects the dependency
-    tolerance of the firmware of that type.
+    tolerance and the certificate's :func:`multiplier_rtol` of the firmware of that type.
     """
     t = tables
     theta = np.asarray(theta, dtype=np.float64)
@@ -336,11 +347,13 @@ def locate(
                 break
             del active[k]
             lam = np.delete(lam, k)
-    # The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0
-    # (lam and z are those of the last join's KKT system).
+    # The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0, up
+    # to the tolerance and the round-off that grows with the multipliers (lam and z are those
+    # of the last join's KKT system).
     if active:
+        tol = distance_eps + multiplier_rtol(t, real) * float(np.sum(np.abs(lam)))
         tight = np.abs(t.violations(z, s)[active])
-        if np.any(tight > distance_eps) or np.any(lam < -distance_eps):
+        if not (np.all(tight <= tol) and np.all(lam >= -tol)):
             return Located(UNCERTIFIED, None, _original(t, active), steps)
     return Located(_region_of(t, active), z, _original(t, active), steps)
 

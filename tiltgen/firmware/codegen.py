@@ -34,8 +34,9 @@ from tiltgen.firmware.active_set import (
     ActiveSetTables,
     active_set_tables,
     distance_eps,
-    round_up,
+    multiplier_rtol,
 )
+from tiltgen.firmware.precision import containment_eps, float_refusal
 from tiltgen.firmware.search_tree import (
     CompactPartition,
     SearchTree,
@@ -58,12 +59,6 @@ _SEARCH_NAMES = {
     "activeset": "active-set search",
     "sequential": "sequential search",
 }
-#: Containment tolerance in double, as in the paper.
-EPS_DOUBLE = 1e-8
-# Float: a dot product of nth + 1 terms is good to about (nth + 1) ulp of its largest partial
-# sum, bounded by the box and the offsets; 4x that keeps points in the region they are in.
-_FLOAT_ULP = 2.0**-24
-_FLOAT_SAFETY = 4.0
 _UINTS = ((0xFF, "uint8_t", 1), (0xFFFF, "uint16_t", 2), (0xFFFFFFFF, "uint32_t", 4))
 _IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 _PER_LINE = 16  # integers per line in the tables
@@ -136,9 +131,9 @@ def emit_c(
     partition: Partition,
     out_dir: str | Path,
     *,
-    real: str = "float",
+    real: str = "double",
     prefix: str = "empc",
-    search: str = "both",
+    search: str = "activeset",
     mpqp: MPQP | None = None,
     nu: int | None = None,
     u_bounds: tuple[np.ndarray, np.ndarray] | None = None,
@@ -186,6 +181,8 @@ def emit_c(
             )
         if not np.all(np.isfinite(fallback_gain)):
             raise CodegenError("fallback gain has NaN or infinite entries")
+        if bounds is None:
+            raise CodegenError("a fallback gain needs the input bounds that clamp it")
     has_bst = "bst" in searches
     if has_bst:
         if tree is None:
@@ -201,13 +198,17 @@ def emit_c(
     else:
         tree, tables = None, compact_partition(partition, nu)
     qp = _active_set(partition, mpqp, nu) if "activeset" in searches else None
+    if real == "float":
+        refusal = float_refusal(tables, searches, qp, mpqp.H if mpqp is not None else None)
+        if refusal is not None:
+            raise CodegenError(refusal)
     if config_hash is None:
         config_hash = str(
             partition.meta.get("config_hash")
             or partition.meta.get("mpqp_hash")
             or hash_arrays(partition.K, partition.c, partition.A, partition.b)
         )
-    eps = _eps(tables, real)
+    eps = containment_eps(tables, real)
     context, table_bytes = _context(tables, tree, "sequential" in searches, qp, bounds, real, eps)
     context.update(
         prefix=prefix,
@@ -308,17 +309,6 @@ def _u_bounds(
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
         raise CodegenError("u bounds must be finite with lower <= upper")
     return lo, hi
-
-
-def _eps(tables: CompactPartition, real: str) -> float:
-    """The containment tolerance: the paper's 1e-8 in double; in float, the round-off of a row
-    ``A_r x - b_r`` over the box (see ``_FLOAT_SAFETY``) rounded up to one significant digit."""
-    if real == "double":
-        return EPS_DOUBLE
-    theta_abs = np.maximum(np.abs(tables.theta_lb), np.abs(tables.theta_ub))
-    scale = max(1.0, float(np.max(np.abs(tables.rows[:, :-1]) @ theta_abs, initial=0.0)))
-    scale = max(scale, float(np.max(np.abs(tables.rows[:, -1]), initial=0.0)))
-    return round_up(_FLOAT_SAFETY * _FLOAT_ULP * (tables.nth + 1) * scale)
 
 
 def _uint(max_value: int) -> tuple[str, int]:
@@ -423,6 +413,7 @@ def _context(
             dep_rtol=num(DEPENDENCY_RTOL[real]),
             as_eps=num(as_eps),
             as_eps_doc=_as_eps_doc(real, as_eps),
+            as_lam_rtol=num(multiplier_rtol(qp, real)),
             as_matrices=[  # (name, the C macro of the row length, rows)
                 ("Kut", "NZ", reals(qp.Ku.T)),
                 ("Gt", "N_NORMALS", reals(qp.G.T)),
@@ -478,12 +469,11 @@ def _float_literal(v: float) -> str:
 
 
 def _as_eps_doc(real: str, eps: float) -> str:
-    if real == "double":
-        return "Double: 1e-8."
+    unit = "2^-53" if real == "double" else "2^-24"
     return (
-        "Float: 8 (nth + 1) 2^-24 max_i (|S_i| |x|_box + |w_i|) / sqrt(M_ii), rounded up to one "
-        f"digit: the round-off of w + S x over the box in the H metric, four times over (here "
-        f"{eps:g})."
+        f"8 (NX + 1) {unit} max_i ((|G_i| |Ku| + |S_i|) |x|_box + |w_i|) (unit rows), rounded up "
+        f"to one digit and at least 1e-8: the round-off of a row's violation at z_u over the box, "
+        f"eight times over (here {eps:g})."
     )
 
 

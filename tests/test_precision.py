@@ -1,0 +1,96 @@
+"""Float firmware: emitted only where the problem's conditioning lets it match the double build
+(same status, u within 1e-4 relative on 99.99 % of box states and of states within 1e-6 of the
+facets between regions), refused with the reason otherwise (the tiltrotor)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fuzz_c import facet_points
+
+from tiltgen.explicit import examples
+from tiltgen.explicit.mpqp import MPQP
+from tiltgen.explicit.partition import Partition
+from tiltgen.explicit.solver import solve
+from tiltgen.firmware.build import CController
+from tiltgen.firmware.codegen import CodegenError, emit_c
+from tiltgen.firmware.precision import FLOAT_RTOL
+
+BOX_STATES = 100_000
+AGREEMENT = 0.9999
+NEAR = 1e-6  # how close to a facet between regions the boundary states are
+PROBLEMS = {
+    "double_integrator_N3": lambda: examples.double_integrator(3),
+    "hand_2d": examples.hand_2d,
+    "random_4x2_unstable": lambda: examples.random_system(4, 2, 3, seed=2, unstable=True),
+}
+# Far inside the rule (estimates a decade or more below FLOAT_RTOL): these must be emitted.
+MUST_EMIT = {
+    ("double_integrator_N3", "bst"),
+    ("double_integrator_N3", "sequential"),
+    ("hand_2d", "bst"),
+    ("hand_2d", "activeset"),
+    ("hand_2d", "sequential"),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(PROBLEMS))
+def problem(request) -> tuple[str, MPQP, Partition]:
+    mpqp = PROBLEMS[request.param]()
+    return request.param, mpqp, solve(mpqp, progress=False)
+
+
+def facet_states(partition: Partition, per_region: int, seed: int) -> np.ndarray:
+    """States within NEAR of a facet shared by two regions, on either side: facet points of a
+    region where the state just beyond is in another region."""
+    rng = np.random.default_rng(seed)
+    return np.array(
+        [
+            x + rng.uniform(-NEAR, NEAR) * normal
+            for _, x, normal in facet_points(partition, per_region, seed)
+            if partition.containing(x + 10 * NEAR * normal, 0.0).any()
+        ]
+    )
+
+
+def agreement(single: CController, double: CController, X: np.ndarray, search: str) -> float:
+    """The share of states where float gives double's status class and u within FLOAT_RTOL of
+    it (relative to max(1, |u|))."""
+    s32, u32 = single.evaluate_many(X, search)
+    s64, u64 = double.evaluate_many(X, search)
+    same = np.minimum(s32, 0) == np.minimum(s64, 0)
+    err = np.abs(u32 - u64).max(axis=1) / np.maximum(1.0, np.abs(u64).max(axis=1))
+    return float(np.mean(same & (err <= FLOAT_RTOL)))
+
+
+@pytest.mark.parametrize("search", ["bst", "activeset", "sequential"])
+def test_float_is_right_or_refused(problem, search: str, tmp_path) -> None:
+    name, mpqp, partition = problem
+    bounds = ([-1.0] * mpqp.meta["nu"], [1.0] * mpqp.meta["nu"]) if "nu" in mpqp.meta else None
+    kwargs = {"search": search, "mpqp": mpqp, "nu": mpqp.meta.get("nu"), "u_bounds": bounds}
+    try:
+        emit_c(partition, tmp_path / "float", real="float", **kwargs)
+    except CodegenError as exc:
+        assert (name, search) not in MUST_EMIT, exc
+        assert "emit in double" in str(exc) and "\n" not in str(exc)
+        assert not (tmp_path / "float").exists()
+        return
+    emit_c(partition, tmp_path / "double", real="double", **kwargs)
+    single, double = (CController.build(tmp_path / real) for real in ("float", "double"))
+    rng = np.random.default_rng(5)
+    box = rng.uniform(mpqp.theta_lb, mpqp.theta_ub, size=(BOX_STATES, mpqp.nth))
+    near = facet_states(partition, max(1, 20_000 // partition.n_regions), seed=6)
+    assert len(near) > 1000
+    assert agreement(single, double, box, search) >= AGREEMENT
+    assert agreement(single, double, near, search) >= AGREEMENT
+    # Near a facet between regions both builds are inside: a law, not a fallback.
+    assert np.all(double.evaluate_many(near, search)[0] >= 0)
+
+
+def test_tiltrotor_is_refused_in_float(design, partition, tmp_path) -> None:
+    """Its laws' gains reach 8e6: float cannot evaluate them, whatever the search."""
+    for search in ("activeset", "sequential"):
+        with pytest.raises(CodegenError, match=r"gains up to [0-9.]+e\+06") as exc:
+            emit_c(partition, tmp_path, real="float", search=search, mpqp=design.mpqp(), nu=4)
+        assert "\n" not in str(exc.value)
+    assert not any(tmp_path.iterdir())
