@@ -45,7 +45,9 @@ static int cmp_timed(const void *a, const void *b)
 }
 
 /* The fastest of reps evaluations of state x, less the timer's overhead. */
-static double fastest(int (*fn)(const empc_real *, empc_real *), const empc_real *x, long reps,
+typedef empc_status (*search_fn)(const empc_real *, empc_real *, uint32_t *);
+
+static double fastest(search_fn fn, const empc_real *x, long reps,
                       double overhead, double *checksum)
 {
     double best = 1e300;
@@ -53,10 +55,11 @@ static double fastest(int (*fn)(const empc_real *, empc_real *), const empc_real
     for (rep = 0; rep < reps; ++rep) {
         empc_real u[EMPC_NU];
         const double t0 = now_ns();
-        const int status = fn(x, u);
+        uint32_t region;
+        const empc_status status = fn(x, u, &region);
         const double t = now_ns() - t0 - overhead;
         best = t < best ? t : best;
-        *checksum += (double)u[0] + status;
+        *checksum += (double)u[0] + (double)status + (double)region;
     }
     return best;
 }
@@ -68,7 +71,7 @@ int main(int argc, char **argv)
     double *raw, *dt, overhead, checksum = 0;
     struct timed *timed;
     empc_real *states;
-    int (*fn)(const empc_real *, empc_real *) = NULL;
+    search_fn fn = NULL;
     if (argc != 3 && argc != 4) {
         fprintf(stderr, "usage: %s STATES bst|activeset|seq [REPS]\n", argv[0]);
         return 2;

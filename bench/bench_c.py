@@ -29,8 +29,8 @@ from tiltgen.explicit import examples
 from tiltgen.explicit.mpqp import MPQP, load_mpqp
 from tiltgen.explicit.partition import Partition, load_partition
 from tiltgen.explicit.solver import solve
-from tiltgen.firmware.build import compile_executable, section_sizes
-from tiltgen.firmware.codegen import CodegenError, EmitReport, emit_c
+from tiltgen.firmware.build import compile_executable, read_header, section_sizes
+from tiltgen.firmware.codegen import CodegenError, EmitOptions, EmitReport, emit_c
 from tiltgen.firmware.search_tree import SearchTree, TreeTooLargeError, build_tree
 
 HARNESS = Path(__file__).with_name("bench_c.c")
@@ -96,7 +96,7 @@ def arm_sizes(c_dir: Path, work: Path) -> str:
 
 def _harness(c_dir: Path, exe: Path, cflags: tuple[str, ...]) -> Path:
     """The timing harness compiled with the firmware emitted into ``c_dir``."""
-    sources = [HARNESS, c_dir / "empc.c", c_dir / "empc_data.c"]
+    sources = [HARNESS, *(c_dir / name for name in read_header(c_dir).sources)]
     return compile_executable(sources, c_dir, exe, cflags=cflags)
 
 
@@ -127,7 +127,6 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("-n", type=int, default=100_000, help="box states to time")
     parser.add_argument("--real", choices=("float", "double"), default="double")
-    parser.add_argument("--nu", type=int, default=None)
     args = parser.parse_args([] if argv is None else argv)
 
     if args.partition:
@@ -136,7 +135,7 @@ def main(argv: list[str] | None = None) -> None:
         mpqp = load_mpqp(mpqp_file) if mpqp_file.exists() else None
     else:
         partition, mpqp = default_problem()
-    nu = args.nu or (mpqp.meta.get("nu") if mpqp is not None else None)
+    nu = mpqp.meta.get("nu") if mpqp is not None else None
     name = args.partition or "example random_4x2_N3_unstable"
     print(f"partition {name}: {partition.n_regions} regions, nth {partition.theta_lb.size}")
     tree = _tree(partition, nu)
@@ -154,16 +153,10 @@ def main(argv: list[str] | None = None) -> None:
         reports: dict[tuple[str, str], EmitReport] = {}
         for real in ("float", "double"):
             for search in (*fast, ",".join([*fast, "sequential"])):
+                out = work / f"{real}_{search.replace(',', '_')}"
+                options = EmitOptions(real=real, search=search)
                 try:
-                    reports[real, search] = emit_c(
-                        partition,
-                        work / f"{real}_{search.replace(',', '_')}",
-                        real=real,
-                        nu=nu,
-                        search=search,
-                        mpqp=mpqp,
-                        tree=tree,
-                    )
+                    reports[real, search] = emit_c(partition, mpqp, out, options, tree=tree)
                 except CodegenError as exc:  # float on an ill-conditioned problem
                     print(f"tables {real:<6} {search:<30}: not emitted ({exc})")
         if (args.real, fast[0]) not in reports:
@@ -184,8 +177,8 @@ def main(argv: list[str] | None = None) -> None:
         X.astype(np.float64).tofile(states)
         labels = {"bst": "BST", "activeset": "active set"}
         rows = {}
-        # Each fast path from its own emission (the firmware image without Algorithm 1), the
-        # sequential search from the one holding all.
+        # Each fast path from its own emission, the sequential search from the one holding all
+        # (its files apart from the fast path's).
         for s in fast:
             exe = _harness(work / f"{args.real}_{s}", work / f"bench_{s}", ("-std=c99", "-O2"))
             rows[labels[s]] = time_search(exe, states, s, 1)

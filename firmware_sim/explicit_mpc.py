@@ -2,11 +2,11 @@
 
 ``u_tilde(k)`` is the first move of eq. (17) from ``<prefix>_evaluate`` (the fast path: the
 search tree or the active-set search) or one named search, e.g. ``<prefix>_evaluate_sequential``
-(the paper's Algorithm 1). The C status is logged per step: >= 0 when x_a is inside the partition
-(the region index for the sequential and active-set searches, the leaf index for the tree), -1
-outside (the terminal gain K x_a clamped to the input-error bounds: the online MPC's fallback
-too), -2 for a non-finite x_a (u_tilde = 0) or -3 past the active-set step limit, as documented
-in the header.
+(the paper's Algorithm 1). The C status (:class:`~tiltgen.firmware.status.FirmwareStatus`) is
+logged per step with the region found: OK when x_a is inside the partition, OUTSIDE outside (the
+terminal gain K x_a clamped to the input-error bounds: the online MPC's fallback too), NONFINITE
+for a non-finite x_a (u_tilde = 0) or UNCERTIFIED when the active-set search has no KKT
+certificate (the same fallback), as documented in the header.
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ from firmware_sim.online_mpc import OnlineMPC, Status
 from tiltgen.design.pipeline import Design
 from tiltgen.explicit.partition import Partition
 from tiltgen.firmware.build import CController
-from tiltgen.firmware.codegen import emit_c
+from tiltgen.firmware.codegen import EmitOptions, emit_c
+from tiltgen.firmware.status import FirmwareStatus
 
 
 @dataclass
@@ -39,18 +40,13 @@ class ExplicitMPC:
     region: list[int] = field(default_factory=list)
     deviation: list[float] = field(default_factory=list)
 
-    @property
-    def _regions(self) -> bool:
-        """Whether a status >= 0 is a region index (not a tree leaf)."""
-        return (self.search or self.firmware.info.searches[0]) != "bst"
-
     def __call__(self, x_a: np.ndarray, t: float) -> np.ndarray:
-        status, u_tilde = self.firmware.evaluate(x_a, self.search)
-        self.status.append(status)
-        self.region.append(status if status >= 0 and self._regions else -1)
+        status, region, u_tilde = self.firmware.evaluate(x_a, self.search)
+        self.status.append(int(status))
+        self.region.append(region if region < self.firmware.info.n_regions else -1)
         if self.referee is not None:
             u_online = self.referee(x_a, t)
-            solved = status >= 0 and self.referee.status[-1] == Status.SOLVED
+            solved = status == FirmwareStatus.OK and self.referee.status[-1] == Status.SOLVED
             self.deviation.append(float(np.abs(u_tilde - u_online).max()) if solved else np.nan)
         return u_tilde
 
@@ -62,17 +58,8 @@ def build_firmware(
     real: str = "double",
     search: str = "activeset,sequential",
 ) -> CController:
-    """Emit the C for ``partition`` (the explicit solution of ``design.mpqp()``) into ``out_dir``
-    and compile it."""
-    bounds = design.condensed.bounds
-    emit_c(
-        partition,
-        out_dir,
-        real=real,
-        search=search,
-        mpqp=design.mpqp(),
-        u_bounds=(bounds.u_tilde_min, bounds.u_tilde_max),
-        config_hash=design.config.hash,
-        fallback_gain=design.terminal.K,
-    )
+    """Emit the C for ``partition`` (the explicit solution of ``design.mpqp()``, whose meta
+    carries the input-error bounds, the terminal gain and the configuration hash) into
+    ``out_dir`` and compile it."""
+    emit_c(partition, design.mpqp(), out_dir, EmitOptions(real=real, search=search))
     return CController.build(out_dir)

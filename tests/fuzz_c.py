@@ -25,8 +25,9 @@ from tiltgen.explicit import examples
 from tiltgen.explicit.mpqp import MPQP, load_mpqp
 from tiltgen.explicit.partition import Partition, load_partition
 from tiltgen.explicit.solver import solve
-from tiltgen.firmware.build import compile_executable
-from tiltgen.firmware.codegen import CodegenError, emit_c
+from tiltgen.firmware.build import compile_executable, read_header
+from tiltgen.firmware.codegen import CodegenError, EmitOptions, emit_c
+from tiltgen.firmware.search_tree import default_nu
 
 DRIVER = Path(__file__).parent / "c" / "fuzz_driver.c"
 SANITIZE = (
@@ -69,11 +70,20 @@ def seed_points(partition: Partition, per_region: int, seed: int, vertices: int 
     return np.clip(np.array(points), partition.theta_lb, partition.theta_ub)
 
 
-def write_seeds(
-    path: Path, partition: Partition, nu: int, bounds: tuple | None, points: np.ndarray
-) -> Path:
+def bounded(mpqp: MPQP, bound: float) -> MPQP:
+    """``mpqp`` with the input bounds +-``bound`` on its first move in its meta (where emit_c
+    reads them: the firmware clamps every u to them)."""
+    nu = mpqp.meta.get("nu", mpqp.nz)
+    return mpqp.replace(
+        meta={**mpqp.meta, "u_tilde_min": [-bound] * nu, "u_tilde_max": [bound] * nu}
+    )
+
+
+def write_seeds(path: Path, partition: Partition, mpqp: MPQP, points: np.ndarray) -> Path:
     """The driver's input file: box, input bounds (+-inf for none) and the seed points."""
-    lo, hi = bounds if bounds is not None else (np.full(nu, -np.inf), np.full(nu, np.inf))
+    nu = default_nu(partition, mpqp.meta.get("nu"))
+    lo = mpqp.meta.get("u_tilde_min", np.full(nu, -np.inf))
+    hi = mpqp.meta.get("u_tilde_max", np.full(nu, np.inf))
     parts = [partition.theta_lb, partition.theta_ub, lo, hi, points]
     np.concatenate([np.asarray(p, dtype=np.float64).ravel() for p in parts]).tofile(path)
     return path
@@ -81,7 +91,7 @@ def write_seeds(
 
 def build(c_dir: Path, exe: Path, cc: str = "gcc") -> Path:
     """The driver compiled with the firmware of ``c_dir`` under the sanitizers."""
-    sources = [DRIVER, c_dir / "empc.c", c_dir / "empc_data.c"]
+    sources = [DRIVER, *(c_dir / name for name in read_header(c_dir).sources)]
     return compile_executable(sources, c_dir, exe, cc=cc, cflags=SANITIZE)
 
 
@@ -116,45 +126,28 @@ def run(exe: Path, seeds: Path, n: int) -> tuple[dict[str, dict[str, int]], str]
 EXAMPLE_SEARCHES = ("activeset", "bst,sequential")
 
 
-def examples_to_fuzz() -> dict[str, tuple[Partition, MPQP, tuple | None]]:
-    """The two examples, with their input bounds (the projection has none)."""
-    di = examples.double_integrator(3)
+def examples_to_fuzz() -> dict[str, tuple[Partition, MPQP]]:
+    """The two examples: the double integrator with its input bounds, the projection without."""
+    di = bounded(examples.double_integrator(3), 1.0)
     hand = examples.hand_2d()
     return {
-        "double_integrator_N3": (solve(di, progress=False), di, ([-1.0], [1.0])),
-        "hand_2d": (solve(hand, progress=False), hand, None),
+        "double_integrator_N3": (solve(di, progress=False), di),
+        "hand_2d": (solve(hand, progress=False), hand),
     }
 
 
 def fuzz_emission(
-    work: Path,
-    partition: Partition,
-    mpqp: MPQP,
-    bounds: tuple | None,
-    real: str,
-    search: str,
-    n: int,
+    out: Path, partition: Partition, mpqp: MPQP, options: EmitOptions, n: int
 ) -> tuple[dict[str, dict[str, int]], str] | None:
-    """Emit ``search`` in ``real``, build it under the sanitizers and run ``n`` inputs (seeded
-    with the partition's facet and vertex points): the counts and findings, or None if emit_c
-    refuses the emission (float on an ill-conditioned problem)."""
-    out = work / f"{real}_{search.replace(',', '_')}"
+    """Emit into ``out``, build under the sanitizers and run ``n`` inputs (seeded with the
+    partition's facet and vertex points): the counts and findings, or None if emit_c refuses
+    the emission (float on an ill-conditioned problem)."""
     try:
-        report = emit_c(
-            partition,
-            out,
-            real=real,
-            search=search,
-            mpqp=mpqp,
-            nu=mpqp.meta.get("nu"),
-            u_bounds=bounds,
-            fallback_gain=mpqp.meta.get("terminal_gain"),
-        )
+        emit_c(partition, mpqp, out, options)
     except CodegenError as exc:
-        print(f"  {real} {search}: not emitted ({exc})")
+        print(f"  {options.real} {options.search}: not emitted ({exc})")
         return None
-    points = seed_points(partition, 2, 0)
-    seeds = write_seeds(out / "seeds.f64", partition, report.nu, bounds, points)
+    seeds = write_seeds(out / "seeds.f64", partition, mpqp, seed_points(partition, 2, 0))
     return run(build(out, out / "fuzz"), seeds, n)
 
 
@@ -167,16 +160,17 @@ def main(argv: list[str] | None = None) -> int:
     cases = {name: (*case, EXAMPLE_SEARCHES) for name, case in examples_to_fuzz().items()}
     if args.partition is not None:
         mpqp = load_mpqp(args.partition / "mpqp.npz")
-        bounds = (mpqp.meta["u_tilde_min"], mpqp.meta["u_tilde_max"])
-        case = (load_partition(args.partition), mpqp, bounds, ("activeset,sequential",))
+        case = (load_partition(args.partition), mpqp, ("activeset,sequential",))
         cases[str(args.partition)] = case
     found = 0
-    for label, (partition, mpqp, bounds, searches) in cases.items():
+    for label, (partition, mpqp, searches) in cases.items():
         print(f"{label}: {partition.n_regions} regions, {args.n} inputs per search")
         with tempfile.TemporaryDirectory(prefix="tiltgen_fuzz_") as tmp:
             for real in ("double", "float"):
                 for search in searches:
-                    result = fuzz_emission(Path(tmp), partition, mpqp, bounds, real, search, args.n)
+                    out = Path(tmp) / f"{real}_{search.replace(',', '_')}"
+                    options = EmitOptions(real=real, search=search)
+                    result = fuzz_emission(out, partition, mpqp, options, args.n)
                     if result is None:
                         continue
                     counts, findings = result

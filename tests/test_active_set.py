@@ -11,9 +11,10 @@ from tiltgen.explicit.mpqp import MPQP
 from tiltgen.explicit.partition import Partition
 from tiltgen.explicit.qp import solve_qp
 from tiltgen.explicit.solver import solve
-from tiltgen.firmware.active_set import OUTSIDE, active_set_tables, locate, step_statistics
+from tiltgen.firmware.active_set import active_set_tables, locate, step_statistics
 from tiltgen.firmware.build import CController
 from tiltgen.firmware.codegen import emit_c
+from tiltgen.firmware.status import FirmwareStatus
 
 
 def one_sided() -> MPQP:
@@ -82,11 +83,11 @@ def test_locate_finds_every_region(name: str) -> None:
     deep = depth(partition, points, owner) > 1e-7
     for x, i in zip(points[deep], owner[deep], strict=True):
         found = locate(tables, x)
-        assert found.status >= 0, (i, found)
+        assert found.status == FirmwareStatus.OK, (i, found)
         # Under degeneracy several active sets share the law (the vertex of primal_degenerate,
         # the meeting faces of dual_degenerate): the one found may be no region's.
         assert (
-            found.status in (i, partition.n_regions) or partition.containing(x, 1e-7)[found.status]
+            found.region in (i, partition.n_regions) or partition.containing(x, 1e-7)[found.region]
         ), (i, found)
         # The partition's laws are verified to 1e-6 (some are off by 1e-7); the search
         # evaluates the law from its active set, which keeps those rows tight to round-off.
@@ -128,11 +129,12 @@ def test_c_takes_the_decisions_of_its_model(name: str, tmp_path) -> None:
     points, _ = probe_points(partition, rays=4, seed=4)
     rng = np.random.default_rng(4)
     points = np.vstack([points, rng.uniform(mpqp.theta_lb, mpqp.theta_ub, (500, mpqp.nth))])
-    emit_c(partition, tmp_path, real="double", search="activeset", mpqp=mpqp)
-    status, u = CController.build(tmp_path).evaluate_many(points)
+    emit_c(partition, mpqp, tmp_path)
+    status, region, u = CController.build(tmp_path).evaluate_many(points)
     expected = [locate(tables, x) for x in points]
     np.testing.assert_array_equal(status, [e.status for e in expected])
-    inside = status >= 0
+    np.testing.assert_array_equal(region, [e.region for e in expected])
+    inside = status == FirmwareStatus.OK
     assert 0 < inside.sum() < len(points)  # both branches of the search are compared
     z = np.array([e.z[: u.shape[1]] for e, ok in zip(expected, inside, strict=True) if ok])
     np.testing.assert_allclose(u[inside], z, rtol=1e-9, atol=1e-9)
@@ -145,7 +147,7 @@ def test_locate_says_outside_where_the_qp_is_infeasible() -> None:
     X = rng.uniform(mpqp.theta_lb, mpqp.theta_ub, size=(2000, mpqp.nth))
     infeasible = np.array([solve_qp(mpqp, x) is None for x in X])
     assert 0 < infeasible.sum() < len(X)
-    outside = np.array([locate(tables, x).status == OUTSIDE for x in X])
+    outside = np.array([locate(tables, x).status == FirmwareStatus.OUTSIDE for x in X])
     np.testing.assert_array_equal(outside, infeasible)
 
 
@@ -165,12 +167,14 @@ def test_tiltrotor_partition_in_python_and_c(design, partition, tmp_path) -> Non
     stats = step_statistics(tables, points)
     assert stats["outside"] == stats["uncertified"] == 0
     assert stats["max_steps"] <= tables.max_steps // 4
-    emit_c(partition, tmp_path, real="double", search="activeset", mpqp=mpqp)
-    status, u = CController.build(tmp_path).evaluate_many(points)
-    expected = np.array([locate(tables, x).status for x in points])
-    np.testing.assert_array_equal(status, expected)
+    emit_c(partition, mpqp, tmp_path)
+    status, region, u = CController.build(tmp_path).evaluate_many(points)
+    expected = [locate(tables, x) for x in points]
+    np.testing.assert_array_equal(status, [e.status for e in expected])
+    np.testing.assert_array_equal(region, [e.region for e in expected])
     deep = d > 1e-6
-    np.testing.assert_array_equal(status[deep], owner[deep])
+    assert np.all(status[deep] == FirmwareStatus.OK)
+    np.testing.assert_array_equal(region[deep], owner[deep])
     law = np.einsum("nij,nj->ni", partition.K[owner], points) + partition.c[owner]
     scale = np.maximum(1.0, np.abs(law).max(axis=1))
     # The laws' gains reach 1e7 here: the error is measured relative to |K| |x|, which is what

@@ -6,23 +6,26 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fuzz_c import facet_points
+from fuzz_c import bounded, facet_points
 
 from tiltgen.explicit import examples
 from tiltgen.explicit.mpqp import MPQP
 from tiltgen.explicit.partition import Partition
 from tiltgen.explicit.solver import solve
 from tiltgen.firmware.build import CController
-from tiltgen.firmware.codegen import CodegenError, emit_c
+from tiltgen.firmware.codegen import CodegenError, EmitOptions, emit_c
 from tiltgen.firmware.precision import FLOAT_RTOL
+from tiltgen.firmware.status import FirmwareStatus
 
 BOX_STATES = 100_000
 AGREEMENT = 0.9999
 NEAR = 1e-6  # how close to a facet between regions the boundary states are
-PROBLEMS = {
-    "double_integrator_N3": lambda: examples.double_integrator(3),
+PROBLEMS = {  # input bounds +-1, the problems' own, where they have them
+    "double_integrator_N3": lambda: bounded(examples.double_integrator(3), 1.0),
     "hand_2d": examples.hand_2d,
-    "random_4x2_unstable": lambda: examples.random_system(4, 2, 3, seed=2, unstable=True),
+    "random_4x2_unstable": lambda: bounded(
+        examples.random_system(4, 2, 3, seed=2, unstable=True), 1.0
+    ),
 }
 # Far inside the rule (estimates a decade or more below FLOAT_RTOL): these must be emitted.
 MUST_EMIT = {
@@ -54,11 +57,11 @@ def facet_states(partition: Partition, per_region: int, seed: int) -> np.ndarray
 
 
 def agreement(single: CController, double: CController, X: np.ndarray, search: str) -> float:
-    """The share of states where float gives double's status class and u within FLOAT_RTOL of
-    it (relative to max(1, |u|))."""
-    s32, u32 = single.evaluate_many(X, search)
-    s64, u64 = double.evaluate_many(X, search)
-    same = np.minimum(s32, 0) == np.minimum(s64, 0)
+    """The share of states where float gives double's status and u within FLOAT_RTOL of it
+    (relative to max(1, |u|)); the region may differ, within the tolerance of a facet."""
+    s32, _, u32 = single.evaluate_many(X, search)
+    s64, _, u64 = double.evaluate_many(X, search)
+    same = s32 == s64
     err = np.abs(u32 - u64).max(axis=1) / np.maximum(1.0, np.abs(u64).max(axis=1))
     return float(np.mean(same & (err <= FLOAT_RTOL)))
 
@@ -66,16 +69,15 @@ def agreement(single: CController, double: CController, X: np.ndarray, search: s
 @pytest.mark.parametrize("search", ["bst", "activeset", "sequential"])
 def test_float_is_right_or_refused(problem, search: str, tmp_path) -> None:
     name, mpqp, partition = problem
-    bounds = ([-1.0] * mpqp.meta["nu"], [1.0] * mpqp.meta["nu"]) if "nu" in mpqp.meta else None
-    kwargs = {"search": search, "mpqp": mpqp, "nu": mpqp.meta.get("nu"), "u_bounds": bounds}
+    emitted = "bst,sequential" if search == "sequential" else search  # beside a fast path
     try:
-        emit_c(partition, tmp_path / "float", real="float", **kwargs)
+        emit_c(partition, mpqp, tmp_path / "float", EmitOptions(real="float", search=emitted))
     except CodegenError as exc:
         assert (name, search) not in MUST_EMIT, exc
         assert "emit in double" in str(exc) and "\n" not in str(exc)
         assert not (tmp_path / "float").exists()
         return
-    emit_c(partition, tmp_path / "double", real="double", **kwargs)
+    emit_c(partition, mpqp, tmp_path / "double", EmitOptions(search=emitted))
     single, double = (CController.build(tmp_path / real) for real in ("float", "double"))
     rng = np.random.default_rng(5)
     box = rng.uniform(mpqp.theta_lb, mpqp.theta_ub, size=(BOX_STATES, mpqp.nth))
@@ -84,13 +86,13 @@ def test_float_is_right_or_refused(problem, search: str, tmp_path) -> None:
     assert agreement(single, double, box, search) >= AGREEMENT
     assert agreement(single, double, near, search) >= AGREEMENT
     # Near a facet between regions both builds are inside: a law, not a fallback.
-    assert np.all(double.evaluate_many(near, search)[0] >= 0)
+    assert np.all(double.evaluate_many(near, search)[0] == FirmwareStatus.OK)
 
 
 def test_tiltrotor_is_refused_in_float(design, partition, tmp_path) -> None:
     """Its laws' gains reach 8e6: float cannot evaluate them, whatever the search."""
-    for search in ("activeset", "sequential"):
+    for search in ("activeset", "activeset,sequential"):
         with pytest.raises(CodegenError, match=r"gains up to [0-9.]+e\+06") as exc:
-            emit_c(partition, tmp_path, real="float", search=search, mpqp=design.mpqp(), nu=4)
+            emit_c(partition, design.mpqp(), tmp_path, EmitOptions(real="float", search=search))
         assert "\n" not in str(exc.value)
     assert not any(tmp_path.iterdir())

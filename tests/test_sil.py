@@ -7,6 +7,7 @@ import pytest
 
 from firmware_sim.experiments import fly
 from firmware_sim.explicit_mpc import build_firmware
+from tiltgen.firmware.status import FirmwareStatus
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,7 @@ def test_short_flight_tracks_and_equals_the_online_mpc(design, firmware, control
     commanded = run.trajectory.u_cmd
     assert np.all(commanded >= np.array(v.u_min) - 1e-9)
     assert np.all(commanded <= np.array(v.u_max) + 1e-9)
-    inside = run.status >= 0
+    inside = run.status == FirmwareStatus.OK
     checked = ~np.isnan(run.deviation)
     # The take-off error sits on the partition's boundary; most steps must be inside and checked.
     assert inside.mean() > 0.5 and checked.sum() > 0.5 * len(checked)
@@ -36,13 +37,13 @@ def test_outside_the_partition_the_firmware_applies_the_terminal_gain(design, fi
     b = design.condensed.bounds
     x_a = np.zeros(24)
     x_a[0] = 5.0  # far beyond the box: no region, no QP solution
-    status, u = firmware.evaluate(x_a, search)
-    assert status == -1
+    status, _, u = firmware.evaluate(x_a, search)
+    assert status == FirmwareStatus.OUTSIDE
     expected = np.clip(design.terminal.K @ x_a, b.u_tilde_min, b.u_tilde_max)
     assert u == pytest.approx(expected, rel=1e-12, abs=1e-12)
-    status, u = firmware.evaluate(np.full(24, np.nan), search)
-    assert status == -2 and not u.any()
+    status, _, u = firmware.evaluate(np.full(24, np.nan), search)
+    assert status == FirmwareStatus.NONFINITE and not u.any()
     # The largest finite state: K x_a is summed without inf - inf and clamped to a bound.
-    status, u = firmware.evaluate(np.full(24, np.finfo(np.float64).max), search)
+    status, _, u = firmware.evaluate(np.full(24, np.finfo(np.float64).max), search)
     expected = np.where(design.terminal.K.sum(axis=1) > 0, b.u_tilde_max, b.u_tilde_min)
-    assert status == -1 and np.array_equal(u, expected)
+    assert status == FirmwareStatus.OUTSIDE and np.array_equal(u, expected)

@@ -302,28 +302,13 @@ def emit_c_cmd(
 ) -> None:
     """Emit a partition (a synth output) as C: <prefix>.h, <prefix>.c, <prefix>_data.c."""
     from tiltgen.explicit.partition import load_partition
-    from tiltgen.firmware.codegen import emit_c
+    from tiltgen.firmware.codegen import EmitOptions, emit_c
 
     partition = load_partition(directory)
     mpqp_file = directory / MPQP_FILE
     mpqp = load_mpqp(mpqp_file) if mpqp_file.exists() else None
-    meta = mpqp.meta if mpqp is not None else {}
-    bounds = None
-    if "u_tilde_min" in meta:
-        bounds = (np.array(meta["u_tilde_min"]), np.array(meta["u_tilde_max"]))
-    report = emit_c(
-        partition,
-        out,
-        real=real,
-        prefix=prefix,
-        search=search,
-        mpqp=mpqp,
-        nu=meta.get("nu"),
-        u_bounds=bounds,
-        config_hash=meta.get("config_hash"),
-        fallback_gain=np.array(meta["terminal_gain"]) if "terminal_gain" in meta else None,
-        tree_budget=tree_budget,
-    )
+    options = EmitOptions(real=real, search=search, prefix=prefix, tree_budget=tree_budget)
+    report = emit_c(partition, mpqp, out, options)
     for path in report.files:
         click.echo(str(path))
     click.echo(

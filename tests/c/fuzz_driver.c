@@ -8,8 +8,9 @@
  * and a little around the box, seed points as they are and nudged by one ulp per entry, box
  * bounds and one ulp beyond them, and any of these with entries replaced by NaN, +-Inf, +-0,
  * denormals, +-DBL_MAX, +-FLT_MAX, +-1e300 (the whole vector too). The header's contract is
- * checked on every call: a valid status, NONFINITE exactly for non-finite input with u = 0
- * (clamped to the bounds), and u finite and within [u_lb, u_ub]. STREAM (default 0) selects
+ * checked on every call: a status of the enum, a region below N_REGIONS when it is OK and
+ * NO_REGION otherwise, NONFINITE exactly for non-finite input with u = 0 (clamped to the bounds),
+ * and u finite and within [u_lb, u_ub]. STREAM (default 0) selects
  * the random stream, so that runs in parallel draw different inputs. Prints one line of counts
  * per search; exit 1 on a contract violation.
  */
@@ -27,19 +28,13 @@
 #define NEXT_ nextafterf
 #define REAL_MAX_ FLT_MAX
 #endif
-#if EMPC_HAS_BST
-#define FAST_LIMIT EMPC_N_LEAVES
-#else
-#define FAST_LIMIT (EMPC_N_REGIONS + 1) /* N_REGIONS: optimal, no stored region's active set */
-#endif
 
-typedef int (*search_fn)(const empc_real *, empc_real *);
+typedef empc_status (*search_fn)(const empc_real *, empc_real *, uint32_t *);
 
 struct search {
     const char *name;
     search_fn fn;
-    int limit; /* statuses >= 0 are below it */
-    long counts[4]; /* >= 0, OUTSIDE, NONFINITE, UNCERTIFIED */
+    long counts[4]; /* OK, OUTSIDE, NONFINITE, UNCERTIFIED: -status */
     long failures;
 };
 
@@ -115,8 +110,9 @@ static void draw(long i, empc_real x[EMPC_NX])
 static void check(struct search *s, const empc_real x[EMPC_NX])
 {
     empc_real u[EMPC_NU];
+    uint32_t region = 0xDEADBEEFu;
     int j, finite_in = 1, ok = 1;
-    const int status = s->fn(x, u);
+    const empc_status status = s->fn(x, u, &region);
     for (j = 0; j < EMPC_NX; ++j) {
         finite_in &= isfinite(x[j]) != 0;
     }
@@ -125,10 +121,13 @@ static void check(struct search *s, const empc_real x[EMPC_NX])
         ok &= isfinite(u[j]) && u[j] >= u_lb[j] && u[j] <= u_ub[j];
         ok &= status != EMPC_NONFINITE || u[j] == (empc_real)zero;
     }
-    ok &= status >= -3 && status < s->limit && (status == EMPC_NONFINITE) == !finite_in;
+    ok &= (status == EMPC_OK || status == EMPC_OUTSIDE || status == EMPC_NONFINITE
+           || status == EMPC_UNCERTIFIED) && (status == EMPC_NONFINITE) == !finite_in;
+    ok &= status == EMPC_OK ? region <= EMPC_NO_REGION : region == EMPC_NO_REGION;
     if (!ok) {
         if (s->failures < 10) {
-            fprintf(stderr, "%s: contract violated (status %d) at x =", s->name, status);
+            fprintf(stderr, "%s: contract violated (status %d, region %lu) at x =", s->name,
+                    (int)status, (unsigned long)region);
             for (j = 0; j < EMPC_NX; ++j) {
                 fprintf(stderr, " %.17g", (double)x[j]);
             }
@@ -137,7 +136,7 @@ static void check(struct search *s, const empc_real x[EMPC_NX])
         s->failures += 1;
         return;
     }
-    s->counts[status >= 0 ? 0 : -status] += 1;
+    s->counts[-(int)status] += 1;
 }
 
 static int read_seeds(const char *path)
@@ -163,15 +162,15 @@ static int read_seeds(const char *path)
 int main(int argc, char **argv)
 {
     struct search searches[] = {
-        {"evaluate", empc_evaluate, FAST_LIMIT, {0, 0, 0, 0}, 0},
+        {"evaluate", empc_evaluate, {0, 0, 0, 0}, 0},
 #if EMPC_HAS_BST
-        {"bst", empc_evaluate_tree, EMPC_N_LEAVES, {0, 0, 0, 0}, 0},
+        {"bst", empc_evaluate_tree, {0, 0, 0, 0}, 0},
 #endif
 #if EMPC_HAS_ACTIVE_SET
-        {"activeset", empc_evaluate_active_set, EMPC_N_REGIONS + 1, {0, 0, 0, 0}, 0},
+        {"activeset", empc_evaluate_active_set, {0, 0, 0, 0}, 0},
 #endif
 #if EMPC_HAS_SEQUENTIAL
-        {"sequential", empc_evaluate_sequential, EMPC_N_REGIONS, {0, 0, 0, 0}, 0},
+        {"sequential", empc_evaluate_sequential, {0, 0, 0, 0}, 0},
 #endif
     };
     const int n_searches = (int)(sizeof searches / sizeof searches[0]);

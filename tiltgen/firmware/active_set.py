@@ -35,8 +35,8 @@ bounded by ``max_steps``; the method is finite, so the bound only guards against
 degenerate ties and round-off, and :func:`step_statistics` measures how far below it the
 partition's regions stay.
 
-:func:`locate` is the double-precision model of the C in ``templates/empc.c.j2`` (same steps,
-same tie-breaking), used to size the tables and to test the firmware against.
+:func:`locate` is the double-precision model of the C in ``templates/empc_active_set.c.j2``
+(same steps, same tie-breaking), used to size the tables and to test the firmware against.
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ import numpy as np
 
 from tiltgen.explicit.mpqp import MPQP
 from tiltgen.explicit.partition import Partition
+from tiltgen.firmware.status import FirmwareStatus
 
 __all__ = [
     "ActiveSetTables",
@@ -71,8 +72,6 @@ _DUPLICATE_DECIMALS = 12
 # Rows whose normal in z is this small relative to the largest act on theta alone.
 _PARAMETER_ROW_RTOL = 1e-14
 _WORD = 32  # bits per mask word (uint32_t in C)
-
-OUTSIDE, UNCERTIFIED = -1, -3
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,11 +151,13 @@ class ActiveSetTables:
 
 @dataclass(frozen=True)
 class Located:
-    """What :func:`locate` found: ``status`` (the region index >= 0, ``n_regions`` if the
-    optimal active set is no stored region's, or :data:`OUTSIDE` / :data:`UNCERTIFIED`), the
-    minimiser ``z`` (None unless optimal), its active set (the mp-QP's rows) and the steps."""
+    """What :func:`locate` found, as the firmware returns it: ``status`` (OK, OUTSIDE or
+    UNCERTIFIED), the ``region`` (``n_regions``, the firmware's NO_REGION, unless the status is
+    OK and the optimal active set is a stored region's), the minimiser ``z`` (None unless OK),
+    its active set (the mp-QP's rows) and the steps."""
 
-    status: int
+    status: FirmwareStatus
+    region: int
     z: np.ndarray | None
     active: tuple[int, ...]
     steps: int
@@ -283,9 +284,10 @@ def multiplier_rtol(tables: ActiveSetTables, real: str) -> float:
 
 
 def round_up(value: float) -> float:
-    """``value`` (> 0) rounded up to one significant digit: a tolerance a header can print."""
-    exponent = np.floor(np.log10(value))
-    return float(np.ceil(value / 10.0**exponent) * 10.0**exponent)
+    """``value`` (> 0) rounded up to one significant digit: a tolerance a header can print (the
+    double nearest that decimal, so that it prints as one digit)."""
+    exponent = int(np.floor(np.log10(value)))
+    return float(f"{int(np.ceil(value / 10.0**exponent))}e{exponent}")
 
 
 def locate(
@@ -304,7 +306,7 @@ def locate(
     t = tables
     theta = np.asarray(theta, dtype=np.float64)
     if np.any(t.param_w + t.param_S @ theta < -eps):
-        return Located(OUTSIDE, None, (), 0)
+        return Located(FirmwareStatus.OUTSIDE, t.n_regions, None, (), 0)
     s = t.S @ theta
     z_u = t.Ku @ theta
     z = z_u.copy()
@@ -321,7 +323,9 @@ def locate(
         while True:
             steps += 1
             if steps > t.max_steps:
-                return Located(UNCERTIFIED, None, _original(t, active), steps)
+                return Located(
+                    FirmwareStatus.UNCERTIFIED, t.n_regions, None, _original(t, active), steps
+                )
             ratios = _solve(t.M[np.ix_(active, active)], t.M[active, p])
             curvature = t.M[p, p] - t.M[p, active] @ ratios
             dependent = len(active) >= t.nz or curvature <= dep_rtol * t.M[p, p]
@@ -334,7 +338,9 @@ def locate(
             full = np.inf if dependent else t.violations(z, s)[p] / curvature
             step = min(partial, full)
             if not np.isfinite(step):
-                return Located(OUTSIDE, None, _original(t, active), steps)
+                return Located(
+                    FirmwareStatus.OUTSIDE, t.n_regions, None, _original(t, active), steps
+                )
             if not dependent:
                 z = z - step * (t.HiGt[:, p] - t.HiGt[:, active] @ ratios)
             lam = lam - step * ratios
@@ -354,8 +360,10 @@ def locate(
         tol = distance_eps + multiplier_rtol(t, real) * float(np.sum(np.abs(lam)))
         tight = np.abs(t.violations(z, s)[active])
         if not (np.all(tight <= tol) and np.all(lam >= -tol)):
-            return Located(UNCERTIFIED, None, _original(t, active), steps)
-    return Located(_region_of(t, active), z, _original(t, active), steps)
+            return Located(
+                FirmwareStatus.UNCERTIFIED, t.n_regions, None, _original(t, active), steps
+            )
+    return Located(FirmwareStatus.OK, _region_of(t, active), z, _original(t, active), steps)
 
 
 def _solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -406,11 +414,11 @@ def step_statistics(
     for theta in points:
         found = locate(tables, theta, eps, distance_eps, real)
         counts["max_steps"] = max(counts["max_steps"], found.steps)
-        if found.status == OUTSIDE:
+        if found.status == FirmwareStatus.OUTSIDE:
             counts["outside"] += 1
-        elif found.status == UNCERTIFIED:
+        elif found.status == FirmwareStatus.UNCERTIFIED:
             counts["uncertified"] += 1
         else:
             counts["inside"] += 1
-            counts["unmatched"] += found.status == tables.n_regions
+            counts["unmatched"] += found.region == tables.n_regions
     return counts

@@ -19,13 +19,16 @@ import sys
 import tempfile
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import Any, NamedTuple
 
 import cffi
 import numpy as np
 
+from tiltgen.firmware.status import FirmwareStatus, c_enum
+
 __all__ = [
     "CController",
+    "Evaluation",
     "FirmwareInfo",
     "build_extension",
     "compile_executable",
@@ -57,8 +60,27 @@ class FirmwareInfo:
     prefix: str
     nx: int
     nu: int
+    n_regions: int
     real: str
     searches: tuple[str, ...]
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        """The C sources of the firmware (the example apart)."""
+        p = self.prefix
+        extra = (
+            (f"{p}_sequential.c", f"{p}_sequential_data.c") if "sequential" in self.searches else ()
+        )
+        return (f"{p}.c", f"{p}_data.c", *extra)
+
+
+class Evaluation(NamedTuple):
+    """What an evaluate function returned: the status, the region (``n_regions``, the header's
+    ``NO_REGION``, unless the status is OK and the search knows it) and ``u`` as float64."""
+
+    status: FirmwareStatus
+    region: int
+    u: np.ndarray
 
 
 #: Per search: the header macro saying it is present, and its function's name after the prefix.
@@ -84,6 +106,7 @@ def read_header(c_dir: str | Path, prefix: str = "empc") -> FirmwareInfo:
         prefix=prefix,
         nx=macro("NX"),
         nu=macro("NU"),
+        n_regions=macro("N_REGIONS"),
         real=real.group(1),
         searches=tuple(s for s, flag in _SEARCH_MACROS.items() if macro(flag)),
     )
@@ -98,21 +121,21 @@ def build_extension(
     sanitize: bool = False,
     build_dir: str | Path | None = None,
 ) -> ModuleType:
-    """Compile ``<prefix>.c`` and ``<prefix>_data.c`` of ``c_dir`` into an extension module
-    (cached under ``build_dir``, default :func:`default_build_dir`) and import it.
+    """Compile the firmware sources of ``c_dir`` into an extension module (cached under
+    ``build_dir``, default :func:`default_build_dir`) and import it.
 
     ``sanitize`` adds ``-fsanitize=address,undefined``; such a module only loads into a Python
     started with the ASan runtime preloaded (``LD_PRELOAD=$(gcc -print-file-name=libasan.so)``).
-    The module's ``lib`` has the two evaluate functions and the header's size macros.
+    The module's ``lib`` has the evaluate functions, the status enum and the size macros.
     """
     c_dir = Path(c_dir).resolve()
-    info = _built_info(c_dir, prefix, extra_cflags)
-    sources = [c_dir / f"{prefix}.c", c_dir / f"{prefix}_data.c"]
+    info = read_header(c_dir, prefix)
+    sources = [c_dir / name for name in info.sources]
     cflags = [*BASE_CFLAGS, *(("-fopenmp",) if openmp else ()), *extra_cflags]
     cflags += list(SANITIZE_FLAGS) if sanitize else []
     ldflags = [f for f in cflags if f.startswith(("-fopenmp", "-fsanitize"))]
     digest = hashlib.sha256()
-    for path in [c_dir / f"{prefix}.h", *sources]:
+    for path in [c_dir / f"{prefix}.h", c_dir / f"{prefix}_tables.h", *sources]:
         digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
     digest.update(repr((cflags, _cdef(info), sys.version, cffi.__version__)).encode())
     name = f"_{prefix}_{digest.hexdigest()[:16]}"
@@ -143,29 +166,20 @@ def build_extension(
     return module
 
 
-def _built_info(c_dir: Path, prefix: str, cflags: tuple[str, ...]) -> FirmwareInfo:
-    """The header's declarations as compiled with ``cflags`` (``-D<PREFIX>_OMIT_SEQUENTIAL``
-    leaves the sequential search out)."""
-    info = read_header(c_dir, prefix)
-    if f"-D{prefix.upper()}_OMIT_SEQUENTIAL" in cflags:
-        searches = tuple(s for s in info.searches if s != "sequential")
-        info = dataclasses.replace(info, searches=searches)
-    return info
-
-
 def _cdef(info: FirmwareInfo) -> str:
-    """The declarations cffi needs from ``<prefix>.h`` (pointers instead of sized arrays)."""
+    """The declarations cffi needs from ``<prefix>.h`` (pointers instead of sized arrays), the
+    status enum from :class:`~tiltgen.firmware.status.FirmwareStatus`."""
     p, P = info.prefix, info.prefix.upper()
+    statuses = ", ".join(f"{name} = {value}" for name, value, _ in c_enum(p))
+    signature = f"(const {p}_real *x, {p}_real *u, uint32_t *region);"
     lines = [
         f"typedef {info.real} {p}_real;",
+        f"typedef enum {{ {statuses} }} {p}_status;",
         f"#define {P}_NX {info.nx}",
         f"#define {P}_NU {info.nu}",
-        f"#define {P}_OUTSIDE -1",
-        f"#define {P}_NONFINITE -2",
-        f"int {p}_evaluate(const {p}_real *x, {p}_real *u);",
+        f"{p}_status {p}_evaluate{signature}",
     ]
-    for search in info.searches:
-        lines.append(f"int {p}_evaluate_{_FUNCTIONS[search]}(const {p}_real *x, {p}_real *u);")
+    lines += [f"{p}_status {p}_evaluate_{_FUNCTIONS[s]}{signature}" for s in info.searches]
     return "\n".join(lines)
 
 
@@ -173,9 +187,8 @@ class CController:
     """The compiled firmware called from Python with numpy arrays.
 
     ``evaluate(x)`` is the fast path (``<prefix>_evaluate``), ``evaluate(x, search)`` one of the
-    searches emitted (``"bst"``, ``"activeset"``, ``"sequential"``); it returns ``(status, u)``
-    with the header's status convention (region or leaf index >= 0, -1 outside, -2 non-finite
-    input, -3 step limit) and ``u`` as float64.
+    searches emitted (``"bst"``, ``"activeset"``, ``"sequential"``); each returns an
+    :class:`Evaluation`.
     """
 
     def __init__(self, module: ModuleType, info: FirmwareInfo):
@@ -191,33 +204,33 @@ class CController:
     @classmethod
     def build(cls, c_dir: str | Path, prefix: str = "empc", **kwargs: Any) -> CController:
         """:func:`build_extension` then wrap it."""
-        info = _built_info(Path(c_dir).resolve(), prefix, tuple(kwargs.get("extra_cflags", ())))
-        return cls(build_extension(c_dir, prefix, **kwargs), info)
+        return cls(build_extension(c_dir, prefix, **kwargs), read_header(c_dir, prefix))
 
-    def evaluate(self, x: np.ndarray, search: str | None = None) -> tuple[int, np.ndarray]:
-        """Status and first move at parameter ``x`` (fast path, or the named search)."""
+    def evaluate(self, x: np.ndarray, search: str | None = None) -> Evaluation:
+        """Status, region and first move at parameter ``x`` (fast path, or the named search)."""
         if search not in self._functions:
             raise RuntimeError(f"the firmware was emitted without the {search} search")
-        return self._call(self._functions[search], x)
-
-    def evaluate_many(
-        self, X: np.ndarray, search: str | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Statuses (n,) and moves (n, nu) for the parameters ``X`` (n, nx)."""
-        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
-        out = [self.evaluate(x, search) for x in X]
-        return np.array([s for s, _ in out], dtype=np.int64), np.array([u for _, u in out])
-
-    def _call(self, fn: object, x: np.ndarray) -> tuple[int, np.ndarray]:
         x = np.ascontiguousarray(x, dtype=self._dtype).reshape(-1)
         if x.shape != (self.info.nx,):
             raise ValueError(f"x must have {self.info.nx} entries, got {x.size}")
         u = np.zeros(self.info.nu, dtype=self._dtype)
-        status = fn(
+        region = self._ffi.new("uint32_t *")
+        status = self._functions[search](
             self._ffi.from_buffer(self._ctype, x),
             self._ffi.from_buffer(self._ctype, u, require_writable=True),
+            region,
         )
-        return int(status), u.astype(np.float64)
+        return Evaluation(FirmwareStatus(status), int(region[0]), u.astype(np.float64))
+
+    def evaluate_many(
+        self, X: np.ndarray, search: str | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Statuses (n,), regions (n,) and moves (n, nu) for the parameters ``X`` (n, nx)."""
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        out = [self.evaluate(x, search) for x in X]
+        status = np.array([e.status for e in out], dtype=np.int64)
+        region = np.array([e.region for e in out], dtype=np.int64)
+        return status, region, np.array([e.u for e in out])
 
 
 def compile_executable(

@@ -1,10 +1,13 @@
 """Plain C99 firmware for an explicit MPC partition, rendered from the Jinja templates in
 ``templates/``.
 
-:func:`emit_c` writes ``<prefix>.h`` (contract, dimensions, types), ``<prefix>.c`` (any of three
-point locations: the binary search tree of Tøndel, Johansen & Bemporad 2003, the active-set search
-of :mod:`tiltgen.firmware.active_set`, and the sequential search of the paper's Algorithm 1) and
-``<prefix>_data.c`` (static const tables). The tree and the sequential search store the
+:func:`emit_c` writes what a firmware engineer takes: ``<prefix>.h`` (the API: sizes, the status
+enum, the evaluate functions), ``<prefix>.c`` and ``<prefix>_data.c`` (the fast path, the active-set
+search of :mod:`tiltgen.firmware.active_set` and/or the binary search tree of Tøndel, Johansen &
+Bemporad 2003, and its static const tables), ``<prefix>_tables.h`` (the tables' layout, internal),
+an example ``<prefix>_example.c``, a ``Makefile`` and a ``CMakeLists.txt``; on request also the
+paper's Algorithm 1 (the sequential search) and its large tables, ``<prefix>_sequential.c`` and
+``<prefix>_sequential_data.c``. The tree and the sequential search store the
 :class:`~tiltgen.firmware.search_tree.CompactPartition` (distinct laws once, box rows dropped), the
 active-set search the mp-QP and one bitmask per region. Every C construct lives in the templates,
 Python only supplies numbers. Output is byte-identical for the same inputs and written atomically
@@ -17,7 +20,7 @@ import contextlib
 import os
 import re
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -45,21 +48,36 @@ from tiltgen.firmware.search_tree import (
     compact_partition,
     default_nu,
 )
+from tiltgen.firmware.status import c_enum
 
-__all__ = ["CodegenError", "EmitReport", "emit_c", "paper_table_bytes"]
+__all__ = ["CodegenError", "EmitOptions", "EmitReport", "emit_c", "paper_table_bytes"]
 
 TEMPLATES = resources.files("tiltgen.firmware") / "templates"
 REALS = {"float": 4, "double": 8}
-#: The point locations, in the order the fast path ``<prefix>_evaluate`` prefers them.
+#: The point locations: the fast paths, in the order ``<prefix>_evaluate`` prefers them, then the
+#: sequential search (opt-in files).
 SEARCHES = ("bst", "activeset", "sequential")
 _SEARCH_ALIASES = {"both": "bst,sequential"}
-_FAST = {"bst": "tree", "activeset": "active_set", "sequential": "sequential"}
-_SEARCH_NAMES = {
-    "bst": "binary search tree",
-    "activeset": "active-set search",
-    "sequential": "sequential search",
+_FAST = {"bst": "tree", "activeset": "active_set"}
+_SEARCH_NAMES = {"bst": "binary search tree", "activeset": "active-set search"}
+# The math functions and the largest value of each type, as the templates call them.
+_C_MATH = {
+    "double": {"fabs": "fabs", "frexp": "frexp", "ldexp": "ldexp", "max": "DBL_MAX"},
+    "float": {"fabs": "fabsf", "frexp": "frexpf", "ldexp": "ldexpf", "max": "FLT_MAX"},
 }
 _UINTS = ((0xFF, "uint8_t", 1), (0xFFFF, "uint16_t", 2), (0xFFFFFFFF, "uint32_t", 4))
+# The macro each kind of index counts (its largest value), for the header's type checks.
+_INDEX_COUNTS = {
+    "law": "N_LAWS",
+    "region": "N_REGIONS",
+    "row": "N_ROWS",
+    "hyperplane": "N_HYPERPLANES",
+    "node": "N_NODES + {P}_N_LEAVES",
+    "outer": "N_OUTER_ROWS",
+    "check": "N_LEAF_CHECKS",
+}
+# The input bounds' keys in the mp-QP's meta.
+_BOUND_KEYS = ("u_tilde_min", "u_tilde_max")
 _IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 _PER_LINE = 16  # integers per line in the tables
 
@@ -69,15 +87,32 @@ class CodegenError(InputError):
 
 
 @dataclass(frozen=True)
+class EmitOptions:
+    """How :func:`emit_c` writes the firmware.
+
+    ``real`` is the C type: ``"double"``, or ``"float"`` where the problem's conditioning allows
+    it (:mod:`tiltgen.firmware.precision`; refused with the reason otherwise). ``search`` names the
+    point locations, comma-separated: a fast path, ``activeset`` and/or ``bst`` (the first of the
+    two present is ``<prefix>_evaluate``), and, opt-in in its own files, ``sequential``;
+    ``"both"`` is ``bst,sequential``. ``prefix`` starts every C identifier and file name.
+    ``tree_budget`` bounds the tree construction (``max_region_visits`` of
+    :func:`~tiltgen.firmware.search_tree.build_tree`).
+    """
+
+    real: str = "double"
+    search: str = "activeset"
+    prefix: str = "empc"
+    tree_budget: int | None = None
+
+
+@dataclass(frozen=True)
 class EmitReport:
     """What :func:`emit_c` wrote and how large it is.
 
-    ``table_bytes`` counts every table in ``<prefix>_data.c`` at its emitted type,
-    ``sequential_bytes`` those a build with ``<PREFIX>_OMIT_SEQUENTIAL`` leaves out (0 if it
-    cannot); ``paper_bytes`` is the paper's layout for the same partition
-    (:func:`paper_table_bytes`).
-    Tree fields are None when no tree was emitted, ``active_set`` (the active-set search's
-    tables) when no active-set search was.
+    ``table_bytes`` counts every table emitted at its type, ``sequential_bytes`` those of
+    ``<prefix>_sequential_data.c`` (0 without it); ``paper_bytes`` is the paper's layout for the
+    same partition (:func:`paper_table_bytes`). Tree fields are None when no tree was emitted,
+    ``active_set`` (the active-set search's tables) when no active-set search was.
     """
 
     files: tuple[Path, ...]
@@ -105,6 +140,17 @@ class EmitReport:
         return self.active_set.max_steps if self.active_set else None
 
 
+@dataclass(frozen=True)
+class _Problem:
+    """What the firmware takes from the mp-QP besides its data (``mpqp.meta``): the outputs
+    ``nu``, the input bounds, the fallback gain and the configuration hash."""
+
+    nu: int
+    bounds: tuple[np.ndarray, np.ndarray] | None
+    fallback_gain: np.ndarray | None
+    config_hash: str
+
+
 def paper_table_bytes(partition: Partition, nu: int) -> int:
     """Bytes of the paper's layout: per region a dense ``m_max x (nth+1)`` slice of
     ``[A_R b_R]`` (``m_max`` the most rows of any region) and ``nu x (nth+1)`` of ``[K c]``,
@@ -115,8 +161,7 @@ def paper_table_bytes(partition: Partition, nu: int) -> int:
 
 
 def parse_search(search: str) -> tuple[str, ...]:
-    """The searches named by ``search``: a comma-separated subset of :data:`SEARCHES` (or
-    ``"both"``, the tree and the sequential search), in :data:`SEARCHES` order."""
+    """The searches named by ``search`` (see :class:`EmitOptions`), in :data:`SEARCHES` order."""
     names = [s.strip() for s in _SEARCH_ALIASES.get(search, search).split(",") if s.strip()]
     unknown = sorted(set(names) - set(SEARCHES))
     if unknown or not names:
@@ -124,43 +169,38 @@ def parse_search(search: str) -> tuple[str, ...]:
             f"search must be a comma-separated subset of {', '.join(SEARCHES)} (or 'both'), "
             f"got {search!r}"
         )
+    if not set(names) & set(_FAST):
+        raise CodegenError(
+            "the sequential search is emitted beside a fast path: add activeset or bst"
+        )
     return tuple(s for s in SEARCHES if s in names)
 
 
 def emit_c(
     partition: Partition,
+    mpqp: MPQP | None,
     out_dir: str | Path,
+    options: EmitOptions = EmitOptions(),
     *,
-    real: str = "double",
-    prefix: str = "empc",
-    search: str = "activeset",
-    mpqp: MPQP | None = None,
-    nu: int | None = None,
-    u_bounds: tuple[np.ndarray, np.ndarray] | None = None,
-    config_hash: str | None = None,
     tree: SearchTree | None = None,
-    fallback_gain: np.ndarray | None = None,
-    tree_budget: int | None = None,
 ) -> EmitReport:
-    """Write ``<prefix>.h``, ``<prefix>.c`` and ``<prefix>_data.c`` for ``partition`` into
-    ``out_dir`` (all three or none).
+    """Write the firmware of ``partition``, the explicit solution of ``mpqp``, into ``out_dir``
+    (all files or none; see the module docstring and :class:`EmitOptions`).
 
-    ``search`` (see :func:`parse_search`) picks the point locations emitted; the first of
-    ``bst``, ``activeset``, ``sequential`` present is the fast path ``<prefix>_evaluate``. The
-    active-set search needs ``mpqp``, the problem ``partition`` solves. ``nu`` outputs are the
-    first entries of ``z`` (default :func:`~tiltgen.firmware.search_tree.default_nu`). ``u_bounds``
-    (lower, upper; default ``meta["u_tilde_min"/"u_tilde_max"]`` if present) clamp the fallback
-    law returned outside the partition. ``tree`` reuses a tree built by
-    :func:`~tiltgen.firmware.search_tree.build_tree` for the same partition and ``nu``.
-    ``fallback_gain`` (nu x nth), if given, replaces the nearest region's law outside the
-    partition: u = fallback_gain x, clamped to the bounds (e.g. the MPC's terminal gain, which
-    stabilises where the QP has no solution). ``tree_budget`` bounds the tree construction
-    (``max_region_visits`` of :func:`~tiltgen.firmware.search_tree.build_tree`); past it, or on
-    bad input, :class:`CodegenError` is raised and nothing is written.
+    The active-set search needs ``mpqp``; ``None`` is enough for the tree alone. From
+    ``mpqp.meta`` come the outputs ``nu`` (the first entries of ``z``; default
+    :func:`~tiltgen.firmware.search_tree.default_nu`), the input bounds ``u_tilde_min`` /
+    ``u_tilde_max`` that clamp every u, the fallback gain ``terminal_gain`` (nu x nth: outside
+    the partition u = K_f x, clamped, instead of the nearest region's law; it needs the bounds)
+    and ``config_hash``. ``tree`` reuses a tree built by
+    :func:`~tiltgen.firmware.search_tree.build_tree` for the same partition and ``nu``. On bad
+    input, a tree over ``options.tree_budget`` or float on an ill-conditioned problem,
+    :class:`CodegenError` is raised and nothing is written.
     """
+    real, prefix = options.real, options.prefix
     if real not in REALS:
         raise CodegenError(f"real must be one of {', '.join(REALS)}, got {real!r}")
-    searches = parse_search(search)
+    searches = parse_search(options.search)
     if not _IDENTIFIER.match(prefix):
         raise CodegenError(f"prefix must be a C identifier, got {prefix!r}")
     if partition.n_regions == 0:
@@ -168,107 +208,138 @@ def emit_c(
     for name in ("K", "c", "A", "b", "theta_lb", "theta_ub"):
         if not np.all(np.isfinite(getattr(partition, name))):
             raise CodegenError(f"partition.{name} has NaN or infinite entries")
-    try:
-        nu = default_nu(partition, nu)
-    except ValueError as exc:
-        raise CodegenError(str(exc)) from None
-    bounds = _u_bounds(partition, nu, u_bounds)
-    if fallback_gain is not None:
-        fallback_gain = np.asarray(fallback_gain, dtype=np.float64)
-        if fallback_gain.shape != (nu, partition.theta_lb.size):
-            raise CodegenError(
-                f"fallback gain must be {nu} x {partition.theta_lb.size}, got {fallback_gain.shape}"
-            )
-        if not np.all(np.isfinite(fallback_gain)):
-            raise CodegenError("fallback gain has NaN or infinite entries")
-        if bounds is None:
-            raise CodegenError("a fallback gain needs the input bounds that clamp it")
-    has_bst = "bst" in searches
-    if has_bst:
-        if tree is None:
-            try:
-                tree = build_tree(partition, nu=nu, max_region_visits=tree_budget)
-            except TreeTooLargeError as exc:
-                raise CodegenError(
-                    f"no search tree within the budget ({exc}); use search='activeset'"
-                ) from None
-        if tree.tables.nu != nu or tree.tables.n_regions != partition.n_regions:
-            raise CodegenError("the given tree was built for another partition or nu")
+    problem = _problem(partition, mpqp)
+    if "bst" in searches:
+        tree = _tree(partition, problem.nu, tree, options.tree_budget)
         tables = tree.tables
     else:
-        tree, tables = None, compact_partition(partition, nu)
-    qp = _active_set(partition, mpqp, nu) if "activeset" in searches else None
+        tree, tables = None, compact_partition(partition, problem.nu)
+    qp = _active_set(partition, mpqp, problem.nu) if "activeset" in searches else None
     if real == "float":
         refusal = float_refusal(tables, searches, qp, mpqp.H if mpqp is not None else None)
         if refusal is not None:
             raise CodegenError(refusal)
-    if config_hash is None:
-        config_hash = str(
-            partition.meta.get("config_hash")
-            or partition.meta.get("mpqp_hash")
-            or hash_arrays(partition.K, partition.c, partition.A, partition.b)
-        )
+    sequential = "sequential" in searches
+    files = [f"{prefix}.c", f"{prefix}_data.c"]
+    files += [f"{prefix}_sequential.c", f"{prefix}_sequential_data.c"] if sequential else []
     eps = containment_eps(tables, real)
-    context, table_bytes = _context(tables, tree, "sequential" in searches, qp, bounds, real, eps)
+    out = _Tables(real)
+    context = {
+        **_base_context(partition, tables, problem, out, eps),
+        **(_tree_context(tree, out) if tree is not None else {}),
+        **(_active_set_context(qp, out) if qp is not None else {}),
+    }
+    fast_bytes = out.nbytes
+    if sequential:
+        context.update(_sequential_context(tables, out, laws=tree is None))
+    fast = next(s for s in searches if s in _FAST)
     context.update(
         prefix=prefix,
         PREFIX=prefix.upper(),
+        T=f"{prefix}_tables",
+        S=f"{prefix}_sequential_tables",
         real=real,
+        c=_C_MATH[real],
+        zero=out.literal(0.0),
+        one=out.literal(1.0),
         version=tiltgen.__version__,
-        config_hash=config_hash,
-        fast=_FAST[searches[0]],
-        fast_doc=f"the {_SEARCH_NAMES[searches[0]]}.",
-        has_bst=has_bst,
-        has_sequential="sequential" in searches,
+        statuses=c_enum(prefix),
+        fast=_FAST[fast],
+        fast_name=_SEARCH_NAMES[fast],
+        has_bst=tree is not None,
         has_active_set=qp is not None,
-        has_laws=has_bst or "sequential" in searches,
-        # With a faster search present, a firmware build may leave the sequential one out.
-        seq_guard="sequential" in searches and searches[0] != "sequential",
-        laws_guard=not has_bst and searches[0] != "sequential",
-        fast_name=_SEARCH_NAMES[searches[0]],
-        seq_bytes=_sequential_bytes(tables, real, has_laws=not has_bst),
-        has_u_bounds=bounds is not None,
-        has_fallback=fallback_gain is not None,
+        has_sequential=sequential,
+        has_laws=tree is not None or sequential,
+        sources=files,
+        index_types=out.index_types(prefix.upper()),
     )
-    if fallback_gain is not None:
-        num = _float_literal if real == "float" else _double_literal
-        context["fallback"] = [", ".join(num(v) for v in row) for row in fallback_gain.T]
-        table_bytes += REALS[real] * fallback_gain.size
-    texts = {
-        f"{prefix}.h": _render("empc.h.j2", context),
-        f"{prefix}.c": _render("empc.c.j2", context),
-        f"{prefix}_data.c": _render("empc_data.c.j2", context),
+    templates = {
+        f"{prefix}.h": "empc.h.j2",
+        f"{prefix}_tables.h": "empc_tables.h.j2",
+        f"{prefix}.c": "empc.c.j2",
+        f"{prefix}_data.c": "empc_data.c.j2",
+        **(
+            {
+                f"{prefix}_sequential.c": "empc_sequential.c.j2",
+                f"{prefix}_sequential_data.c": "empc_sequential_data.c.j2",
+            }
+            if sequential
+            else {}
+        ),
+        f"{prefix}_example.c": "empc_example.c.j2",
+        "Makefile": "Makefile.j2",
+        "CMakeLists.txt": "CMakeLists.txt.j2",
     }
-    files = _write_all(Path(out_dir), texts)
+    written = _write_all(Path(out_dir), {n: _render(t, context) for n, t in templates.items()})
     return EmitReport(
-        files=files,
+        files=written,
         prefix=prefix,
         real=real,
         search=",".join(searches),
-        nu=nu,
-        config_hash=config_hash,
+        nu=problem.nu,
+        config_hash=problem.config_hash,
         eps=eps,
         n_regions=tables.n_regions,
         n_laws=tables.n_laws,
         n_rows=tables.rows.shape[0],
-        table_bytes=table_bytes,
-        paper_bytes=paper_table_bytes(partition, nu),
+        table_bytes=out.nbytes,
+        paper_bytes=paper_table_bytes(partition, problem.nu),
         tree_depth_max=tree.depth_max if tree else None,
         tree_depth_mean=tree.depth_mean if tree else None,
         tree_leaves=tree.n_leaves if tree else None,
         tree_build_seconds=tree.build_seconds if tree else None,
         active_set=qp,
-        sequential_bytes=context["seq_bytes"] if context["seq_guard"] else 0,
+        sequential_bytes=out.nbytes - fast_bytes,
     )
 
 
-def _sequential_bytes(tables: CompactPartition, real: str, has_laws: bool) -> int:
-    """Bytes of the sequential search's own tables (rows, offsets, region laws, and the laws
-    when nothing else uses them), as :func:`_context` counts them."""
-    nbytes = REALS[real] * tables.rows.size
-    nbytes += _uint(tables.rows.shape[0])[1] * (tables.n_regions + 1)
-    nbytes += _uint(tables.n_laws)[1] * tables.n_regions
-    return nbytes + (REALS[real] * tables.laws.size if has_laws else 0)
+def _problem(partition: Partition, mpqp: MPQP | None) -> _Problem:
+    """The outputs, input bounds, fallback gain and configuration hash from ``mpqp.meta``,
+    checked (see :func:`emit_c`)."""
+    meta = mpqp.meta if mpqp is not None else {}
+    try:
+        nu = default_nu(partition, meta.get("nu"))
+    except ValueError as exc:
+        raise CodegenError(str(exc)) from None
+    bounds = None
+    if "u_tilde_min" in meta or "u_tilde_max" in meta:
+        lo, hi = (np.asarray(meta.get(k, []), dtype=np.float64).reshape(-1) for k in _BOUND_KEYS)
+        if lo.shape != (nu,) or hi.shape != (nu,):
+            raise CodegenError(f"u bounds must have {nu} entries each, got {lo.size} and {hi.size}")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+            raise CodegenError("u bounds must be finite with lower <= upper")
+        bounds = (lo, hi)
+    gain = meta.get("terminal_gain")
+    if gain is not None:
+        gain = np.asarray(gain, dtype=np.float64)
+        nth = partition.theta_lb.size
+        if gain.shape != (nu, nth):
+            raise CodegenError(f"fallback gain must be {nu} x {nth}, got {gain.shape}")
+        if not np.all(np.isfinite(gain)):
+            raise CodegenError("fallback gain has NaN or infinite entries")
+        if bounds is None:
+            raise CodegenError("a fallback gain needs the input bounds that clamp it")
+    config_hash = str(
+        meta.get("config_hash")
+        or partition.meta.get("config_hash")
+        or partition.meta.get("mpqp_hash")
+        or hash_arrays(partition.K, partition.c, partition.A, partition.b)
+    )
+    return _Problem(nu, bounds, gain, config_hash)
+
+
+def _tree(partition: Partition, nu: int, tree: SearchTree | None, budget: int | None) -> SearchTree:
+    """``tree``, checked against the partition, or one built within ``budget``."""
+    if tree is None:
+        try:
+            tree = build_tree(partition, nu=nu, max_region_visits=budget)
+        except TreeTooLargeError as exc:
+            raise CodegenError(
+                f"no search tree within the budget ({exc}); use search='activeset'"
+            ) from None
+    if tree.tables.nu != nu or tree.tables.n_regions != partition.n_regions:
+        raise CodegenError("the given tree was built for another partition or nu")
+    return tree
 
 
 def _active_set(partition: Partition, mpqp: MPQP | None, nu: int) -> ActiveSetTables:
@@ -287,7 +358,7 @@ def _active_set(partition: Partition, mpqp: MPQP | None, nu: int) -> ActiveSetTa
         raise CodegenError(str(exc)) from None
     if tables.n_normals == 0:
         raise CodegenError("the active-set search needs a constraint on z; use --search bst")
-    # act[] and as_S_cols hold uint8_t row and column numbers.
+    # act[] and as_S_cols hold uint8_t row and column numbers (the header checks it again).
     if tables.nc > 255 or tables.nth > 256:
         raise CodegenError(
             "the active-set search supports up to 255 rows and 256 parameters, got "
@@ -296,144 +367,181 @@ def _active_set(partition: Partition, mpqp: MPQP | None, nu: int) -> ActiveSetTa
     return tables
 
 
-def _u_bounds(
-    partition: Partition, nu: int, u_bounds: tuple[np.ndarray, np.ndarray] | None
-) -> tuple[np.ndarray, np.ndarray] | None:
-    if u_bounds is None:
-        if "u_tilde_min" not in partition.meta or "u_tilde_max" not in partition.meta:
-            return None
-        u_bounds = (partition.meta["u_tilde_min"], partition.meta["u_tilde_max"])
-    lo, hi = (np.asarray(v, dtype=np.float64).reshape(-1) for v in u_bounds)
-    if lo.shape != (nu,) or hi.shape != (nu,):
-        raise CodegenError(f"u bounds must have {nu} entries each, got {lo.size} and {hi.size}")
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
-        raise CodegenError("u bounds must be finite with lower <= upper")
-    return lo, hi
+@dataclass
+class _Tables:
+    """Formats the tables' numbers for the templates, counting their bytes and choosing the
+    index types (the smallest unsigned type of each kind of index)."""
 
+    real: str
+    nbytes: int = 0
+    types: dict[str, tuple[str, int]] = field(default_factory=dict)
 
-def _uint(max_value: int) -> tuple[str, int]:
-    """The smallest fixed-width unsigned C type holding ``max_value`` and its size."""
-    for limit, ctype, size in _UINTS:
-        if max_value <= limit:
-            return ctype, size
-    raise CodegenError(f"index {max_value} does not fit in 32 bits")
+    def literal(self, v: float) -> str:
+        """``v`` as a C literal of the real type: the shortest decimal that reads back as the
+        same double, or nine significant digits of the nearest float and an ``f``."""
+        if self.real == "float":
+            text = f"{float(np.float32(v)):.9g}"
+            return (text if any(ch in text for ch in ".e") else text + ".0") + "f"
+        text = repr(float(v))
+        return text if any(ch in text for ch in ".e") else text + ".0"
 
-
-def _context(
-    tables: CompactPartition,
-    tree: SearchTree | None,
-    sequential: bool,
-    qp: ActiveSetTables | None,
-    bounds: tuple[np.ndarray, np.ndarray] | None,
-    real: str,
-    eps: float,
-) -> tuple[dict[str, object], int]:
-    """Template variables (numbers already formatted) and the bytes of all tables emitted."""
-    num = _float_literal if real == "float" else _double_literal
-    nbytes = 0
-    types: dict[str, str] = {}
-
-    def reals(values: np.ndarray) -> list[str]:
+    def reals(self, values: np.ndarray) -> list[str]:
         """One formatted line per row of a 2-D table (a 1-D one is a single line)."""
-        nonlocal nbytes
         values = _nonempty(np.atleast_2d(values))
-        nbytes += REALS[real] * values.size
-        return [", ".join(num(v) for v in row) for row in values]
+        self.nbytes += REALS[self.real] * values.size
+        return [", ".join(self.literal(v) for v in row) for row in values]
 
-    def ints(kind: str, values: np.ndarray, bound: int) -> list[str]:
-        nonlocal nbytes
-        ctype, width = _uint(bound)
-        types[kind] = ctype
-        values = np.asarray(values, dtype=np.int64).ravel()
-        nbytes += width * max(1, values.size)
-        return _int_lines(values)
+    def ints(self, kind: str, values: np.ndarray, bound: int) -> list[str]:
+        """Lines of the integers ``values`` (at most ``bound``) as the index type of ``kind``,
+        :data:`_PER_LINE` a line, each line ending in a comma."""
+        values = self._index(kind, np.asarray(values, dtype=np.int64).ravel(), bound)
+        return [
+            ", ".join(str(int(v)) for v in values[i : i + _PER_LINE]) + ","
+            for i in range(0, values.size, _PER_LINE)
+        ]
 
-    # Region rows, splits and checks are stored as [a | -b]: one affine helper serves all.
-    negate_last = np.append(np.ones(tables.nth), -1.0)
+    def int_rows(self, kind: str, values: np.ndarray, bound: int) -> list[str]:
+        """One line per row of the 2-D integer table ``values``, as for :meth:`ints`."""
+        values = self._index(kind, values, bound)
+        return [", ".join(str(int(v)) for v in row) for row in values]
+
+    def _index(self, kind: str, values: np.ndarray, bound: int) -> np.ndarray:
+        """``values`` (one zero if empty), counted at the index type of ``kind``."""
+        ctype, width, limit = _uint(bound)
+        self.types[kind] = (ctype, limit)
+        values = values if values.size else np.zeros((1, *values.shape[1:]), dtype=np.int64)
+        self.nbytes += width * values.size
+        return values
+
+    def index_types(self, P: str) -> list[tuple[str, str, str, int]]:
+        """``(kind, C type, the count it must hold, the type's largest value)`` per kind."""
+        return [
+            (kind, ctype, f"{P}_{_INDEX_COUNTS[kind].format(P=P)}", limit)
+            for kind, (ctype, limit) in self.types.items()
+        ]
+
+
+def _base_context(
+    partition: Partition, tables: CompactPartition, problem: _Problem, out: _Tables, eps: float
+) -> dict[str, object]:
+    """What every emission holds: sizes, box, bounds, fallback gain, tolerance, the example's
+    states (the interior point deepest in its region, and one beyond the box)."""
+    owner = np.repeat(np.arange(partition.n_regions), np.diff(partition.row_offsets))
+    slack = partition.b - np.einsum("rj,rj->r", partition.A, partition.interior_points[owner])
+    example = int(np.argmax(np.minimum.reduceat(slack, partition.row_offsets[:-1])))
     ctx: dict[str, object] = {
         "nx": tables.nth,
         "nu": tables.nu,
         "n_regions": tables.n_regions,
-        "n_laws": tables.n_laws,
-        "types": types,
-        "theta_lb": reals(tables.theta_lb)[0],
-        "theta_ub": reals(tables.theta_ub)[0],
-        "eps": num(eps),
-        "eps_doc": _eps_doc(real, eps),
+        "config_hash": problem.config_hash,
+        "theta_lb": out.reals(tables.theta_lb)[0],
+        "theta_ub": out.reals(tables.theta_ub)[0],
+        "eps": out.literal(eps),
+        "eps_doc": _eps_doc(out.real, eps),
+        "has_u_bounds": problem.bounds is not None,
+        "has_fallback": problem.fallback_gain is not None,
+        "example_region": example,
+        "example_inside": ", ".join(map(out.literal, partition.interior_points[example])),
+        "example_beyond": ", ".join(map(out.literal, 2 * tables.theta_ub - tables.theta_lb)),
     }
-    if sequential or tree is not None:
-        ctx["laws"] = [reals(law) for law in tables.laws]
-    if bounds is not None:
-        ctx["u_lb"], ctx["u_ub"] = reals(bounds[0])[0], reals(bounds[1])[0]
-    if sequential:
-        rows = tables.rows * negate_last
-        ctx.update(
-            n_rows=rows.shape[0],
-            rows=reals(rows),
-            row_offsets=ints("row", tables.row_offsets, rows.shape[0]),
-            region_law=ints("law", tables.region_law, tables.n_laws),
-        )
-    if tree is not None:
-        hyperplanes = tree.hyperplanes * negate_last
-        children = _nonempty(tree.node_children.astype(np.int64))
-        n_nodes = tree.n_internal + tree.n_leaves
-        types["node"], width = _uint(n_nodes)
-        nbytes += width * children.size
-        ctx.update(
-            n_hyperplanes=hyperplanes.shape[0],
-            n_internal=tree.n_internal,
-            n_leaves=tree.n_leaves,
-            n_outer_rows=tree.outer_rows.shape[0],
-            n_leaf_checks=tree.leaf_checks.size,
-            depth_max=tree.depth_max,
-            hyperplanes=reals(hyperplanes),
-            node_hyperplane=ints("hyperplane", tree.node_hyperplane, hyperplanes.shape[0]),
-            node_hyperplane_len=max(1, tree.n_internal),
-            node_children=[", ".join(str(v) for v in pair) for pair in children],
-            leaf_law=ints("law", tree.leaf_law, tables.n_laws),
-            outer_rows=reals(tree.outer_rows * negate_last),
-            leaf_check_offsets=ints("check", tree.leaf_check_offsets, tree.leaf_checks.size),
-            leaf_checks=ints("outer", tree.leaf_checks, tree.outer_rows.shape[0]),
-            leaf_checks_len=max(1, tree.leaf_checks.size),
-        )
-    if qp is not None:
-        as_eps = distance_eps(qp, real)
-        s_cols = _columns(qp.S)
-        param_cols = _columns(qp.param_S)
-        ctx.update(
-            nz=qp.nz,
-            nc=qp.nc,
-            n_normals=qp.n_normals,
-            n_s_cols=s_cols.size,
-            n_param_rows=qp.param_w.size,
-            n_param_cols=param_cols.size,
-            n_words=qp.n_words,
-            max_steps=qp.max_steps,
-            steps_doc="a bound on the steps: 4 (NC + NZ)",
-            dep_rtol=num(DEPENDENCY_RTOL[real]),
-            as_eps=num(as_eps),
-            as_eps_doc=_as_eps_doc(real, as_eps),
-            as_lam_rtol=num(multiplier_rtol(qp, real)),
-            as_matrices=[  # (name, the C macro of the row length, rows)
-                ("Kut", "NZ", reals(qp.Ku.T)),
-                ("Gt", "N_NORMALS", reals(qp.G.T)),
-                ("St", "N_NORMALS", reals(qp.S[:, s_cols].T)),
-                ("M", "NC", reals(qp.M)),
-                ("Hi_G", "NZ", reals(qp.HiGt.T)),
-            ],
-            as_w=reals(qp.w)[0],
-            as_S_cols=", ".join(map(str, s_cols)),
-            as_masks=[", ".join(f"{int(v)}u" for v in row) for row in qp.masks],
-            as_mask_region=ints("region", qp.mask_region, qp.n_regions),
-        )
-        nbytes += 4 * qp.masks.size + s_cols.size
-        if qp.param_w.size:
-            ctx["as_matrices"].append(("param_S", "N_PARAM_COLS", reals(qp.param_S[:, param_cols])))
-            ctx["as_param_w"] = reals(qp.param_w)[0]
-            ctx["as_param_cols"] = ", ".join(map(str, param_cols))
-            nbytes += param_cols.size
-    types.setdefault("law", _uint(tables.n_laws)[0])
-    return ctx, nbytes
+    if problem.bounds is not None:
+        ctx["u_lb"], ctx["u_ub"] = (out.reals(b)[0] for b in problem.bounds)
+    if problem.fallback_gain is not None:
+        ctx["fallback"] = out.reals(problem.fallback_gain.T)
+    return ctx
+
+
+def _laws_context(tables: CompactPartition, out: _Tables) -> dict[str, object]:
+    """The distinct laws, in the data source of the first search that uses them."""
+    return {"n_laws": tables.n_laws, "laws": [out.reals(law) for law in tables.laws]}
+
+
+def _tree_context(tree: SearchTree, out: _Tables) -> dict[str, object]:
+    """The search tree's tables; region rows, splits and checks are stored as ``[a | -b]``."""
+    negate_last = np.append(np.ones(tree.tables.nth), -1.0)
+    hyperplanes = tree.hyperplanes * negate_last
+    children = _nonempty(tree.node_children.astype(np.int64))
+    return {
+        **_laws_context(tree.tables, out),
+        "n_hyperplanes": hyperplanes.shape[0],
+        "n_internal": tree.n_internal,
+        "n_leaves": tree.n_leaves,
+        "n_outer_rows": tree.outer_rows.shape[0],
+        "n_leaf_checks": tree.leaf_checks.size,
+        "depth_max": tree.depth_max,
+        "hyperplanes": out.reals(hyperplanes),
+        "node_hyperplane": out.ints("hyperplane", tree.node_hyperplane, hyperplanes.shape[0]),
+        "node_hyperplane_len": max(1, tree.n_internal),
+        "node_children": out.int_rows("node", children, tree.n_internal + tree.n_leaves),
+        "leaf_law": out.ints("law", tree.leaf_law, tree.tables.n_laws),
+        "outer_rows": out.reals(tree.outer_rows * negate_last),
+        "leaf_check_offsets": out.ints("check", tree.leaf_check_offsets, tree.leaf_checks.size),
+        "leaf_checks": out.ints("outer", tree.leaf_checks, tree.outer_rows.shape[0]),
+        "leaf_checks_len": max(1, tree.leaf_checks.size),
+    }
+
+
+def _sequential_context(tables: CompactPartition, out: _Tables, laws: bool) -> dict[str, object]:
+    """The sequential search's tables (and the laws, when no tree holds them)."""
+    rows = tables.rows * np.append(np.ones(tables.nth), -1.0)
+    return {
+        **(_laws_context(tables, out) if laws else {}),
+        "n_rows": rows.shape[0],
+        "rows": out.reals(rows),
+        "row_offsets": out.ints("row", tables.row_offsets, rows.shape[0]),
+        "region_law": out.ints("law", tables.region_law, tables.n_laws),
+    }
+
+
+def _active_set_context(qp: ActiveSetTables, out: _Tables) -> dict[str, object]:
+    """The active-set search's tables: the mp-QP's data and the regions' masks."""
+    as_eps = distance_eps(qp, out.real)
+    s_cols = _columns(qp.S)
+    param_cols = _columns(qp.param_S)
+    matrices = [  # (name, the C macro of the row length, rows)
+        ("Kut", "NZ", out.reals(qp.Ku.T)),
+        ("Gt", "N_NORMALS", out.reals(qp.G.T)),
+        ("St", "N_NORMALS", out.reals(qp.S[:, s_cols].T)),
+        ("M", "NC", out.reals(qp.M)),
+        ("Hi_G", "NZ", out.reals(qp.HiGt.T)),
+    ]
+    members = ["as_Kut", "as_Gt", "as_St", "as_S_cols", "as_w", "as_M", "as_Hi_G"]
+    ctx: dict[str, object] = {
+        "nz": qp.nz,
+        "nc": qp.nc,
+        "n_normals": qp.n_normals,
+        "n_s_cols": s_cols.size,
+        "n_param_rows": qp.param_w.size,
+        "n_param_cols": param_cols.size,
+        "n_words": qp.n_words,
+        "max_steps": qp.max_steps,
+        "steps_doc": "a bound on the steps: 4 (NC + NZ)",
+        "dep_rtol": out.literal(DEPENDENCY_RTOL[out.real]),
+        "as_eps": out.literal(as_eps),
+        "as_eps_doc": _as_eps_doc(out.real, as_eps),
+        "as_lam_rtol": out.literal(multiplier_rtol(qp, out.real)),
+        "as_w": out.reals(qp.w)[0],
+        "as_S_cols": ", ".join(map(str, s_cols)),
+        "as_masks": [", ".join(f"{int(v)}u" for v in row) for row in qp.masks],
+        "as_mask_region": out.ints("region", qp.mask_region, qp.n_regions),
+    }
+    out.nbytes += 4 * qp.masks.size + s_cols.size
+    if qp.param_w.size:
+        matrices.append(("param_S", "N_PARAM_COLS", out.reals(qp.param_S[:, param_cols])))
+        ctx["as_param_w"] = out.reals(qp.param_w)[0]
+        ctx["as_param_cols"] = ", ".join(map(str, param_cols))
+        out.nbytes += param_cols.size
+        members += ["as_param_S", "as_param_w", "as_param_cols"]
+    return {**ctx, "as_matrices": matrices, "as_members": [*members, "as_masks", "as_mask_region"]}
+
+
+def _uint(max_value: int) -> tuple[str, int, int]:
+    """The smallest fixed-width unsigned C type holding ``max_value``: its name, size and
+    largest value."""
+    for limit, ctype, size in _UINTS:
+        if max_value <= limit:
+            return ctype, size, limit
+    raise CodegenError(f"index {max_value} does not fit in 32 bits")
 
 
 def _columns(a: np.ndarray) -> np.ndarray:
@@ -448,32 +556,12 @@ def _nonempty(a: np.ndarray) -> np.ndarray:
     return a if a.shape[0] else np.zeros((1, *a.shape[1:]), dtype=a.dtype)
 
 
-def _int_lines(values: np.ndarray) -> list[str]:
-    values = values if values.size else np.zeros(1, dtype=np.int64)
-    return [
-        ", ".join(str(int(v)) for v in values[i : i + _PER_LINE]) + ","
-        for i in range(0, values.size, _PER_LINE)
-    ]
-
-
-def _double_literal(v: float) -> str:
-    """Shortest decimal that reads back as the same double (Python's repr)."""
-    text = repr(float(v))
-    return text if any(ch in text for ch in ".e") else text + ".0"
-
-
-def _float_literal(v: float) -> str:
-    """Nine significant digits of the nearest float (enough to read back exactly), 'f'."""
-    text = f"{float(np.float32(v)):.9g}"
-    return (text if any(ch in text for ch in ".e") else text + ".0") + "f"
-
-
 def _as_eps_doc(real: str, eps: float) -> str:
     unit = "2^-53" if real == "double" else "2^-24"
     return (
-        f"8 (NX + 1) {unit} max_i ((|G_i| |Ku| + |S_i|) |x|_box + |w_i|) (unit rows), rounded up "
-        f"to one digit and at least 1e-8: the round-off of a row's violation at z_u over the box, "
-        f"eight times over (here {eps:g})."
+        f"2 (NZ + NX + 1) {unit} max_i ((|G_i| |Ku| + |S_i|) |x|_box + |w_i|) (unit rows),\n"
+        " * rounded up to one digit and at least 1e-8: the round-off of a row's violation at z_u\n"
+        f" * over the box, twice over (here {eps:g})."
     )
 
 
