@@ -175,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
                         continue
                     counts, findings = result
                     for name, c in counts.items():
-                        print(f"  {real} {name}: " + ", ".join(f"{k} {v}" for k, v in c.items()))
+                        counted = ", ".join(f"{k} {v}" for k, v in c.items())
+                        print(f"  {real} {search}, {name}: {counted}")
                     if findings:
                         print(findings, file=sys.stderr)
                         found += 1

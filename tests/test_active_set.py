@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fuzz_c import facet_points
 
 from tiltgen.explicit import examples
 from tiltgen.explicit.mpqp import MPQP
@@ -182,3 +183,18 @@ def test_tiltrotor_partition_in_python_and_c(design, partition, tmp_path) -> Non
     gain = np.abs(partition.K[owner]).max(axis=(1, 2)) * np.abs(points).max(axis=1)
     err = np.abs(u - law).max(axis=1) / np.maximum(scale, gain)
     assert err[deep].max() <= 1e-9
+
+
+def test_tiltrotor_facets_are_certified(design, partition, tmp_path) -> None:
+    """On the facets, where a multiplier vanishes, nearly dependent active sets (condition up to
+    5e8) compute it as about -1e-7: the certificate allows the solve's forward error there, in
+    Python and in C alike (which may tell OK from OUTSIDE otherwise on the partition's outer
+    boundary, at the tolerance)."""
+    mpqp = design.mpqp()
+    tables = active_set_tables(mpqp, partition)
+    points = np.array([x for _, x, _ in facet_points(partition, 1, seed=3)])
+    assert step_statistics(tables, points)["uncertified"] == 0
+    emit_c(partition, mpqp, tmp_path)
+    status, _, _ = CController.build(tmp_path).evaluate_many(points)
+    assert not np.any(status == FirmwareStatus.UNCERTIFIED)
+    assert np.mean(status == FirmwareStatus.OK) > 0.99

@@ -27,7 +27,8 @@ PROBLEMS = {  # input bounds +-1, the problems' own, where they have them
         examples.random_system(4, 2, 3, seed=2, unstable=True), 1.0
     ),
 }
-# Far inside the rule (estimates a decade or more below FLOAT_RTOL): these must be emitted.
+# Well inside the rule (estimates 6e-5 and at most 1.1e-5 against FLOAT_RTOL = 1e-4, far from
+# any rounding edge): these must be emitted.
 MUST_EMIT = {
     ("double_integrator_N3", "bst"),
     ("double_integrator_N3", "sequential"),

@@ -41,6 +41,7 @@ partition's regions stay.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -55,6 +56,7 @@ __all__ = [
     "Located",
     "active_set_tables",
     "distance_eps",
+    "dual_rtol",
     "locate",
     "multiplier_rtol",
     "round_up",
@@ -131,6 +133,20 @@ class ActiveSetTables:
     @property
     def n_words(self) -> int:
         return self.masks.shape[1]
+
+    @functools.cached_property
+    def largest_condition(self) -> float:
+        """The largest 2-norm condition number of ``M_AA`` over the regions' active sets (1 if
+        none is active anywhere)."""
+        bits = np.unpackbits(self.masks.astype("<u4").view(np.uint8), axis=1, bitorder="little")
+        kappa = 1.0
+        for size in range(1, self.nz + 1):
+            sets = bits[bits.sum(axis=1) == size]
+            if sets.size:
+                rows = np.nonzero(sets)[1].reshape(-1, size)
+                block = self.M[rows[:, :, None], rows[:, None]]
+                kappa = max(kappa, float(np.max(np.linalg.cond(block))))
+        return kappa
 
     @property
     def G_rows(self) -> np.ndarray:
@@ -277,10 +293,18 @@ def distance_eps(tables: ActiveSetTables, real: str) -> float:
 
 
 def multiplier_rtol(tables: ActiveSetTables, real: str) -> float:
-    """How much the certificate's tolerance grows per unit of the multipliers: the round-off of
-    ``z = z_u - H^-1 G_A' lambda`` and of the KKT solve, ``4 (nz + 1) u`` per unit of
-    ``|lambda|_1`` (unit rows), rounded up to one significant digit."""
+    """How much the certificate's tightness tolerance grows per unit of the multipliers: the
+    round-off of ``z = z_u - H^-1 G_A' lambda`` and of the KKT solve's residual, ``4 (nz + 1) u``
+    per unit of ``|lambda|_1`` (unit rows), rounded up to one significant digit."""
     return round_up(4.0 * (tables.nz + 1) * UNIT_ROUNDOFF[real])
+
+
+def dual_rtol(tables: ActiveSetTables, real: str) -> float:
+    """How negative a multiplier may be, per unit of ``|lambda|_1``: the forward error of the KKT
+    solve, :func:`multiplier_rtol` times the largest condition number of a region's ``M_AA``
+    (on a facet where a multiplier vanishes, a nearly dependent active set computes it as
+    ``-1e-7`` in double)."""
+    return round_up(4.0 * (tables.nz + 1) * UNIT_ROUNDOFF[real] * tables.largest_condition)
 
 
 def round_up(value: float) -> float:
@@ -301,7 +325,8 @@ def locate(
 
     A constraint may stay violated by ``distance_eps`` in the ``H`` metric of ``z`` (a row
     acting on ``theta`` alone by ``eps`` in its own units); ``real`` selects the dependency
-    tolerance and the certificate's :func:`multiplier_rtol` of the firmware of that type.
+    tolerance and the certificate's :func:`multiplier_rtol` and :func:`dual_rtol` of the firmware
+    of that type.
     """
     t = tables
     theta = np.asarray(theta, dtype=np.float64)
@@ -357,9 +382,12 @@ def locate(
     # to the tolerance and the round-off that grows with the multipliers (lam and z are those
     # of the last join's KKT system).
     if active:
-        tol = distance_eps + multiplier_rtol(t, real) * float(np.sum(np.abs(lam)))
+        size = float(np.sum(np.abs(lam)))
         tight = np.abs(t.violations(z, s)[active])
-        if not (np.all(tight <= tol) and np.all(lam >= -tol)):
+        if not (
+            np.all(tight <= distance_eps + multiplier_rtol(t, real) * size)
+            and np.all(lam >= -(distance_eps + dual_rtol(t, real) * size))
+        ):
             return Located(
                 FirmwareStatus.UNCERTIFIED, t.n_regions, None, _original(t, active), steps
             )

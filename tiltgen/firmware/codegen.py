@@ -37,6 +37,7 @@ from tiltgen.firmware.active_set import (
     ActiveSetTables,
     active_set_tables,
     distance_eps,
+    dual_rtol,
     multiplier_rtol,
 )
 from tiltgen.firmware.precision import containment_eps, float_refusal
@@ -520,6 +521,7 @@ def _active_set_context(qp: ActiveSetTables, out: _Tables) -> dict[str, object]:
         "as_eps": out.literal(as_eps),
         "as_eps_doc": _as_eps_doc(out.real, as_eps),
         "as_lam_rtol": out.literal(multiplier_rtol(qp, out.real)),
+        "as_dual_rtol": out.literal(dual_rtol(qp, out.real)),
         "as_w": out.reals(qp.w)[0],
         "as_S_cols": ", ".join(map(str, s_cols)),
         "as_masks": [", ".join(f"{int(v)}u" for v in row) for row in qp.masks],

@@ -11,8 +11,8 @@ estimated over the parameter box from the tables alone (``u_f = 2^-24``):
 * **the tolerance**: a point within the float containment tolerance of a facet may be given the
   law on the other side, which differs by up to twice the largest gain times that distance
   (the laws agree on the facet); for the active-set search the tolerance is a distance in the
-  ``H`` metric of ``z``, at most ``sqrt(lambda_max(H^-1))`` in ``u``, on the rows and on the
-  multipliers;
+  ``H`` metric of ``z``, at most ``sqrt((H^-1)_kk)`` times it in ``u_k``, on the rows and on
+  the multipliers;
 * **the KKT solves** of the active-set search: a multiplier system of condition ``kappa``
   returns ``z`` to ``nz u_f kappa max(1, |z_u|_box)``, the unconstrained move ``z_u`` being the
   size the solve cancels down to ``u``.
@@ -28,7 +28,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tiltgen.firmware.active_set import UNIT_ROUNDOFF, ActiveSetTables, distance_eps, round_up
+from tiltgen.firmware.active_set import (
+    UNIT_ROUNDOFF,
+    ActiveSetTables,
+    distance_eps,
+    round_up,
+)
 from tiltgen.firmware.search_tree import CompactPartition
 
 __all__ = ["FLOAT_RTOL", "FloatError", "containment_eps", "float_error", "float_refusal"]
@@ -88,21 +93,9 @@ def float_error(
     # A move of z by d in the H metric moves u_k by at most d sqrt((H^-1)_kk).
     to_u = float(np.sqrt(np.max(np.diag(np.linalg.inv(H))[: tables.nu])))
     tolerance = 2 * distance_eps(qp, "float") * to_u
-    kappa = _largest_condition(qp)
+    kappa = qp.largest_condition
     zu = float(np.max(np.abs(qp.Ku) @ theta_abs, initial=0.0))
     return FloatError(laws, tolerance, qp.nz * u_f * kappa * max(1.0, zu), gain, kappa)
-
-
-def _largest_condition(qp: ActiveSetTables) -> float:
-    """The largest 2-norm condition number of ``M_AA`` over the regions' active sets."""
-    bits = np.unpackbits(qp.masks.astype("<u4").view(np.uint8), axis=1, bitorder="little")
-    kappa = 1.0
-    for size in range(1, qp.nz + 1):
-        sets = bits[bits.sum(axis=1) == size]
-        if sets.size:
-            rows = np.nonzero(sets)[1].reshape(-1, size)
-            kappa = max(kappa, float(np.max(np.linalg.cond(qp.M[rows[:, :, None], rows[:, None]]))))
-    return kappa
 
 
 def float_refusal(
