@@ -29,8 +29,8 @@ from tiltgen.explicit import examples
 from tiltgen.explicit.mpqp import MPQP, load_mpqp
 from tiltgen.explicit.partition import Partition, load_partition
 from tiltgen.explicit.solver import solve
-from tiltgen.firmware.build import compile_executable, section_sizes
-from tiltgen.firmware.codegen import EmitReport, emit_c
+from tiltgen.firmware.build import compile_executable, read_header, section_sizes
+from tiltgen.firmware.codegen import CodegenError, EmitOptions, EmitReport, emit_c
 from tiltgen.firmware.search_tree import SearchTree, TreeTooLargeError, build_tree
 
 HARNESS = Path(__file__).with_name("bench_c.c")
@@ -38,7 +38,7 @@ KIB = 1024
 # Targets for the tiltrotor partition.
 FAST_WORST_NS = 1000.0
 SPEEDUP_MIN = 1000.0
-FLOAT_TABLE_MAX = 512 * KIB
+TABLE_MAX = 512 * KIB
 SHRINK_MIN = 50.0
 TREE_BUDGET = 100_000  # region visits (the example takes about 6,000)
 
@@ -96,7 +96,7 @@ def arm_sizes(c_dir: Path, work: Path) -> str:
 
 def _harness(c_dir: Path, exe: Path, cflags: tuple[str, ...]) -> Path:
     """The timing harness compiled with the firmware emitted into ``c_dir``."""
-    sources = [HARNESS, c_dir / "empc.c", c_dir / "empc_data.c"]
+    sources = [HARNESS, *(c_dir / name for name in read_header(c_dir).sources)]
     return compile_executable(sources, c_dir, exe, cflags=cflags)
 
 
@@ -127,7 +127,6 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("-n", type=int, default=100_000, help="box states to time")
     parser.add_argument("--real", choices=("float", "double"), default="double")
-    parser.add_argument("--nu", type=int, default=None)
     args = parser.parse_args([] if argv is None else argv)
 
     if args.partition:
@@ -136,7 +135,7 @@ def main(argv: list[str] | None = None) -> None:
         mpqp = load_mpqp(mpqp_file) if mpqp_file.exists() else None
     else:
         partition, mpqp = default_problem()
-    nu = args.nu or (mpqp.meta.get("nu") if mpqp is not None else None)
+    nu = mpqp.meta.get("nu") if mpqp is not None else None
     name = args.partition or "example random_4x2_N3_unstable"
     print(f"partition {name}: {partition.n_regions} regions, nth {partition.theta_lb.size}")
     tree = _tree(partition, nu)
@@ -154,24 +153,23 @@ def main(argv: list[str] | None = None) -> None:
         reports: dict[tuple[str, str], EmitReport] = {}
         for real in ("float", "double"):
             for search in (*fast, ",".join([*fast, "sequential"])):
-                reports[real, search] = emit_c(
-                    partition,
-                    work / f"{real}_{search.replace(',', '_')}",
-                    real=real,
-                    nu=nu,
-                    search=search,
-                    mpqp=mpqp,
-                    tree=tree,
-                )
-        paper = next(iter(reports.values())).paper_bytes
+                out = work / f"{real}_{search.replace(',', '_')}"
+                options = EmitOptions(real=real, search=search)
+                try:
+                    reports[real, search] = emit_c(partition, mpqp, out, options, tree=tree)
+                except CodegenError as exc:  # float on an ill-conditioned problem
+                    print(f"tables {real:<6} {search:<30}: not emitted ({exc})")
+        if (args.real, fast[0]) not in reports:
+            raise SystemExit(f"--real {args.real}: emit_c refused the firmware (see above)")
+        paper = reports["double", fast[0]].paper_bytes
         print(f"paper's layout (double, m_max rows per region): {paper / KIB:.1f} KiB")
         for (real, search), rep in reports.items():
             print(
                 f"tables {real:<6} {search:<30}: {rep.table_bytes / KIB:9.1f} KiB, "
                 f"{paper / rep.table_bytes:8.1f}x smaller than the paper's"
             )
-        for real in ("float", "double"):
-            for search in fast:
+        for real, search in reports:
+            if search in fast:
                 c_dir = work / f"{real}_{search}"
                 print(f"Cortex-M7 {real} {search}: {arm_sizes(c_dir, work)}")
 
@@ -179,8 +177,8 @@ def main(argv: list[str] | None = None) -> None:
         X.astype(np.float64).tofile(states)
         labels = {"bst": "BST", "activeset": "active set"}
         rows = {}
-        # Each fast path from its own emission (the firmware image without Algorithm 1), the
-        # sequential search from the one holding all.
+        # Each fast path from its own emission, the sequential search from the one holding all
+        # (its files apart from the fast path's).
         for s in fast:
             exe = _harness(work / f"{args.real}_{s}", work / f"bench_{s}", ("-std=c99", "-O2"))
             rows[labels[s]] = time_search(exe, states, s, 1)
@@ -208,7 +206,7 @@ def main(argv: list[str] | None = None) -> None:
         f"p99 {seq['p99'] / best['p99']:.1f}x, max {seq['max'] / best['max']:.1f}x"
     )
 
-    table = reports["float", fast[0]].table_bytes
+    table = reports["double", fast[0]].table_bytes
     which = labels[fast[0]]
     verdicts = [
         (f"{which} worst case <= {FAST_WORST_NS:.0f} ns", best["max"] <= FAST_WORST_NS),
@@ -216,9 +214,9 @@ def main(argv: list[str] | None = None) -> None:
             f"{which} >= {SPEEDUP_MIN:.0f}x faster than the sequential median",
             seq["median"] >= SPEEDUP_MIN * max(best["median"], 1e-9),
         ),
-        (f"float {which} tables <= {FLOAT_TABLE_MAX // KIB} KiB", table <= FLOAT_TABLE_MAX),
+        (f"double {which} tables <= {TABLE_MAX // KIB} KiB", table <= TABLE_MAX),
         (
-            f"float {which} tables >= {SHRINK_MIN:.0f}x smaller than the paper's",
+            f"double {which} tables >= {SHRINK_MIN:.0f}x smaller than the paper's",
             paper >= SHRINK_MIN * table,
         ),
     ]

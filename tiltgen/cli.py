@@ -573,29 +573,16 @@ def plot(
 def emit_c_cmd(
     directory: Path, out: Path, real: str, prefix: str, search: str, tree_budget: int
 ) -> None:
-    """Emit a synth output as C: <prefix>.h, <prefix>.c, <prefix>_data.c (all or none), after
-    every region has passed its KKT certificate."""
-    from tiltgen.firmware.codegen import emit_c
+    """Emit a synth output as C (all files or none), after every region has passed its KKT
+    certificate: <prefix>.h, <prefix>_tables.h, <prefix>.c, <prefix>_data.c, an example main,
+    a Makefile and a CMakeLists.txt; with 'sequential' in --search also the paper's Algorithm 1
+    in <prefix>_sequential.c and <prefix>_sequential_data.c."""
+    from tiltgen.firmware.codegen import EmitOptions, emit_c
 
     check_writable(out, directory=True)
     partition, mpqp = _load_synth(directory)
-    meta = mpqp.meta
-    bounds = None
-    if "u_tilde_min" in meta:
-        bounds = (np.array(meta["u_tilde_min"]), np.array(meta["u_tilde_max"]))
-    report = emit_c(
-        partition,
-        out,
-        real=real,
-        prefix=prefix,
-        search=search,
-        mpqp=mpqp,
-        nu=meta.get("nu"),
-        u_bounds=bounds,
-        config_hash=meta.get("config_hash"),
-        fallback_gain=np.array(meta["terminal_gain"]) if "terminal_gain" in meta else None,
-        tree_budget=tree_budget,
-    )
+    options = EmitOptions(real=real, search=search, prefix=prefix, tree_budget=tree_budget)
+    report = emit_c(partition, mpqp, out, options)
     for path in report.files:
         click.echo(str(path))
     click.echo(

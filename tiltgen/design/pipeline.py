@@ -38,7 +38,7 @@ class Design:
             u_lb=bounds.u_tilde_min,
             u_ub=bounds.u_tilde_max,
             fallback_gain=self.terminal.K,
-            tag=f"{self.config.name} {self.config.hash}",
+            tag=self.config.hash,
         )
         meta = {"config": self.config.name, "config_hash": self.config.hash}
         return dataclasses.replace(self.condensed.mpqp(meta), firmware=spec)

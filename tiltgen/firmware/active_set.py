@@ -35,12 +35,13 @@ bounded by ``max_steps``; the method is finite, so the bound only guards against
 degenerate ties and round-off, and :func:`step_statistics` measures how far below it the
 partition's regions stay.
 
-:func:`locate` is the double-precision model of the C in ``templates/empc.c.j2`` (same steps,
-same tie-breaking), used to size the tables and to test the firmware against.
+:func:`locate` is the double-precision model of the C in ``templates/empc_active_set.c.j2``
+(same steps, same tie-breaking), used to size the tables and to test the firmware against.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -48,13 +49,16 @@ import numpy as np
 
 from tiltgen.explicit.mpqp import MPQP
 from tiltgen.explicit.partition import Partition
+from tiltgen.firmware.status import FirmwareStatus
 
 __all__ = [
     "ActiveSetTables",
     "Located",
     "active_set_tables",
     "distance_eps",
+    "dual_rtol",
     "locate",
+    "multiplier_rtol",
     "round_up",
     "step_statistics",
 ]
@@ -63,13 +67,13 @@ __all__ = [
 #: independent of the active ones is at least this fraction of the whole (relative Schur
 #: complement); below it, the step is a pure dual step that drops a constraint instead.
 DEPENDENCY_RTOL = {"double": 1e-12, "float": 1e-4}
+#: The unit round-off of each firmware type.
+UNIT_ROUNDOFF = {"double": 2.0**-53, "float": 2.0**-24}
 # Rows equal after scaling to unit norm and rounding to this many decimals are one row.
 _DUPLICATE_DECIMALS = 12
 # Rows whose normal in z is this small relative to the largest act on theta alone.
 _PARAMETER_ROW_RTOL = 1e-14
 _WORD = 32  # bits per mask word (uint32_t in C)
-
-OUTSIDE, UNCERTIFIED = -1, -3
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,6 +134,20 @@ class ActiveSetTables:
     def n_words(self) -> int:
         return self.masks.shape[1]
 
+    @functools.cached_property
+    def largest_condition(self) -> float:
+        """The largest 2-norm condition number of ``M_AA`` over the regions' active sets (1 if
+        none is active anywhere)."""
+        bits = np.unpackbits(self.masks.astype("<u4").view(np.uint8), axis=1, bitorder="little")
+        kappa = 1.0
+        for size in range(1, self.nz + 1):
+            sets = bits[bits.sum(axis=1) == size]
+            if sets.size:
+                rows = np.nonzero(sets)[1].reshape(-1, size)
+                block = self.M[rows[:, :, None], rows[:, None]]
+                kappa = max(kappa, float(np.max(np.linalg.cond(block))))
+        return kappa
+
     @property
     def G_rows(self) -> np.ndarray:
         """``G`` of every search row (the negations spelled out)."""
@@ -149,11 +167,13 @@ class ActiveSetTables:
 
 @dataclass(frozen=True)
 class Located:
-    """What :func:`locate` found: ``status`` (the region index >= 0, ``n_regions`` if the
-    optimal active set is no stored region's, or :data:`OUTSIDE` / :data:`UNCERTIFIED`), the
-    minimiser ``z`` (None unless optimal), its active set (the mp-QP's rows) and the steps."""
+    """What :func:`locate` found, as the firmware returns it: ``status`` (OK, OUTSIDE or
+    UNCERTIFIED), the ``region`` (``n_regions``, the firmware's NO_REGION, unless the status is
+    OK and the optimal active set is a stored region's), the minimiser ``z`` (None unless OK),
+    its active set (the mp-QP's rows) and the steps."""
 
-    status: int
+    status: FirmwareStatus
+    region: int
     z: np.ndarray | None
     active: tuple[int, ...]
     steps: int
@@ -260,21 +280,38 @@ def _search_rows(rows: np.ndarray) -> np.ndarray:
 
 
 def distance_eps(tables: ActiveSetTables, real: str) -> float:
-    """The violation (distance in the ``H`` metric) the firmware of type ``real`` accepts: 1e-8
-    in double; in float the round-off of ``r = w + S theta`` over the box, scaled to that
-    distance, four times over (``8 (nth + 1) 2^-24 max_i (|S_i| |theta| + |w_i|) / sqrt(M_ii)``,
-    the 8 covering ``G_i z`` of the same size), rounded up to one significant digit."""
-    if real == "double":
-        return 1e-8
+    """The violation (distance in the ``H`` metric) the firmware of type ``real`` accepts: the
+    round-off of a row's violation ``G_i z_u - w_i - S_i theta`` over the box, twice over (the
+    dot-product bound ``(nz + nth + 1) u max_i (|G_i| |Ku| + |S_i|) |theta| + |w_i|`` of its
+    terms, unit rows, ``u`` the unit round-off), rounded up to one significant digit, and at
+    least the paper's 1e-8."""
     theta_abs = np.maximum(np.abs(tables.theta_lb), np.abs(tables.theta_ub))
-    size = np.abs(tables.S_rows) @ theta_abs + np.abs(tables.w)
-    return round_up(8.0 * 2.0**-24 * (tables.nth + 1) * max(float(size.max(initial=0.0)), 1e-30))
+    size = (np.abs(tables.G_rows) @ np.abs(tables.Ku) + np.abs(tables.S_rows)) @ theta_abs
+    size = float(np.max(size + np.abs(tables.w), initial=0.0))
+    terms = tables.nz + tables.nth + 1
+    return max(1e-8, round_up(2.0 * terms * UNIT_ROUNDOFF[real] * max(size, 1e-30)))
+
+
+def multiplier_rtol(tables: ActiveSetTables, real: str) -> float:
+    """How much the certificate's tightness tolerance grows per unit of the multipliers: the
+    round-off of ``z = z_u - H^-1 G_A' lambda`` and of the KKT solve's residual, ``4 (nz + 1) u``
+    per unit of ``|lambda|_1`` (unit rows), rounded up to one significant digit."""
+    return round_up(4.0 * (tables.nz + 1) * UNIT_ROUNDOFF[real])
+
+
+def dual_rtol(tables: ActiveSetTables, real: str) -> float:
+    """How negative a multiplier may be, per unit of ``|lambda|_1``: the forward error of the KKT
+    solve, :func:`multiplier_rtol` times the largest condition number of a region's ``M_AA``
+    (on a facet where a multiplier vanishes, a nearly dependent active set computes it as
+    ``-1e-7`` in double)."""
+    return round_up(4.0 * (tables.nz + 1) * UNIT_ROUNDOFF[real] * tables.largest_condition)
 
 
 def round_up(value: float) -> float:
-    """``value`` (> 0) rounded up to one significant digit: a tolerance a header can print."""
-    exponent = np.floor(np.log10(value))
-    return float(np.ceil(value / 10.0**exponent) * 10.0**exponent)
+    """``value`` (> 0) rounded up to one significant digit: a tolerance a header can print (the
+    double nearest that decimal, so that it prints as one digit)."""
+    exponent = int(np.floor(np.log10(value)))
+    return float(f"{int(np.ceil(value / 10.0**exponent))}e{exponent}")
 
 
 def locate(
@@ -288,12 +325,13 @@ def locate(
 
     A constraint may stay violated by ``distance_eps`` in the ``H`` metric of ``z`` (a row
     acting on ``theta`` alone by ``eps`` in its own units); ``real`` selects the dependency
-    tolerance of the firmware of that type.
+    tolerance and the certificate's :func:`multiplier_rtol` and :func:`dual_rtol` of the firmware
+    of that type.
     """
     t = tables
     theta = np.asarray(theta, dtype=np.float64)
     if np.any(t.param_w + t.param_S @ theta < -eps):
-        return Located(OUTSIDE, None, (), 0)
+        return Located(FirmwareStatus.OUTSIDE, t.n_regions, None, (), 0)
     s = t.S @ theta
     z_u = t.Ku @ theta
     z = z_u.copy()
@@ -310,7 +348,9 @@ def locate(
         while True:
             steps += 1
             if steps > t.max_steps:
-                return Located(UNCERTIFIED, None, _original(t, active), steps)
+                return Located(
+                    FirmwareStatus.UNCERTIFIED, t.n_regions, None, _original(t, active), steps
+                )
             ratios = _solve(t.M[np.ix_(active, active)], t.M[active, p])
             curvature = t.M[p, p] - t.M[p, active] @ ratios
             dependent = len(active) >= t.nz or curvature <= dep_rtol * t.M[p, p]
@@ -323,7 +363,9 @@ def locate(
             full = np.inf if dependent else t.violations(z, s)[p] / curvature
             step = min(partial, full)
             if not np.isfinite(step):
-                return Located(OUTSIDE, None, _original(t, active), steps)
+                return Located(
+                    FirmwareStatus.OUTSIDE, t.n_regions, None, _original(t, active), steps
+                )
             if not dependent:
                 z = z - step * (t.HiGt[:, p] - t.HiGt[:, active] @ ratios)
             lam = lam - step * ratios
@@ -336,13 +378,20 @@ def locate(
                 break
             del active[k]
             lam = np.delete(lam, k)
-    # The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0
-    # (lam and z are those of the last join's KKT system).
+    # The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0, up
+    # to the tolerance and the round-off that grows with the multipliers (lam and z are those
+    # of the last join's KKT system).
     if active:
+        size = float(np.sum(np.abs(lam)))
         tight = np.abs(t.violations(z, s)[active])
-        if np.any(tight > distance_eps) or np.any(lam < -distance_eps):
-            return Located(UNCERTIFIED, None, _original(t, active), steps)
-    return Located(_region_of(t, active), z, _original(t, active), steps)
+        if not (
+            np.all(tight <= distance_eps + multiplier_rtol(t, real) * size)
+            and np.all(lam >= -(distance_eps + dual_rtol(t, real) * size))
+        ):
+            return Located(
+                FirmwareStatus.UNCERTIFIED, t.n_regions, None, _original(t, active), steps
+            )
+    return Located(FirmwareStatus.OK, _region_of(t, active), z, _original(t, active), steps)
 
 
 def _solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -393,11 +442,11 @@ def step_statistics(
     for theta in points:
         found = locate(tables, theta, eps, distance_eps, real)
         counts["max_steps"] = max(counts["max_steps"], found.steps)
-        if found.status == OUTSIDE:
+        if found.status == FirmwareStatus.OUTSIDE:
             counts["outside"] += 1
-        elif found.status == UNCERTIFIED:
+        elif found.status == FirmwareStatus.UNCERTIFIED:
             counts["uncertified"] += 1
         else:
             counts["inside"] += 1
-            counts["unmatched"] += found.status == tables.n_regions
+            counts["unmatched"] += found.region == tables.n_regions
     return counts
