@@ -82,13 +82,12 @@ def _needs(firmware: CController | None) -> CController:
 class Run:
     """One flight and its per-step controller log.
 
-    ``status[k]`` is the controller's status at step k (0 when it found a solution, negative
-    otherwise: see ``firmware_sim.online_mpc.Status`` and
-    ``tiltgen.firmware.status.FirmwareStatus``), ``region[k]`` the explicit MPC's region (-1 where
-    none is known, and for the online MPC), ``x_a[k]`` the state it was given,
-    ``law_seconds[k]`` the wall time of the call,
-    ``deviation[k]`` the explicit MPC's distance to the online nominal MPC at the same state
-    (NaN where not checked).
+    ``status[k]`` is the controller's status at step k (a
+    :class:`~tiltgen.firmware.status.FirmwareStatus`, the same for both kinds of controller: >= 0
+    when a certified law was applied, negative for a fallback), ``region[k]`` the explicit MPC's
+    region (-1 where none is known, and for the online MPC), ``x_a[k]`` the state it was given,
+    ``law_seconds[k]`` the wall time of the call, ``deviation[k]`` the explicit MPC's distance to
+    the online nominal MPC at the same state (NaN where not checked).
     """
 
     controller: str

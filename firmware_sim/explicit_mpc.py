@@ -3,10 +3,11 @@
 ``u_tilde(k)`` is the first move of eq. (17) from ``<prefix>_evaluate`` (the fast path: the
 search tree or the active-set search) or one named search, e.g. ``<prefix>_evaluate_sequential``
 (the paper's Algorithm 1). The C status (:class:`~tiltgen.firmware.status.FirmwareStatus`) is
-logged per step with the region found: OK when x_a is inside the partition, OUTSIDE outside (the
-terminal gain K x_a clamped to the input-error bounds: the online MPC's fallback too), NONFINITE
-for a non-finite x_a (u_tilde = 0) or UNCERTIFIED when the active-set search has no KKT
-certificate (the same fallback), as documented in the header.
+logged per step with the region found: OK when x_a is inside the partition, CERTIFIED_OUTSIDE
+when it is beyond the box and the active-set search certified the QP's law there, OUTSIDE where
+the QP has no solution (the terminal gain K x_a clamped to the input-error bounds: the online
+MPC's fallback too), NONFINITE for a non-finite x_a (u_tilde = 0) or UNCERTIFIED when the
+active-set search has no KKT certificate (the same fallback), as documented in the header.
 """
 
 from __future__ import annotations
@@ -16,21 +17,20 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_sim.online_mpc import OnlineMPC, Status
+from firmware_sim.online_mpc import OnlineMPC
 from tiltgen.design.pipeline import Design
 from tiltgen.explicit.partition import Partition
 from tiltgen.firmware.build import CController
 from tiltgen.firmware.codegen import EmitOptions, emit_c
-from tiltgen.firmware.status import FirmwareStatus
 
 
 @dataclass
 class ExplicitMPC:
     """u_tilde(x_a, t) from the compiled firmware: its fast path, or the ``search`` named.
 
-    With a ``referee`` (the online nominal MPC), every step inside the partition also solves the
-    QP at the same x_a and logs ``deviation`` = max |u_tilde_explicit - u_tilde_online| (NaN
-    outside the partition or where the QP has no solution): the exactness check in the loop.
+    With a ``referee`` (the online nominal MPC), every step also solves the QP at the same x_a
+    and logs ``deviation`` = max |u_tilde_explicit - u_tilde_online| wherever both have a law
+    (NaN elsewhere): the exactness check in the loop.
     """
 
     firmware: CController
@@ -46,7 +46,7 @@ class ExplicitMPC:
         self.region.append(region if region < self.firmware.info.n_regions else -1)
         if self.referee is not None:
             u_online = self.referee(x_a, t)
-            solved = status == FirmwareStatus.OK and self.referee.status[-1] == Status.SOLVED
+            solved = status >= 0 and self.referee.status[-1] >= 0
             self.deviation.append(float(np.abs(u_tilde - u_online).max()) if solved else np.nan)
         return u_tilde
 

@@ -5,18 +5,18 @@ Two variants: ``nominal`` solves exactly the mp-QP that the explicit solver part
 model A_bar_z, reduced constraints); ``ltv`` re-condenses at every step with A_z(k) linearised at
 the current reference (Andrade et al. 2016), with all constraints of eq. (16).
 
-Status codes (``OnlineMPC.status``, one per call):
-  SOLVED (0)      the QP was solved; u_tilde is its first move.
-  INFEASIBLE (-1) no input meets the constraints at this state: u_tilde falls back to the terminal
-                  gain, u_tilde = K x_a clamped to the input-error bounds of eq. (13).
-  NONFINITE (-2)  the error state has NaN or Inf entries: u_tilde = 0 (feed-forward only).
-  FAILED (-3)     the QP solver stopped without a solution (e.g. cycling): the same fallback as
-                  INFEASIBLE.
+Status codes (``OnlineMPC.status``, one per call) are the firmware's
+(:class:`~tiltgen.firmware.status.FirmwareStatus`), so that the two controllers' logs compare:
+  OK (0)           the QP was solved; u_tilde is its first move.
+  OUTSIDE (-1)     no input meets the constraints at this state: u_tilde falls back to the
+                   terminal gain, u_tilde = K x_a clamped to the input-error bounds of eq. (13).
+  NONFINITE (-2)   the error state has NaN or Inf entries: u_tilde = 0 (feed-forward only).
+  UNCERTIFIED (-3) the QP solver stopped without a solution (e.g. cycling): the same fallback as
+                   OUTSIDE.
 """
 
 from __future__ import annotations
 
-import enum
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -28,15 +28,8 @@ from tiltgen.design.config import MPCSettings
 from tiltgen.design.model import NU
 from tiltgen.design.soft_constraints import soften
 from tiltgen.design.terminal_cost import TerminalCost
-
-_DAQP_INFEASIBLE = -1
-
-
-class Status(enum.IntEnum):
-    SOLVED = 0
-    INFEASIBLE = -1
-    NONFINITE = -2
-    FAILED = -3
+from tiltgen.explicit.checked_daqp import INF, DAQPExit
+from tiltgen.firmware.status import FirmwareStatus
 
 
 def solve_condensed(
@@ -44,7 +37,7 @@ def solve_condensed(
 ) -> tuple[np.ndarray | None, int]:
     """min 1/2 z'Hz + f'z s.t. G z <= b with DAQP: (z, DAQP exit flag), z None if it failed."""
     z, _, exitflag, _ = daqp.solve(
-        H, f, G, b, np.full(len(b), -1e30), np.zeros(len(b), dtype=np.int32)
+        H, f, G, b, np.full(len(b), -INF), np.zeros(len(b), dtype=np.int32)
     )
     return (np.asarray(z) if exitflag >= 0 else None), exitflag
 
@@ -58,7 +51,7 @@ class OnlineMPC:
     settings: MPCSettings
     B_z: np.ndarray
     ltv: ca.Function | None = None
-    status: list[Status] = field(default_factory=list)
+    status: list[FirmwareStatus] = field(default_factory=list)
 
     def fallback(self, x_a: np.ndarray) -> np.ndarray:
         bounds = self.condensed.bounds
@@ -66,7 +59,7 @@ class OnlineMPC:
 
     def __call__(self, x_a: np.ndarray, t: float) -> np.ndarray:
         if not np.all(np.isfinite(x_a)):
-            self.status.append(Status.NONFINITE)
+            self.status.append(FirmwareStatus.NONFINITE)
             return np.zeros(NU)
         c = self.condensed
         if self.ltv is None:
@@ -90,7 +83,10 @@ class OnlineMPC:
                 H, F, G, W, E, _ = soften(H, F, G, W, E, state_rows, c.soft.rho)
         z, exitflag = solve_condensed(np.array(H), F @ x_a, np.array(G), W + E @ x_a)
         if z is None:
-            self.status.append(Status.INFEASIBLE if exitflag == _DAQP_INFEASIBLE else Status.FAILED)
+            failed = FirmwareStatus.UNCERTIFIED
+            self.status.append(
+                FirmwareStatus.OUTSIDE if exitflag == DAQPExit.INFEASIBLE else failed
+            )
             return self.fallback(x_a)
-        self.status.append(Status.SOLVED)
+        self.status.append(FirmwareStatus.OK)
         return z[:NU]

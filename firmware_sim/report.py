@@ -10,7 +10,8 @@ Layout of ``metrics.json`` (``schema`` :data:`SCHEMA`, ``schema_version`` :data:
          "mse": {output: m^2 or rad^2},                    # Table 1
          "total_variation": {input: N or N m},             # Table 2
          "law_time_us": {"min", "mean", "p99", "max"},     # Table 3
-         "no_solution_steps", "inside_box_steps", "negative_status": {code: steps},
+         "no_solution_steps", "inside_box_steps", "certified_outside_steps",
+         "negative_status": {code: steps},
          "constraint_violations": {"steps", "state", "input", "by_state": {state: samples}},
          "max_position_error_m", "final_position_error_m", "max_load_angle_rad",
          "diverged", "wall_seconds"}}},
@@ -37,6 +38,7 @@ from tiltgen.design.config import Config
 from tiltgen.design.model import Q_NAMES, U_NAMES, X_NAMES
 from tiltgen.design.pipeline import Design
 from tiltgen.errors import InputError
+from tiltgen.firmware.status import FirmwareStatus
 
 SCHEMA = "tiltgen.flight-metrics"
 SCHEMA_VERSION = 1
@@ -123,6 +125,7 @@ def run_entry(run: Run, config: Config) -> dict[str, Any]:
         "law_time_us": law_time_us(run.law_seconds),
         "no_solution_steps": len(negative),
         "inside_box_steps": int(inside_box(run.x_a, np.asarray(config.mpc.parameter_box)).sum()),
+        "certified_outside_steps": int(np.sum(run.status == FirmwareStatus.CERTIFIED_OUTSIDE)),
         "negative_status": {str(c): int(n) for c, n in zip(codes, counts, strict=True)},
         "constraint_violations": {
             "steps": violations.steps,
@@ -203,6 +206,7 @@ def markdown_table(corner: str, rows: dict[str, list[Any]], labels: Sequence[str
 SUMMARY_ROWS = {
     "steps without a solution (status < 0)": lambda e: e["no_solution_steps"],
     "steps with x_a inside the partition box": lambda e: e["inside_box_steps"],
+    "steps answered beyond the box by the certified law": lambda e: e["certified_outside_steps"],
     "steps violating a bound": lambda e: e["constraint_violations"]["steps"],
     "steps with the state outside mpc.state_min/max": lambda e: e["constraint_violations"]["state"],
     "steps with the input outside u_min/u_max": lambda e: e["constraint_violations"]["input"],

@@ -12,7 +12,7 @@ from tiltgen.explicit.mpqp import MPQP
 from tiltgen.explicit.partition import Partition
 from tiltgen.explicit.qp import solve_qp
 from tiltgen.explicit.solver import solve
-from tiltgen.firmware.active_set import active_set_tables, locate, step_statistics
+from tiltgen.firmware.active_set import active_set_tables, evaluate, locate, step_statistics
 from tiltgen.firmware.build import CController
 from tiltgen.firmware.codegen import emit_c
 from tiltgen.firmware.status import FirmwareStatus
@@ -123,22 +123,30 @@ def test_tables_hold_the_mp_qp_rows(name: str) -> None:
 @pytest.mark.parametrize("name", ["one_sided", "near_parameter_rows"])
 def test_c_takes_the_decisions_of_its_model(name: str, tmp_path) -> None:
     """Unpaired normals and rows on theta alone in C: the same status at every probe point,
-    outside points included."""
+    points beyond the box included (answered there with the QP's certified law)."""
     mpqp = PROBLEMS[name]()
     partition = solve(mpqp, progress=False)
     tables = active_set_tables(mpqp, partition)
     points, _ = probe_points(partition, rays=4, seed=4)
     rng = np.random.default_rng(4)
-    points = np.vstack([points, rng.uniform(mpqp.theta_lb, mpqp.theta_ub, (500, mpqp.nth))])
+    box = rng.uniform(mpqp.theta_lb, mpqp.theta_ub, (500, mpqp.nth))
+    beyond = rng.uniform(2 * mpqp.theta_lb, 2 * mpqp.theta_ub, (500, mpqp.nth))
+    points = np.vstack([points, box, beyond])
     emit_c(partition, mpqp, tmp_path)
     status, region, u = CController.build(tmp_path).evaluate_many(points)
-    expected = [locate(tables, x) for x in points]
+    expected = [evaluate(tables, x, 1e-8, "double") for x in points]
     np.testing.assert_array_equal(status, [e.status for e in expected])
     np.testing.assert_array_equal(region, [e.region for e in expected])
-    inside = status == FirmwareStatus.OK
-    assert 0 < inside.sum() < len(points)  # both branches of the search are compared
-    z = np.array([e.z[: u.shape[1]] for e, ok in zip(expected, inside, strict=True) if ok])
-    np.testing.assert_allclose(u[inside], z, rtol=1e-9, atol=1e-9)
+    answered = status >= 0
+    outside = status == FirmwareStatus.CERTIFIED_OUTSIDE
+    assert 0 < (status == FirmwareStatus.OK).sum() and outside.any() and not answered.all()
+    z = np.array([e.z[: u.shape[1]] for e, ok in zip(expected, answered, strict=True) if ok])
+    np.testing.assert_allclose(u[answered], z, rtol=1e-9, atol=1e-9)
+    # beyond the box the certified law is the QP's exact solution there
+    for x, u_x in zip(points[outside], u[outside], strict=True):
+        exact = solve_qp(mpqp, x)
+        assert exact is not None
+        np.testing.assert_allclose(u_x, exact[0][: u.shape[1]], rtol=1e-7, atol=1e-7)
 
 
 def test_locate_says_outside_where_the_qp_is_infeasible() -> None:

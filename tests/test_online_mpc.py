@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from firmware_sim.experiments import fly, online_mpc
-from firmware_sim.online_mpc import Status
 from tiltgen.design.error_model import NA
 from tiltgen.design.pipeline import design as build_design
 from tiltgen.explicit.qp import solve_qp
+from tiltgen.firmware.status import FirmwareStatus
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +28,7 @@ def test_nominal_mpc_solves_the_exported_mpqp(design):
         solved = solve_qp(mpqp, x_a)
         u = law(x_a, 0.0)
         if solved is None:
-            assert law.status[-1] == Status.INFEASIBLE
+            assert law.status[-1] == FirmwareStatus.OUTSIDE
         else:
             assert u == pytest.approx(solved[0][:4], abs=1e-7)
 
@@ -53,7 +53,7 @@ def test_commanded_inputs_stay_within_the_actuator_limits(design):
         t = float(k)
         x_a = rng.uniform(design.condensed.theta_lb, design.condensed.theta_ub) * 0.5
         u = design.reference(t)[1] + law(x_a, t)
-        if law.status[-1] == Status.SOLVED:
+        if law.status[-1] == FirmwareStatus.OK:
             assert np.all(u >= np.array(v.u_min) - 1e-7) and np.all(u <= np.array(v.u_max) + 1e-7)
 
 
@@ -68,7 +68,7 @@ def test_infeasible_and_nonfinite_states_have_a_defined_fallback(design, config)
     b = design.condensed.bounds
     soft = online_mpc(design, "mpc")
     u = soft(far, 0.0)  # the soft constraints of the default design: still a solution
-    assert soft.status[-1] == Status.SOLVED
+    assert soft.status[-1] == FirmwareStatus.OK
     assert np.all((u >= b.u_tilde_min - 1e-9) & (u <= b.u_tilde_max + 1e-9))
     hard_config = dataclasses.replace(
         config, mpc=dataclasses.replace(config.mpc, soft_constraints=False)
@@ -76,8 +76,8 @@ def test_infeasible_and_nonfinite_states_have_a_defined_fallback(design, config)
     hard_design = build_design(hard_config)
     hard = online_mpc(hard_design, "mpc")
     u = hard(far, 0.0)
-    assert hard.status[-1] == Status.INFEASIBLE
+    assert hard.status[-1] == FirmwareStatus.OUTSIDE
     K = hard_design.terminal.K
     assert u == pytest.approx(np.clip(K @ far, b.u_tilde_min, b.u_tilde_max))
     u = hard(np.full(NA, np.nan), 0.0)
-    assert hard.status[-1] == Status.NONFINITE and np.array_equal(u, np.zeros(4))
+    assert hard.status[-1] == FirmwareStatus.NONFINITE and np.array_equal(u, np.zeros(4))

@@ -27,16 +27,32 @@ def test_short_flight_tracks_and_equals_the_online_mpc(design, firmware, control
     assert np.all(commanded <= np.array(v.u_max) + 1e-9)
     inside = run.status == FirmwareStatus.OK
     checked = ~np.isnan(run.deviation)
-    # The take-off error sits on the partition's boundary; most steps must be inside and checked.
-    assert inside.mean() > 0.5 and checked.sum() > 0.5 * len(checked)
-    assert np.nanmax(run.deviation) <= 1e-6
+    assert inside.mean() > 0.5 and np.nanmax(run.deviation) <= 1e-6
+    if controller == "empc":  # the fast path has a law at every step, the take-off's included
+        assert run.status.min() >= 0 and checked.all()
+    else:  # Algorithm 1 answers inside the box only
+        assert np.all(checked == (run.status >= 0))
+
+
+def test_beyond_the_box_the_fast_path_flies_the_certified_law(design, firmware):
+    """Outside the stored partition the active-set search returns the soft QP's exact solution
+    (the online MPC's), with its own status; the sequential search has no law there."""
+    from firmware_sim.experiments import online_mpc
+
+    x_a = np.zeros(24)
+    x_a[0] = 1.0  # a metre off in x, four times the box
+    status, region, u = firmware.evaluate(x_a, "activeset")
+    assert status == FirmwareStatus.CERTIFIED_OUTSIDE and region == firmware.info.n_regions
+    online = online_mpc(design, "mpc")
+    assert u == pytest.approx(online(x_a, 0.0), rel=1e-8, abs=1e-8)
+    assert firmware.evaluate(x_a, "sequential").status == FirmwareStatus.OUTSIDE
 
 
 @pytest.mark.parametrize("search", ["activeset", "sequential"])
-def test_outside_the_partition_the_firmware_applies_the_terminal_gain(design, firmware, search):
+def test_without_a_law_the_firmware_applies_the_terminal_gain(design, firmware, search):
     b = design.condensed.bounds
     x_a = np.zeros(24)
-    x_a[0] = 5.0  # far beyond the box: no region, no QP solution
+    x_a[0] = 1e12  # too far beyond the box for a certificate (tolerance 1000 times the box's)
     status, _, u = firmware.evaluate(x_a, search)
     assert status == FirmwareStatus.OUTSIDE
     expected = np.clip(design.terminal.K @ x_a, b.u_tilde_min, b.u_tilde_max)

@@ -34,7 +34,7 @@ typedef empc_status (*search_fn)(const empc_real *, empc_real *, uint32_t *);
 struct search {
     const char *name;
     search_fn fn;
-    long counts[4]; /* OK, OUTSIDE, NONFINITE, UNCERTIFIED: -status */
+    long counts[5]; /* OK, OUTSIDE, NONFINITE, UNCERTIFIED (-status), CERTIFIED_OUTSIDE (4) */
     long failures;
 };
 
@@ -121,8 +121,9 @@ static void check(struct search *s, const empc_real x[EMPC_NX])
         ok &= isfinite(u[j]) && u[j] >= u_lb[j] && u[j] <= u_ub[j];
         ok &= status != EMPC_NONFINITE || u[j] == (empc_real)zero;
     }
-    ok &= (status == EMPC_OK || status == EMPC_OUTSIDE || status == EMPC_NONFINITE
-           || status == EMPC_UNCERTIFIED) && (status == EMPC_NONFINITE) == !finite_in;
+    ok &= (status == EMPC_OK || status == EMPC_CERTIFIED_OUTSIDE || status == EMPC_OUTSIDE
+           || status == EMPC_NONFINITE || status == EMPC_UNCERTIFIED)
+          && (status == EMPC_NONFINITE) == !finite_in;
     ok &= status == EMPC_OK ? region <= EMPC_NO_REGION : region == EMPC_NO_REGION;
     if (!ok) {
         if (s->failures < 10) {
@@ -136,7 +137,7 @@ static void check(struct search *s, const empc_real x[EMPC_NX])
         s->failures += 1;
         return;
     }
-    s->counts[-(int)status] += 1;
+    s->counts[status == EMPC_CERTIFIED_OUTSIDE ? 4 : -(int)status] += 1;
 }
 
 static int read_seeds(const char *path)
@@ -162,15 +163,15 @@ static int read_seeds(const char *path)
 int main(int argc, char **argv)
 {
     struct search searches[] = {
-        {"evaluate", empc_evaluate, {0, 0, 0, 0}, 0},
+        {"evaluate", empc_evaluate, {0, 0, 0, 0, 0}, 0},
 #if EMPC_HAS_BST
-        {"bst", empc_evaluate_tree, {0, 0, 0, 0}, 0},
+        {"bst", empc_evaluate_tree, {0, 0, 0, 0, 0}, 0},
 #endif
 #if EMPC_HAS_ACTIVE_SET
-        {"activeset", empc_evaluate_active_set, {0, 0, 0, 0}, 0},
+        {"activeset", empc_evaluate_active_set, {0, 0, 0, 0, 0}, 0},
 #endif
 #if EMPC_HAS_SEQUENTIAL
-        {"sequential", empc_evaluate_sequential, {0, 0, 0, 0}, 0},
+        {"sequential", empc_evaluate_sequential, {0, 0, 0, 0, 0}, 0},
 #endif
     };
     const int n_searches = (int)(sizeof searches / sizeof searches[0]);
@@ -191,8 +192,9 @@ int main(int argc, char **argv)
     }
     for (k = 0; k < n_searches; ++k) {
         const struct search *s = &searches[k];
-        printf("%s samples %ld inside %ld outside %ld nonfinite %ld uncertified %ld failures %ld\n",
-               s->name, n, s->counts[0], s->counts[1], s->counts[2], s->counts[3], s->failures);
+        printf("%s samples %ld inside %ld certified_outside %ld outside %ld nonfinite %ld "
+               "uncertified %ld failures %ld\n", s->name, n, s->counts[0], s->counts[4],
+               s->counts[1], s->counts[2], s->counts[3], s->failures);
         failures += s->failures;
     }
     free(seeds);

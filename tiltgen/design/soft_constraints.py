@@ -25,6 +25,7 @@ import daqp
 import numpy as np
 
 from tiltgen.errors import InputError
+from tiltgen.explicit.checked_daqp import INF
 
 # The sampled multiplier sums are a lower estimate of their maximum over the box: the weight
 # is this many times the largest sample (the exactness is checked on the partition afterwards).
@@ -63,7 +64,7 @@ def exact_penalty_weight(
     parameters where the hard QP is feasible, rounded up to one significant digit (DAQP: exact,
     and its own arithmetic, so the same on every BLAS)."""
     rng = np.random.default_rng(seed)
-    lower, sense = np.full(W.size, -1e30), np.zeros(W.size, dtype=np.int32)
+    lower, sense = np.full(W.size, -INF), np.zeros(W.size, dtype=np.int32)
     largest, feasible = 0.0, 0
     for x in rng.uniform(-box, box, size=(_SAMPLES, box.size)):
         _, _, flag, info = daqp.solve(np.array(H), F @ x, np.array(G), W + E @ x, lower, sense)

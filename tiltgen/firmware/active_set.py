@@ -69,6 +69,9 @@ __all__ = [
 DEPENDENCY_RTOL = {"double": 1e-12, "float": 1e-4}
 #: The unit round-off of each firmware type.
 UNIT_ROUNDOFF = {"double": 2.0**-53, "float": 2.0**-24}
+#: Beyond the box the tolerance grows with the state (:func:`outside_eps`); past this many times
+#: the box's, a "certified" answer would say little, and the firmware gives none.
+OUTSIDE_EPS_FACTOR = 1e3
 # Rows equal after scaling to unit norm and rounding to this many decimals are one row.
 _DUPLICATE_DECIMALS = 12
 # Rows whose normal in z is this small relative to the largest act on theta alone.
@@ -290,6 +293,46 @@ def distance_eps(tables: ActiveSetTables, real: str) -> float:
     size = float(np.max(size + np.abs(tables.w), initial=0.0))
     terms = tables.nz + tables.nth + 1
     return max(1e-8, round_up(2.0 * terms * UNIT_ROUNDOFF[real] * max(size, 1e-30)))
+
+
+def distance_eps_growth(tables: ActiveSetTables, real: str) -> np.ndarray:
+    """Per parameter j, how much :func:`distance_eps` grows per unit of |theta_j| beyond the box:
+    the same dot-product bound with ``max_i (|G_i| |Ku| + |S_i|)_j``, so that for any theta
+    ``distance_eps + growth . max(0, |theta| - |theta|_box)`` bounds the round-off at theta."""
+    size = np.abs(tables.G_rows) @ np.abs(tables.Ku) + np.abs(tables.S_rows)
+    terms = tables.nz + tables.nth + 1
+    return 2.0 * terms * UNIT_ROUNDOFF[real] * size.max(axis=0, initial=0.0)
+
+
+def outside_eps(tables: ActiveSetTables, theta: np.ndarray, eps: float, real: str) -> float:
+    """The tolerance at ``theta`` beyond the box (see :func:`distance_eps_growth`), in the
+    firmware's order of operations; infinite past :data:`OUTSIDE_EPS_FACTOR` times ``eps``, where
+    no certificate is given."""
+    reach = np.maximum(np.abs(tables.theta_lb), np.abs(tables.theta_ub))
+    beyond = np.abs(theta) - reach
+    growth = distance_eps_growth(tables, real)
+    grown = eps
+    for j in np.flatnonzero(beyond > 0.0):
+        grown += growth[j] * beyond[j]
+    return grown if grown <= OUTSIDE_EPS_FACTOR * eps else np.inf
+
+
+def evaluate(tables: ActiveSetTables, theta: np.ndarray, eps: float, real: str) -> Located:
+    """The firmware's evaluate function in double: :func:`locate` at ``theta`` in the box; beyond
+    it at ``theta`` itself with the tolerance of :func:`outside_eps`, an answer then being
+    ``CERTIFIED_OUTSIDE`` with no region (the caller checks the entries are finite)."""
+    theta = np.asarray(theta, dtype=np.float64)
+    if np.all((theta >= tables.theta_lb - eps) & (theta <= tables.theta_ub + eps)):
+        return locate(tables, np.clip(theta, tables.theta_lb, tables.theta_ub), eps, real=real)
+    tol = outside_eps(tables, theta, distance_eps(tables, real), real)
+    if not np.isfinite(tol):  # too far out for a certificate
+        return Located(FirmwareStatus.OUTSIDE, tables.n_regions, None, (), 0)
+    found = locate(tables, theta, eps, tol, real)
+    if found.status != FirmwareStatus.OK:
+        return found
+    return Located(
+        FirmwareStatus.CERTIFIED_OUTSIDE, tables.n_regions, found.z, found.active, found.steps
+    )
 
 
 def multiplier_rtol(tables: ActiveSetTables, real: str) -> float:

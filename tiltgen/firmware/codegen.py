@@ -34,9 +34,11 @@ from tiltgen.explicit.mpqp import MPQP
 from tiltgen.explicit.partition import Partition
 from tiltgen.firmware.active_set import (
     DEPENDENCY_RTOL,
+    OUTSIDE_EPS_FACTOR,
     ActiveSetTables,
     active_set_tables,
     distance_eps,
+    distance_eps_growth,
     dual_rtol,
     multiplier_rtol,
 )
@@ -484,7 +486,7 @@ def _active_set_context(qp: ActiveSetTables, out: _Tables) -> dict[str, object]:
         ("M", "NC", out.reals(qp.M)),
         ("Hi_G", "NZ", out.reals(qp.HiGt.T)),
     ]
-    members = ["as_Kut", "as_Gt", "as_St", "as_S_cols", "as_w", "as_M", "as_Hi_G"]
+    members = ["as_Kut", "as_Gt", "as_St", "as_S_cols", "as_w", "as_eps_growth", "as_M", "as_Hi_G"]
     ctx: dict[str, object] = {
         "nz": qp.nz,
         "nc": qp.nc,
@@ -501,6 +503,8 @@ def _active_set_context(qp: ActiveSetTables, out: _Tables) -> dict[str, object]:
         "as_lam_rtol": out.literal(multiplier_rtol(qp, out.real)),
         "as_dual_rtol": out.literal(dual_rtol(qp, out.real)),
         "as_w": out.reals(qp.w)[0],
+        "as_eps_growth": out.reals(distance_eps_growth(qp, out.real))[0],
+        "as_eps_outside_max": out.literal(OUTSIDE_EPS_FACTOR * as_eps),
         "as_S_cols": ", ".join(map(str, s_cols)),
         "as_masks": [", ".join(f"{int(v)}u" for v in row) for row in qp.masks],
         "as_mask_region": out.ints("region", qp.mask_region, qp.n_regions),

@@ -15,7 +15,14 @@ class FirmwareStatus(enum.IntEnum):
     certified law was applied: ``u`` is the documented fallback, finite whatever x was."""
 
     OK = 0, "x is in the partition: u is its law"
-    OUTSIDE = -1, "x is in no region or outside the box (no QP solution): u is the fallback"
+    CERTIFIED_OUTSIDE = 1, "active-set search: x is beyond the box, u the QP's KKT-certified law"
+    OUTSIDE = (
+        -1,
+        (
+            "x is in no region or outside the box (the QP has no solution there, or x is too far out "
+            "for the active-set search's certificate): u is the fallback"
+        ),
+    )
     NONFINITE = -2, "an entry of x is NaN or infinite: u = 0"
     UNCERTIFIED = -3, "active-set search: no answer passed the KKT check: u is the fallback"
 
