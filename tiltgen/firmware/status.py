@@ -16,13 +16,7 @@ class FirmwareStatus(enum.IntEnum):
 
     OK = 0, "x is in the partition: u is its law"
     CERTIFIED_OUTSIDE = 1, "active-set search: x is beyond the box, u the QP's KKT-certified law"
-    OUTSIDE = (
-        -1,
-        (
-            "x is in no region or outside the box (the QP has no solution there, or x is too far out "
-            "for the active-set search's certificate): u is the fallback"
-        ),
-    )
+    OUTSIDE = -1, "x in no region, or beyond the box with no QP solution or too far: fallback"
     NONFINITE = -2, "an entry of x is NaN or infinite: u = 0"
     UNCERTIFIED = -3, "active-set search: no answer passed the KKT check: u is the fallback"
 
