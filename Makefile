@@ -39,7 +39,8 @@ bench: fuzz
 # The C for the default configuration, committed for firmware engineers (tests check it is current).
 generated: setup
 	$(VENV)/bin/tiltgen synth --out out/default
-	$(VENV)/bin/tiltgen emit-c out/default --out generated --real double --search activeset,sequential
+	$(VENV)/bin/tiltgen emit-c out/default --out generated
+	cp out/default/mpqp.npz tests/data/default_mpqp.npz
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
