@@ -21,6 +21,7 @@ from tiltgen.explicit.mpqp import MPQP, save_mpqp
 from tiltgen.explicit.plot import slice_polygons
 from tiltgen.explicit.qp import solve_qp
 from tiltgen.explicit.solver import solve
+from tiltgen.firmware.status import FirmwareStatus
 
 
 def _daqp(p: MPQP, theta: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
@@ -154,3 +155,26 @@ def test_plot_command_writes_a_png_with_flights(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     bad = CliRunner().invoke(main, ["plot", str(tmp_path / "s"), "--axes", "0,0", "--out", "x"])
     assert bad.exit_code == 2 and "--axes" in bad.stderr
+
+
+@pytest.fixture(scope="module")
+def firmware(design, partition, tmp_path_factory):
+    from firmware_sim.explicit_mpc import build_firmware
+
+    return build_firmware(design, partition, tmp_path_factory.mktemp("fw"), search="activeset")
+
+
+@pytest.mark.parametrize("case", ["nominal", "light"])
+def test_strong_disturbances_fly_wherever_the_online_mpc_does(firmware, case):
+    """Four times the default forces, switched at other instants: the explicit controller (the
+    partition of the same mp-QP, answering beyond its box with the certified law) has no more
+    fallback steps than the online MPC, equals it wherever both answer, and tracks as well."""
+    strong = build_design(load_config(None, "strong-disturbances"))
+    explicit = fly(strong, "empc", case, 9.0, firmware, check_exactness=True)
+    online = fly(strong, "mpc", case, 9.0)
+    assert np.sum(explicit.status < 0) <= np.sum(online.status < 0)
+    assert np.isnan(explicit.deviation).sum() == np.sum(online.status < 0)
+    assert np.nanmax(explicit.deviation) <= 1e-6
+    assert np.any(explicit.status == FirmwareStatus.CERTIFIED_OUTSIDE)  # beyond the box
+    e, o = explicit.metrics.final_position_error, online.metrics.final_position_error
+    assert abs(e - o) <= 0.1 * o
