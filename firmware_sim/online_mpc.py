@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import casadi as ca
-import daqp
 import numpy as np
 
 from tiltgen.design.condense import CondensedMPC, condensed_qp, unit_rows
@@ -28,18 +27,27 @@ from tiltgen.design.config import MPCSettings
 from tiltgen.design.model import NU
 from tiltgen.design.soft_constraints import soften
 from tiltgen.design.terminal_cost import TerminalCost
-from tiltgen.explicit.checked_daqp import INF, DAQPExit
+from tiltgen.explicit.checked_daqp import CheckedQP
+from tiltgen.explicit.qp import ReferenceQP
 from tiltgen.firmware.status import FirmwareStatus
+
+#: DAQP's primal tolerance here (its default, 1e-6, let the soft tiltrotor QP's nearly parallel
+#: rows through with u off by up to 1.4e-2 where the exact solution is known to 1e-12).
+PRIMAL_TOL = 1e-9
 
 
 def solve_condensed(
     H: np.ndarray, f: np.ndarray, G: np.ndarray, b: np.ndarray
-) -> tuple[np.ndarray | None, int]:
-    """min 1/2 z'Hz + f'z s.t. G z <= b with DAQP: (z, DAQP exit flag), z None if it failed."""
-    z, _, exitflag, _ = daqp.solve(
-        H, f, G, b, np.full(len(b), -INF), np.zeros(len(b), dtype=np.int32)
-    )
-    return (np.asarray(z) if exitflag >= 0 else None), exitflag
+) -> tuple[np.ndarray | None, FirmwareStatus]:
+    """min 1/2 z'Hz + f'z s.t. G z <= b by DAQP, checked as the explicit solver checks its QPs
+    (the reference solver where DAQP fails): (z, OK), (None, OUTSIDE) if the QP is infeasible,
+    (None, UNCERTIFIED) if neither solver certifies a solution."""
+    qp = CheckedQP(H, G, lambda: ReferenceQP(H, G), daqp_tol=PRIMAL_TOL)
+    try:
+        sol = qp.solve(f, b)
+    except RuntimeError:
+        return None, FirmwareStatus.UNCERTIFIED
+    return (None, FirmwareStatus.OUTSIDE) if sol is None else (sol.z, FirmwareStatus.OK)
 
 
 @dataclass
@@ -81,12 +89,6 @@ class OnlineMPC:
             if c.soft is not None:  # the nominal design's penalty, on all rows of eq. (16)
                 state_rows = np.arange(W.size) >= 2 * H.shape[0]
                 H, F, G, W, E, _ = soften(H, F, G, W, E, state_rows, c.soft.rho)
-        z, exitflag = solve_condensed(np.array(H), F @ x_a, np.array(G), W + E @ x_a)
-        if z is None:
-            failed = FirmwareStatus.UNCERTIFIED
-            self.status.append(
-                FirmwareStatus.OUTSIDE if exitflag == DAQPExit.INFEASIBLE else failed
-            )
-            return self.fallback(x_a)
-        self.status.append(FirmwareStatus.OK)
-        return z[:NU]
+        z, status = solve_condensed(np.array(H), F @ x_a, np.array(G), W + E @ x_a)
+        self.status.append(status)
+        return self.fallback(x_a) if z is None else z[:NU]
