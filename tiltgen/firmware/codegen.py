@@ -199,17 +199,8 @@ def emit_c(
     input, a tree over ``options.tree_budget`` or float on an ill-conditioned problem,
     :class:`CodegenError` is raised and nothing is written.
     """
+    searches = _checked_searches(partition, options)
     real, prefix = options.real, options.prefix
-    if real not in REALS:
-        raise CodegenError(f"real must be one of {', '.join(REALS)}, got {real!r}")
-    searches = parse_search(options.search)
-    if not _IDENTIFIER.match(prefix):
-        raise CodegenError(f"prefix must be a C identifier, got {prefix!r}")
-    if partition.n_regions == 0:
-        raise CodegenError("the partition has no regions")
-    for name in ("K", "c", "A", "b", "theta_lb", "theta_ub"):
-        if not np.all(np.isfinite(getattr(partition, name))):
-            raise CodegenError(f"partition.{name} has NaN or infinite entries")
     problem = _problem(partition, mpqp)
     if "bst" in searches:
         tree = _tree(partition, problem.nu, tree, options.tree_budget)
@@ -222,8 +213,6 @@ def emit_c(
         if refusal is not None:
             raise CodegenError(refusal)
     sequential = "sequential" in searches
-    files = [f"{prefix}.c", f"{prefix}_data.c"]
-    files += [f"{prefix}_sequential.c", f"{prefix}_sequential_data.c"] if sequential else []
     eps = containment_eps(tables, real)
     out = _Tables(real)
     context = {
@@ -234,44 +223,9 @@ def emit_c(
     fast_bytes = out.nbytes
     if sequential:
         context.update(_sequential_context(tables, out, laws=tree is None))
-    fast = next(s for s in searches if s in _FAST)
-    context.update(
-        prefix=prefix,
-        PREFIX=prefix.upper(),
-        T=f"{prefix}_tables",
-        S=f"{prefix}_sequential_tables",
-        real=real,
-        c=_C_MATH[real],
-        zero=out.literal(0.0),
-        one=out.literal(1.0),
-        version=tiltgen.__version__,
-        statuses=c_enum(prefix),
-        fast=_FAST[fast],
-        fast_name=_SEARCH_NAMES[fast],
-        has_bst=tree is not None,
-        has_active_set=qp is not None,
-        has_sequential=sequential,
-        has_laws=tree is not None or sequential,
-        sources=files,
-        index_types=out.index_types(prefix.upper()),
-    )
-    templates = {
-        f"{prefix}.h": "empc.h.j2",
-        f"{prefix}_tables.h": "empc_tables.h.j2",
-        f"{prefix}.c": "empc.c.j2",
-        f"{prefix}_data.c": "empc_data.c.j2",
-        **(
-            {
-                f"{prefix}_sequential.c": "empc_sequential.c.j2",
-                f"{prefix}_sequential_data.c": "empc_sequential_data.c.j2",
-            }
-            if sequential
-            else {}
-        ),
-        f"{prefix}_example.c": "empc_example.c.j2",
-        "Makefile": "Makefile.j2",
-        "CMakeLists.txt": "CMakeLists.txt.j2",
-    }
+    templates = _templates(prefix, sequential)
+    context.update(_naming_context(options, searches, out, has_bst=tree is not None, qp=qp))
+    context["sources"] = [n for n in templates if n.endswith(".c") and n != f"{prefix}_example.c"]
     written = _write_all(Path(out_dir), {n: _render(t, context) for n, t in templates.items()})
     return EmitReport(
         files=written,
@@ -292,6 +246,72 @@ def emit_c(
         tree_build_seconds=tree.build_seconds if tree else None,
         active_set=qp,
         sequential_bytes=out.nbytes - fast_bytes,
+    )
+
+
+def _checked_searches(partition: Partition, options: EmitOptions) -> tuple[str, ...]:
+    """The searches of ``options``, after refusing options and partitions no firmware is
+    written for."""
+    if options.real not in REALS:
+        raise CodegenError(f"real must be one of {', '.join(REALS)}, got {options.real!r}")
+    searches = parse_search(options.search)
+    if not _IDENTIFIER.match(options.prefix):
+        raise CodegenError(f"prefix must be a C identifier, got {options.prefix!r}")
+    if partition.n_regions == 0:
+        raise CodegenError("the partition has no regions")
+    for name in ("K", "c", "A", "b", "theta_lb", "theta_ub"):
+        if not np.all(np.isfinite(getattr(partition, name))):
+            raise CodegenError(f"partition.{name} has NaN or infinite entries")
+    return searches
+
+
+def _templates(prefix: str, sequential: bool) -> dict[str, str]:
+    """Output file name -> template, the sequential search's pair only when it is emitted."""
+    names = {
+        f"{prefix}.h": "empc.h.j2",
+        f"{prefix}_tables.h": "empc_tables.h.j2",
+        f"{prefix}.c": "empc.c.j2",
+        f"{prefix}_data.c": "empc_data.c.j2",
+    }
+    if sequential:
+        names[f"{prefix}_sequential.c"] = "empc_sequential.c.j2"
+        names[f"{prefix}_sequential_data.c"] = "empc_sequential_data.c.j2"
+    names[f"{prefix}_example.c"] = "empc_example.c.j2"
+    names["Makefile"] = "Makefile.j2"
+    names["CMakeLists.txt"] = "CMakeLists.txt.j2"
+    return names
+
+
+def _naming_context(
+    options: EmitOptions,
+    searches: tuple[str, ...],
+    out: _Tables,
+    *,
+    has_bst: bool,
+    qp: ActiveSetTables | None,
+) -> dict[str, object]:
+    """Identifiers, the real type's spelling and which searches the templates emit."""
+    prefix, real = options.prefix, options.real
+    fast = next(s for s in searches if s in _FAST)
+    sequential = "sequential" in searches
+    return dict(
+        prefix=prefix,
+        PREFIX=prefix.upper(),
+        T=f"{prefix}_tables",
+        S=f"{prefix}_sequential_tables",
+        real=real,
+        c=_C_MATH[real],
+        zero=out.literal(0.0),
+        one=out.literal(1.0),
+        version=tiltgen.__version__,
+        statuses=c_enum(prefix),
+        fast=_FAST[fast],
+        fast_name=_SEARCH_NAMES[fast],
+        has_bst=has_bst,
+        has_active_set=qp is not None,
+        has_sequential=sequential,
+        has_laws=has_bst or sequential,
+        index_types=out.index_types(prefix.upper()),
     )
 
 
