@@ -24,6 +24,7 @@ added to the right-hand side (disturbances).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -94,6 +95,93 @@ class TiltrotorModel:
     Psi: np.ndarray
 
 
+class Body(NamedTuple):
+    """One rigid body of eq. (1): its mass, CoM position in the inertial frame, angular velocity
+    and inertia in its own frame."""
+
+    mass: ca.SX
+    r: ca.SX
+    omega: ca.SX
+    inertia: np.ndarray
+
+
+def bodies(params: VehicleParams, q: ca.SX, dq: ca.SX, mass_scale: ca.SX) -> list[Body]:
+    """The main body, the right and left rotor groups and the load (the mass cases scale the
+    first three), in the paper's frames: B1 by ZYX Euler angles, B2 and B3 tilted by the cant
+    angle and the servo angles, B4 the load pendulum."""
+    xi = q[0:3]
+    R = body_rotation(q)
+    omega_B = euler_rate_matrix(q[3], q[4]) @ dq[3:6]
+    e_y = ca.DM([0, 1, 0])
+    R_B2, R_B3, R_B4 = rotor_frames(params, q)
+    load_arm = ca.DM([0, 0, -params.load.length])
+    return [
+        Body(
+            mass_scale * params.body.mass,
+            xi + R @ ca.DM(params.body.com),
+            omega_B,
+            params.body.inertia,
+        ),
+        Body(
+            mass_scale * params.rotor_right.mass,
+            xi + R @ ca.DM(params.rotor_right.com),
+            R_B2.T @ omega_B + e_y * dq[6],
+            params.rotor_right.inertia,
+        ),
+        Body(
+            mass_scale * params.rotor_left.mass,
+            xi + R @ ca.DM(params.rotor_left.com),
+            R_B3.T @ omega_B + e_y * dq[7],
+            params.rotor_left.inertia,
+        ),
+        Body(
+            params.load.mass,
+            xi + R @ R_B4 @ load_arm,
+            R_B4.T @ omega_B + Ry(q[9]).T @ ca.DM([1, 0, 0]) * dq[8] + e_y * dq[9],
+            params.load.inertia,
+        ),
+    ]
+
+
+def body_rotation(q: ca.SX) -> ca.SX:
+    """Rotation from the body frame B1 to the inertial frame, ZYX Euler angles (phi, theta, psi)."""
+    return Rz(q[5]) @ Ry(q[4]) @ Rx(q[3])
+
+
+def rotor_frames(params: VehicleParams, q: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """Rotations from B1 to the right rotor (B2), the left rotor (B3) and the load (B4)."""
+    beta = params.cant_angle
+    return Rx(-beta) @ Ry(q[6]), Rx(beta) @ Ry(q[7]), Rx(q[8]) @ Ry(q[9])
+
+
+def input_matrix(
+    params: VehicleParams, q: ca.SX, dq: ca.SX, u: ca.SX, right: Body, left: Body
+) -> ca.SX:
+    """B(q) of eq. (1) from the virtual work of the thrusts, the rotors' reaction torques
+    (drag / thrust coefficient times the thrust, opposite senses) and the servo torques."""
+    R = body_rotation(q)
+    R_B2, R_B3, _ = rotor_frames(params, q)
+    e_z = ca.DM([0, 0, 1])
+    k_ratio = params.drag_coefficient / params.thrust_coefficient
+    F_gen = (
+        ca.jacobian(right.r, q).T @ (R @ R_B2 @ e_z) * u[0]
+        + ca.jacobian(left.r, q).T @ (R @ R_B3 @ e_z) * u[1]
+        + ca.jacobian(right.omega, dq).T @ e_z * (k_ratio * u[0])
+        - ca.jacobian(left.omega, dq).T @ e_z * (k_ratio * u[1])
+    )
+    F_gen[6] += u[2]
+    F_gen[7] += u[3]
+    return ca.jacobian(F_gen, u)
+
+
+def friction(params: VehicleParams) -> np.ndarray:
+    """Psi of eq. (1): viscous friction on the servo joints and the load's joints."""
+    Psi = np.zeros((NQ, NQ))
+    Psi[6, 6] = Psi[7, 7] = params.friction_tilt
+    Psi[8, 8] = Psi[9, 9] = params.friction_load
+    return Psi
+
+
 def build_model(params: VehicleParams) -> TiltrotorModel:
     """Derive eq. (1) symbolically from the kinetic and potential energy of the four bodies."""
     q = ca.SX.sym("q", NQ)
@@ -101,52 +189,12 @@ def build_model(params: VehicleParams) -> TiltrotorModel:
     u = ca.SX.sym("u", NU)
     p = ca.SX.sym("p", NP)
     mass_scale, F_ext = p[0], p[1:]
-
-    xi = q[0:3]
-    phi, theta, psi, alpha_r, alpha_l = q[3], q[4], q[5], q[6], q[7]
-    gamma_1, gamma_2 = q[8], q[9]
-    R = Rz(psi) @ Ry(theta) @ Rx(phi)
-    omega_B = euler_rate_matrix(phi, theta) @ dq[3:6]
-    e_y, e_z = ca.DM([0, 1, 0]), ca.DM([0, 0, 1])
-
-    beta = params.cant_angle
-    R_B2 = Rx(-beta) @ Ry(alpha_r)
-    R_B3 = Rx(beta) @ Ry(alpha_l)
-    R_B4 = Rx(gamma_1) @ Ry(gamma_2)
-    length = params.load.length
-
-    # (mass, CoM position in the inertial frame, angular velocity and inertia in the body frame)
-    bodies = [
-        (
-            mass_scale * params.body.mass,
-            xi + R @ ca.DM(params.body.com),
-            omega_B,
-            params.body.inertia,
-        ),
-        (
-            mass_scale * params.rotor_right.mass,
-            xi + R @ ca.DM(params.rotor_right.com),
-            R_B2.T @ omega_B + e_y * dq[6],
-            params.rotor_right.inertia,
-        ),
-        (
-            mass_scale * params.rotor_left.mass,
-            xi + R @ ca.DM(params.rotor_left.com),
-            R_B3.T @ omega_B + e_y * dq[7],
-            params.rotor_left.inertia,
-        ),
-        (
-            params.load.mass,
-            xi + R @ R_B4 @ ca.DM([0, 0, -length]),
-            R_B4.T @ omega_B + Ry(gamma_2).T @ ca.DM([1, 0, 0]) * dq[8] + e_y * dq[9],
-            params.load.inertia,
-        ),
-    ]
+    parts = bodies(params, q, dq, mass_scale)
 
     # K = 1/2 dq' M dq with M = sum_i m_i Jv_i' Jv_i + Jw_i' I_i Jw_i (velocities are linear in dq).
     M = ca.SX.zeros(NQ, NQ)
     P = 0
-    for m, r, omega, inertia in bodies:
+    for m, r, omega, inertia in parts:
         Jv = ca.jacobian(r, q)
         Jw = ca.jacobian(omega, dq)
         M += m * (Jv.T @ Jv) + Jw.T @ ca.DM(inertia) @ Jw
@@ -161,23 +209,8 @@ def build_model(params: VehicleParams) -> TiltrotorModel:
     C = 0.5 * (M_dot + J - J.T)
     G = ca.gradient(P, q)
 
-    # B(q) from the virtual work of thrusts, rotor reaction torques and servo torques.
-    k_ratio = params.drag_coefficient / params.thrust_coefficient
-    _, r_2, w_2, _ = bodies[1]
-    _, r_3, w_3, _ = bodies[2]
-    F_gen = (
-        ca.jacobian(r_2, q).T @ (R @ R_B2 @ e_z) * u[0]
-        + ca.jacobian(r_3, q).T @ (R @ R_B3 @ e_z) * u[1]
-        + ca.jacobian(w_2, dq).T @ e_z * (k_ratio * u[0])
-        - ca.jacobian(w_3, dq).T @ e_z * (k_ratio * u[1])
-    )
-    F_gen[6] += u[2]
-    F_gen[7] += u[3]
-    Bq = ca.jacobian(F_gen, u)
-
-    Psi = np.zeros((NQ, NQ))
-    Psi[6, 6] = Psi[7, 7] = params.friction_tilt
-    Psi[8, 8] = Psi[9, 9] = params.friction_load
+    Bq = input_matrix(params, q, dq, u, parts[1], parts[2])
+    Psi = friction(params)
 
     q_ddot = ca.solve(M, Bq @ u + F_ext - (C + Psi) @ dq - G)
     x_s = ca.vertcat(q, dq)
@@ -198,6 +231,6 @@ def build_model(params: VehicleParams) -> TiltrotorModel:
         f=ca.Function("f", [x_s, u, p], [ca.vertcat(dq, q_ddot)], ["x_s", "u", "p"], ["dx_s"]),
         energy=ca.Function("energy", [x_s, p], [K + P], ["x_s", "p"], ["E"]),
         lagrangian=ca.Function("lagrangian", [q, dq, p], [K - P], ["q", "dq", "p"], ["L"]),
-        load_position=ca.Function("load_position", [q], [bodies[3][1]], ["q"], ["r"]),
+        load_position=ca.Function("load_position", [q], [parts[3].r], ["q"], ["r"]),
         Psi=Psi,
     )
