@@ -5,8 +5,9 @@ Each kernel runs in its own process (``OPENBLAS_CORETYPE`` is read when OpenBLAS
 set for that child process alone, never in the tests or CI). A kernel this CPU cannot execute
 (e.g. SkylakeX without AVX-512) dies with an illegal instruction and is reported as skipped.
 Every array of the mp-QP is compared with the default kernel's: max |a - b| / max |a|, target
-1e-9. With ``--synth`` each kernel also solves its mp-QP and the region counts are printed
-(slivers may differ between machines; see the README on what is reproducible).
+1e-9. With ``--synth`` each kernel also solves its mp-QP; the region counts are printed (slivers
+may differ between machines; see the README on what is reproducible) and each partition's laws
+are compared with the default kernel's at seeded states of the box.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from tiltgen.explicit.mpqp import ARRAY_FIELDS, load_mpqp
+from tiltgen.explicit.partition import Partition, load_partition
 
 KERNELS = ("Haswell", "Zen", "Prescott", "SkylakeX")
 TARGET = 1e-9
@@ -47,6 +49,26 @@ def relative_differences(a_path: Path, b_path: Path) -> dict[str, float]:
         scale = float(np.abs(x).max(initial=0.0)) or 1.0
         out[name] = float(np.abs(x - y).max(initial=0.0)) / scale
     return out
+
+
+def law_agreement(a: Partition, b: Partition, samples: int = 10_000, seed: int = 0) -> str:
+    """Where two partitions of (nearly) the same mp-QP answer: the laws of both at seeded uniform
+    states of the box, max |z_a - z_b| / max |z_a|, and the states only one of them covers."""
+    rng = np.random.default_rng(seed)
+    worst, one_sided, both = 0.0, 0, 0
+    scale = 0.0
+    for theta in rng.uniform(a.theta_lb, a.theta_ub, size=(samples, a.theta_lb.size)):
+        za, zb = a.evaluate(theta), b.evaluate(theta)
+        if (za is None) != (zb is None):
+            one_sided += 1
+        elif za is not None:
+            both += 1
+            scale = max(scale, float(np.abs(za).max()))
+            worst = max(worst, float(np.abs(za - zb).max()))
+    return (
+        f"{a.n_regions} vs {b.n_regions} regions; at {both} of {samples} states both answer, "
+        f"laws agree to {worst / max(scale, 1e-300):.1e} relative; {one_sided} answered by one only"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -82,11 +104,18 @@ def main(argv: list[str] | None = None) -> None:
             f"mp-QP across {others} other kernels: worst {worst:.1e} (target {TARGET:g}): {verdict}"
         )
         if args.synth:
+            parts = {}
             for name, path in runs.items():
                 out = work / f"synth-{name}"
                 kernel = None if name == "default" else name
                 result = _tiltgen(["synth", "--mpqp", str(path), "--out", str(out)], kernel)
                 print(f"{name:>10}: {result.stdout.strip() or result.stderr.strip()}")
+                if result.returncode == 0:
+                    parts[name] = load_partition(out)
+            if "default" in parts:
+                for name, part in parts.items():
+                    if name != "default":
+                        print(f"{name:>10}: {law_agreement(parts['default'], part)}")
 
 
 if __name__ == "__main__":

@@ -164,12 +164,31 @@ def firmware(design, partition, tmp_path_factory):
     return build_firmware(design, partition, tmp_path_factory.mktemp("fw"), search="activeset")
 
 
-@pytest.mark.parametrize("case", ["nominal", "light"])
-def test_strong_disturbances_fly_wherever_the_online_mpc_does(firmware, case):
+# Four times the default magnitudes on x and y, twice on z, at other instants and signs than the
+# strong-disturbances preset; upward in z so that the heavy case stays within the rotors' thrust.
+_REVERSED = """base = "default"
+[simulation]
+disturbances = [
+    { time = 1.5, force = [-2.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] },
+    { time = 5.0, force = [0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] },
+]
+"""
+
+
+@pytest.mark.parametrize(
+    ("scenario", "case"),
+    [("strong-disturbances", "nominal"), ("strong-disturbances", "light"), ("reversed", "heavy")],
+)
+def test_strong_disturbances_fly_wherever_the_online_mpc_does(firmware, scenario, case, tmp_path):
     """Four times the default forces, switched at other instants: the explicit controller (the
     partition of the same mp-QP, answering beyond its box with the certified law) has no more
     fallback steps than the online MPC, equals it wherever both answer, and tracks as well."""
-    strong = build_design(load_config(None, "strong-disturbances"))
+    if scenario == "reversed":
+        path = tmp_path / "reversed.toml"
+        path.write_text(_REVERSED)
+        strong = build_design(load_config(path))
+    else:
+        strong = build_design(load_config(None, scenario))
     explicit = fly(strong, "empc", case, 9.0, firmware, check_exactness=True)
     online = fly(strong, "mpc", case, 9.0)
     assert np.sum(explicit.status < 0) <= np.sum(online.status < 0)
