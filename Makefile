@@ -4,7 +4,7 @@ PYTHON ?= python3
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 
-.PHONY: setup lint test demo bench fuzz generated clean
+.PHONY: setup lint test demo bench fuzz pil generated clean
 
 setup: $(STAMP)
 
@@ -29,6 +29,12 @@ demo: setup
 fuzz: setup
 	$(VENV)/bin/tiltgen synth --out out/default
 	$(PY) tests/fuzz_c.py --partition out/default -n 1000000
+
+# Processor in the loop: the default configuration's law on an emulated Cortex-M7 and Cortex-M4
+# (QEMU), 80 s of flight each; the table goes to out/pil/pil.md.
+pil: setup
+	$(VENV)/bin/tiltgen synth --out out/default
+	$(VENV)/bin/tiltgen pil out/default --out out/pil
 
 # Side-by-side ratios in one run, on the default configuration's mp-QP and partition (synthesised
 # by fuzz; the C bench adds 20 s closed-loop flights per mass case to the box states).

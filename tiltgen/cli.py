@@ -612,5 +612,79 @@ def emit_c_cmd(
         )
 
 
+@main.command()
+@click.argument("directory", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@config_options
+@click.option(
+    "--board",
+    "boards",
+    default="m7,m4",
+    show_default=True,
+    help="Comma-separated: m7 (QEMU mps2-an500, Cortex-M7, double on its FPU), m4 (mps2-an386, "
+    "Cortex-M4, double in soft-float).",
+)
+@click.option(
+    "--case", type=click.Choice(["nominal", "heavy", "light"]), default="nominal", show_default=True
+)
+@click.option(
+    "--duration", type=float, callback=_positive_finite,
+    help="Seconds of flight (default: from the configuration).",
+)  # fmt: skip
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("out/pil"),
+    show_default=True,
+    help="Where the C, the images and OUT/pil.md go.",
+)
+def pil(
+    directory: Path,
+    config_path: Path | None,
+    preset: str,
+    boards: str,
+    case: str,
+    duration: float | None,
+    out: Path,
+) -> None:
+    """Processor in the loop: fly a synth output's law computed on emulated Cortex-M boards
+    (QEMU, -icount) every control period, compare each step's u with the host build's and the
+    flight with the host SIL flight; report flash, RAM, stack high-water mark and instructions
+    per call (QEMU counts instructions, not cycles). Exit 1 if a board disagrees with the host
+    or fills its stack."""
+    from firmware_sim.experiments import case_infeasibility
+    from firmware_sim.pil import fly_boards, most_steps, table
+    from tiltgen.design.pipeline import design
+    from tiltgen.firmware.codegen import EmitOptions, emit_c
+    from tiltgen.firmware.pil import BOARDS, require_tools
+
+    require_tools()
+    names = [b.strip() for b in boards.split(",")]
+    unknown = [b for b in names if b not in BOARDS]
+    if unknown:
+        raise click.BadParameter(f"unknown board {unknown[0]!r}", param_hint="--board")
+    check_writable(out, directory=True)
+    config = load_config(config_path, preset)
+    d = design(config)
+    reason = case_infeasibility(d, case, duration)
+    if reason is not None:
+        raise InputError(reason)
+    partition, mpqp = _load_synth(directory, design=d)
+    report = emit_c(partition, mpqp, out / "c", EmitOptions())
+    worst = most_steps(report.active_set, partition.interior_points)
+    runs = fly_boards(d, out / "c", [BOARDS[b] for b in names], out, case, duration, worst)
+    text = table(runs)
+    (out / "pil.md").write_text(text + "\n")
+    click.echo(text)
+    failed = [f"{r.image.board.name} (host agreement)" for r in runs if not r.flight.agrees]
+    failed += [
+        f"{r.image.board.name} (stack high-water mark at the stack size)"
+        for r in runs
+        if r.flight.stack_high_water >= r.image.stack_size
+    ]
+    if failed:
+        click.echo(f"pil: failed on {', '.join(failed)}", err=True)
+        raise SystemExit(1)
+
+
 if __name__ == "__main__":
     main()
