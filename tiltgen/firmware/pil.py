@@ -4,8 +4,10 @@ board, booted in QEMU and called once per control period over its UART.
 :func:`build_image` renders the start-up code, the linker script and the loop around
 ``<prefix>_evaluate`` (``templates/pil/``), cross-compiles them with the firmware for a
 :class:`Board` and reports the image's flash and RAM (``arm-none-eabi-size``). :class:`Target`
-keeps one QEMU process of the image alive and exchanges a state and its answer per call: the
-raw bytes of the reals both ways, so that the comparison with the host build is exact.
+keeps one QEMU process of the image alive and exchanges a state and its answer per call over
+semihosting (two named pipes: one host read() per request, not one main-loop turn per byte as
+QEMU's CMSDK UART takes): the raw bytes of the reals both ways, so that the comparison with the
+host build is exact.
 
 QEMU is not cycle-accurate: with ``-icount shift=0`` its virtual clock advances 1 ns per
 instruction executed, and the SysTick timer the loop reads around the call runs at the board's
@@ -16,11 +18,13 @@ cycles or microseconds; ``repeat`` calls between the two reads resolve a single 
 
 from __future__ import annotations
 
+import errno
 import os
 import select
 import shutil
 import struct
 import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -177,36 +181,48 @@ class Target:
     :class:`~tiltgen.firmware.build.CController` (``evaluate``), plus :meth:`call` (the
     instruction count too) and :meth:`stack_high_water`.
 
-    Every answer must come within ``timeout`` seconds of its request; :meth:`close` (or leaving
-    the ``with`` block) asks the image to exit and waits for QEMU, killing it if it does not.
+    Requests and answers go through two named pipes, ``pil.in`` and ``pil.out``, in a private
+    directory that is QEMU's working directory (the image opens them by semihosting). Every
+    answer must come within ``timeout`` seconds of its request; :meth:`close` (or leaving the
+    ``with`` block) asks the image to exit and waits for QEMU, killing it if it does not.
     """
 
     def __init__(self, image: Image, timeout: float = 30.0) -> None:
         require_tools()
         self.image, self.info, self.timeout = image, image.info, timeout
         self._dtype = np.dtype("<f4" if image.info.real == "float" else "<f8")
+        self._dir = tempfile.TemporaryDirectory(prefix="tiltgen-pil-")
+        requests, answers = (Path(self._dir.name) / name for name in ("pil.in", "pil.out"))
+        os.mkfifo(requests)
+        os.mkfifo(answers)
+        self._answers = os.open(answers, os.O_RDONLY | os.O_NONBLOCK)
+        self._requests: int | None = None
+        self._connected = False
         cmd = [
             "qemu-system-arm",
             "-M",
             image.board.machine,
             "-nodefaults",
+            "-nic",
+            "none",
             "-display",
             "none",
-            "-chardev",
-            "stdio,id=uart0,signal=off",
-            "-serial",
-            "chardev:uart0",
             "-semihosting-config",
             "enable=on,target=native",
             "-icount",
             "shift=0",
             "-kernel",
-            str(image.path),
+            str(Path(image.path).resolve()),
         ]
         self._qemu = subprocess.Popen(
-            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+            cmd,
+            cwd=self._dir.name,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
         )
         try:
+            self._requests = self._open_requests(requests)
             hello = self._read(3 + 3 + 4)
             nx, nu, real_size = hello[3:6]
             expected = (image.info.nx, image.info.nu, self._dtype.itemsize)
@@ -261,31 +277,67 @@ class Target:
                 self._qemu.wait(timeout=self.timeout)
             except (PILError, subprocess.TimeoutExpired):
                 self._kill()
-        for pipe in (self._qemu.stdin, self._qemu.stdout, self._qemu.stderr):
-            pipe.close()
+        self._release()
+
+    def _open_requests(self, path: Path) -> int:
+        """The write end of ``pil.in``, once the image has opened its read end."""
+        deadline = time.monotonic() + self.timeout
+        while True:
+            try:
+                fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError as exc:  # ENXIO: no reader yet
+                if exc.errno != errno.ENXIO:
+                    raise
+                if self._qemu.poll() is not None:
+                    raise self._ended() from None
+                if time.monotonic() > deadline:
+                    raise PILError(f"{self.image.path.name}: did not start within "
+                                   f"{self.timeout:g} s") from None  # fmt: skip
+                time.sleep(0.001)
+            else:
+                os.set_blocking(fd, True)
+                return fd
 
     def _kill(self) -> None:
         self._qemu.kill()
         self._qemu.wait()
+        self._release()
+
+    def _release(self) -> None:
+        for fd in (self._requests, self._answers):
+            if fd is not None:
+                os.close(fd)
+        self._requests = self._answers = None
+        if self._qemu.stderr is not None:
+            self._qemu.stderr.close()
+        self._dir.cleanup()
 
     def _write(self, data: bytes) -> None:
+        if self._requests is None:
+            raise PILError(f"{self.image.path.name}: the target is closed")
         try:
-            self._qemu.stdin.write(data)
-            self._qemu.stdin.flush()
+            os.write(self._requests, data)
         except BrokenPipeError:
             raise self._ended() from None
 
     def _read(self, n: int) -> bytes:
-        fd, chunks, got = self._qemu.stdout.fileno(), [], 0
+        if self._answers is None:
+            raise PILError(f"{self.image.path.name}: the target is closed")
+        chunks: list[bytes] = []
+        got = 0
         deadline = time.monotonic() + self.timeout
         while got < n:
             left = deadline - time.monotonic()
-            if left <= 0 or not select.select([fd], [], [], left)[0]:
+            if left <= 0 or not select.select([self._answers], [], [], left)[0]:
                 self._kill()
                 raise PILError(f"{self.image.path.name}: no answer within {self.timeout:g} s")
-            chunk = os.read(fd, n - got)
+            chunk = os.read(self._answers, n - got)
             if not chunk:
-                raise self._ended()
+                if self._connected or self._qemu.poll() is not None:
+                    raise self._ended()
+                time.sleep(0.001)  # the image has not opened pil.out yet
+                continue
+            self._connected = True
             chunks.append(chunk)
             got += len(chunk)
         return b"".join(chunks)
@@ -293,5 +345,6 @@ class Target:
     def _ended(self) -> PILError:
         code = self._qemu.wait()
         detail = self._qemu.stderr.read().decode(errors="replace").strip().splitlines()
+        self._release()
         reason = f": {detail[-1]}" if detail else ""
         return PILError(f"QEMU ({self.image.board.machine}) ended with code {code}{reason}")
