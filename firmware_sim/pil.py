@@ -17,7 +17,7 @@ import numpy as np
 from firmware_sim.experiments import Run, fly
 from tiltgen.design.pipeline import Design
 from tiltgen.firmware.active_set import ActiveSetTables, distance_eps, locate
-from tiltgen.firmware.build import CController, Evaluation
+from tiltgen.firmware.build import CController, Evaluation, FirmwareInfo
 from tiltgen.firmware.pil import Board, Image, Target, build_image
 
 #: Calls between the timer reads when one state's instructions are measured exactly (a tick is
@@ -38,7 +38,8 @@ class _Twin:
     host_answers: list[Evaluation] = field(default_factory=list)
 
     @property
-    def info(self):  # what ExplicitMPC reads (n_regions)
+    def info(self) -> FirmwareInfo:
+        """What :class:`~firmware_sim.explicit_mpc.ExplicitMPC` reads (``n_regions``)."""
         return self.target.info
 
     def evaluate(self, x: np.ndarray, search: str | None = None) -> Evaluation:

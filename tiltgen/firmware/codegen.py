@@ -53,7 +53,14 @@ from tiltgen.firmware.search_tree import (
 )
 from tiltgen.firmware.status import c_enum
 
-__all__ = ["CodegenError", "EmitOptions", "EmitReport", "emit_c", "paper_table_bytes"]
+__all__ = [
+    "CodegenError",
+    "EmitOptions",
+    "EmitReport",
+    "emit_c",
+    "paper_table_bytes",
+    "render_template",
+]
 
 TEMPLATES = resources.files("tiltgen.firmware") / "templates"
 REALS = {"float": 4, "double": 8}
@@ -226,7 +233,9 @@ def emit_c(
     templates = _templates(prefix, sequential)
     context.update(_naming_context(options, searches, out, has_bst=tree is not None, qp=qp))
     context["sources"] = [n for n in templates if n.endswith(".c") and n != f"{prefix}_example.c"]
-    written = _write_all(Path(out_dir), {n: _render(t, context) for n, t in templates.items()})
+    written = _write_all(
+        Path(out_dir), {n: render_template(t, context) for n, t in templates.items()}
+    )
     return EmitReport(
         files=written,
         prefix=prefix,
@@ -578,7 +587,8 @@ def _eps_doc(real: str, eps: float) -> str:
     )
 
 
-def _render(name: str, context: dict[str, object]) -> str:
+def render_template(name: str, context: dict[str, object]) -> str:
+    """The template ``name`` (a path under ``templates/``) rendered with ``context``."""
     env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(TEMPLATES)),
         undefined=jinja2.StrictUndefined,

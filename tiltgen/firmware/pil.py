@@ -35,7 +35,7 @@ import numpy as np
 from tiltgen import __version__
 from tiltgen.errors import InputError
 from tiltgen.firmware.build import Evaluation, FirmwareInfo, read_header, section_sizes
-from tiltgen.firmware.codegen import TEMPLATES, _render
+from tiltgen.firmware.codegen import TEMPLATES, render_template
 from tiltgen.firmware.status import FirmwareStatus
 
 __all__ = [
@@ -148,7 +148,7 @@ def build_image(
         "stack_size": stack_size,
     }
     for name in ("link.ld", "pil_main.c"):
-        (out_dir / name).write_text(_render(f"pil/{name}.j2", context))
+        (out_dir / name).write_text(render_template(f"pil/{name}.j2", context))
     sources = [
         out_dir / "pil_main.c",
         Path(str(TEMPLATES / "pil" / "startup.c")),
