@@ -4,6 +4,7 @@ Arm cross compiler)."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 
@@ -60,6 +61,8 @@ def test_the_image_rejects_what_is_not_its_protocol(firmware):
     with pytest.raises(PILError, match="ended with code 1"):
         target.stack_high_water()
     target.close()
+    with pytest.raises(PILError, match=r"ended with code 1: .*missing\.elf"):
+        Target(dataclasses.replace(image, path=image.path.with_name("missing.elf")))
 
 
 def test_missing_qemu_is_one_line_error(tmp_path, monkeypatch):
@@ -73,3 +76,9 @@ def test_missing_qemu_is_one_line_error(tmp_path, monkeypatch):
     assert result.output.strip().splitlines() == [
         "error: qemu-system-arm not found on PATH (Debian: apt-get install qemu-system-arm)"
     ]
+
+
+def test_unknown_board_is_one_line_error(tmp_path):
+    result = CliRunner().invoke(main, ["pil", str(tmp_path), "--board", "m7,m3"])
+    assert result.exit_code == 2
+    assert result.output == "error: Invalid value for --board: unknown board 'm3'\n"

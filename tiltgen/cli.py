@@ -655,7 +655,7 @@ def pil(
     from firmware_sim.pil import fly_boards, most_steps, table
     from tiltgen.design.pipeline import design
     from tiltgen.firmware.codegen import EmitOptions, emit_c
-    from tiltgen.firmware.pil import BOARDS, require_tools
+    from tiltgen.firmware.pil import BOARDS, PILError, require_tools
 
     require_tools()
     names = [b.strip() for b in boards.split(",")]
@@ -671,7 +671,10 @@ def pil(
     partition, mpqp = _load_synth(directory, design=d)
     report = emit_c(partition, mpqp, out / "c", EmitOptions())
     worst = most_steps(report.active_set, partition.interior_points)
-    runs = fly_boards(d, out / "c", [BOARDS[b] for b in names], out, case, duration, worst)
+    try:
+        runs = fly_boards(d, out / "c", [BOARDS[b] for b in names], out, case, duration, worst)
+    except PILError as exc:  # the image did not build, boot or answer
+        _fail(str(exc), 1)
     text = table(runs)
     (out / "pil.md").write_text(text + "\n")
     click.echo(text)

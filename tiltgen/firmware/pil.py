@@ -1,5 +1,5 @@
 """Processor in the loop: the emitted firmware in a bare-metal image for an emulated Cortex-M
-board, booted in QEMU and called once per control period over its UART.
+board, booted in QEMU and called once per control period over semihosting.
 
 :func:`build_image` renders the start-up code, the linker script and the loop around
 ``<prefix>_evaluate`` (``templates/pil/``), cross-compiles them with the firmware for a
