@@ -43,10 +43,11 @@ class _Twin:
         return self.target.info
 
     def evaluate(self, x: np.ndarray, search: str | None = None) -> Evaluation:
+        """The fast path on both (the image has no other search: ``search`` is None)."""
         call = self.target.call(x)
         self.instructions.append(call.instructions)
         self.answers.append(call.evaluation)
-        self.host_answers.append(self.host.evaluate(x, search))
+        self.host_answers.append(self.host.evaluate(x))
         return call.evaluation
 
 

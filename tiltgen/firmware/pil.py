@@ -177,9 +177,9 @@ def build_image(
 
 
 class Target:
-    """One QEMU process running ``image``, called like a
-    :class:`~tiltgen.firmware.build.CController` (``evaluate``), plus :meth:`call` (the
-    instruction count too) and :meth:`stack_high_water`.
+    """One QEMU process running ``image``: :meth:`call` evaluates the fast path at a state (the
+    answer as a :class:`~tiltgen.firmware.build.CController`'s, and its instructions),
+    :meth:`stack_high_water` reads the painted stack.
 
     Requests and answers go through two named pipes, ``pil.in`` and ``pil.out``, in a private
     directory that is QEMU's working directory (the image opens them by semihosting). Every
@@ -254,12 +254,6 @@ class Target:
         u = np.frombuffer(answer[13:], dtype=self._dtype).astype(np.float64)
         evaluation = Evaluation(FirmwareStatus(status), region, u)
         return Call(evaluation, ticks * INSTRUCTIONS_PER_TICK / repeat)
-
-    def evaluate(self, x: np.ndarray, search: str | None = None) -> Evaluation:
-        """The fast path's status, region and first move at ``x``, as the host build's."""
-        if search is not None:
-            raise ValueError("the PIL image calls the fast path only (search=None)")
-        return self.call(x).evaluation
 
     def stack_high_water(self) -> int:
         """The deepest stack use since reset, bytes (the painted stack's overwritten part)."""
