@@ -133,8 +133,9 @@ def build_image(
     prefix: str = "empc",
     stack_size: int = STACK_SIZE,
 ) -> Image:
-    """Render the start-up code, linker script and PIL loop into ``out_dir`` and link them with
-    the firmware sources of ``c_dir`` into ``out_dir/<prefix>_<board>.elf``."""
+    """Write the start-up code, linker script and PIL loop into ``out_dir`` (the image's sources
+    beside it) and link them with the firmware sources of ``c_dir`` into
+    ``out_dir/<prefix>_<board>.elf``."""
     require_tools()
     c_dir, out_dir = Path(c_dir).resolve(), Path(out_dir)
     info = read_header(c_dir, prefix)
@@ -149,11 +150,8 @@ def build_image(
     }
     for name in ("link.ld", "pil_main.c"):
         (out_dir / name).write_text(render_template(f"pil/{name}.j2", context))
-    sources = [
-        out_dir / "pil_main.c",
-        Path(str(TEMPLATES / "pil" / "startup.c")),
-        *(c_dir / s for s in info.sources),
-    ]
+    (out_dir / "startup.c").write_text((TEMPLATES / "pil" / "startup.c").read_text())
+    sources = [out_dir / "pil_main.c", out_dir / "startup.c", *(c_dir / s for s in info.sources)]
     elf = out_dir / f"{prefix}_{board.name}.elf"
     cmd = [
         "arm-none-eabi-gcc",
