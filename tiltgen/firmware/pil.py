@@ -47,6 +47,7 @@ __all__ = [
     "PILError",
     "Target",
     "build_image",
+    "qemu_command",
     "require_tools",
 ]
 
@@ -174,6 +175,16 @@ def build_image(
     return Image(elf, board, info, flash, ram, stack_size)
 
 
+def qemu_command(image: Image) -> list[str]:
+    """QEMU booting ``image`` on its board, no devices but semihosting, one instruction per
+    virtual nanosecond (``-icount shift=0``, so that the board timer counts instructions)."""
+    return [
+        "qemu-system-arm", "-M", image.board.machine, "-nodefaults", "-nic", "none",
+        "-display", "none", "-semihosting-config", "enable=on,target=native",
+        "-icount", "shift=0", "-kernel", str(Path(image.path).resolve()),
+    ]  # fmt: skip
+
+
 class Target:
     """One QEMU process running ``image``: :meth:`call` evaluates the fast path at a state (the
     answer as a :class:`~tiltgen.firmware.build.CController`'s, and its instructions),
@@ -196,24 +207,8 @@ class Target:
         self._answers = os.open(answers, os.O_RDONLY | os.O_NONBLOCK)
         self._requests: int | None = None
         self._connected = False
-        cmd = [
-            "qemu-system-arm",
-            "-M",
-            image.board.machine,
-            "-nodefaults",
-            "-nic",
-            "none",
-            "-display",
-            "none",
-            "-semihosting-config",
-            "enable=on,target=native",
-            "-icount",
-            "shift=0",
-            "-kernel",
-            str(Path(image.path).resolve()),
-        ]
         self._qemu = subprocess.Popen(
-            cmd,
+            qemu_command(image),
             cwd=self._dir.name,
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
