@@ -430,6 +430,7 @@ def synth(
     from tiltgen.explicit.partition import PARTITION_FILE, save_partition
     from tiltgen.explicit.solver.checkpoint import CHECKPOINT_FILE
     from tiltgen.explicit.solver.run_control import RunControl, SolveStopped
+    from tiltgen.firmware.certify import CERTIFICATE_FILE
 
     check_writable(out, directory=True)
     if mpqp_path is not None:
@@ -450,7 +451,7 @@ def synth(
         for name in (MPQP_FILE, PARTITION_FILE):  # an earlier run's, not this one's
             (out / name).unlink(missing_ok=True)
         _fail(str(exc), 3)
-    owned = (MPQP_FILE, PARTITION_FILE, CHECKPOINT_FILE)
+    owned = (MPQP_FILE, PARTITION_FILE, CHECKPOINT_FILE, CERTIFICATE_FILE)  # no stale one kept
     with atomic_directory(out, owned=lambda name: name in owned) as stage:
         save_mpqp(problem, stage / MPQP_FILE)
         save_partition(partition, stage)
@@ -576,13 +577,20 @@ def emit_c_cmd(
     """Emit a synth output as C (all files or none), after every region has passed its KKT
     certificate: <prefix>.h, <prefix>_tables.h, <prefix>.c, <prefix>_data.c, an example main,
     a Makefile and a CMakeLists.txt; with 'sequential' in --search also the paper's Algorithm 1
-    in <prefix>_sequential.c and <prefix>_sequential_data.c."""
+    in <prefix>_sequential.c and <prefix>_sequential_data.c. With DIR/certificate.npz (tiltgen
+    certify) the active-set search's certified maximum is the header's and its loop bound (a
+    stale certificate is refused)."""
+    from tiltgen.firmware.certify import CERTIFICATE_FILE, load_certificate
     from tiltgen.firmware.codegen import EmitOptions, emit_c
 
     check_writable(out, directory=True)
     partition, mpqp = _load_synth(directory)
     options = EmitOptions(real=real, search=search, prefix=prefix, tree_budget=tree_budget)
-    report = emit_c(partition, mpqp, out, options)
+    certificate = None
+    if (directory / CERTIFICATE_FILE).exists() and "activeset" in search:
+        path = directory / CERTIFICATE_FILE
+        certificate = load_certificate(path, mpqp.content_hash(), partition.content_hash())
+    report = emit_c(partition, mpqp, out, options, certificate=certificate)
     for path in report.files:
         click.echo(str(path))
     click.echo(
@@ -601,6 +609,10 @@ def emit_c_cmd(
             f"search tree: depth max {report.tree_depth_max}, mean {report.tree_depth_mean:.1f}, "
             f"{report.tree_leaves} leaves, built in {report.tree_build_seconds:.1f} s"
         )
+    if certificate is not None:
+        click.echo(
+            f"certified: at most {certificate.max_steps} steps ({directory / CERTIFICATE_FILE})"
+        )
     if report.active_set is not None:
         from tiltgen.firmware.active_set import step_statistics
 
@@ -610,6 +622,50 @@ def emit_c_cmd(
             f"{stats['points']} regions' interior points (Python model, double): max "
             f"{stats['max_steps']} steps, {stats['outside'] + stats['uncertified']} not found"
         )
+
+
+@main.command("certify")
+@click.argument("directory", type=click.Path(file_okay=False, exists=True, path_type=Path))
+@click.option(
+    "--max-nodes", type=click.IntRange(min=1),
+    help="Stop (exit 3, nothing written) past this many search nodes.",
+)  # fmt: skip
+def certify_cmd(directory: Path, max_nodes: int | None) -> None:
+    """Certify the active-set search's worst case on a synth output: the cells of the box on
+    which the firmware takes the same steps, their exact maximum and a state that attains it
+    (Cimini & Bemporad, IEEE TAC 2017); writes DIR/certificate.npz, tied to the mp-QP and the
+    partition, which emit-c then uses as the loop bound."""
+    from tiltgen.firmware.active_set import active_set_tables
+    from tiltgen.firmware.certify import (
+        CERTIFICATE_FILE,
+        CertifyOptions,
+        certify,
+        save_certificate,
+    )
+
+    check_writable(directory / CERTIFICATE_FILE, directory=False)
+    partition, mpqp = _load_synth(directory)
+    try:
+        tables = active_set_tables(mpqp, partition)
+    except ValueError as exc:
+        raise MPQPError(str(exc)) from None
+    cert = certify(tables, CertifyOptions(max_nodes=max_nodes))
+    meta = cert.meta
+    if not cert.complete:
+        _fail(
+            f"certify: incomplete after {meta['nodes']} nodes ({meta['open']} open, "
+            f"{meta['singular']} joins only round-off could take); nothing written",
+            3,
+        )
+    path = directory / CERTIFICATE_FILE
+    save_certificate(cert, path, mpqp.content_hash(), partition.content_hash())
+    worst = ", ".join(f"{v:.6g}" for v in cert.worst_state)
+    click.echo(
+        f"certify: {cert.n_cells} cells in {meta['seconds']:.1f} s ({meta['nodes']} nodes, "
+        f"{meta['ldp']} LDPs); at most {cert.max_steps} steps, "
+        f"{int(cert.ops[cert.worst_cell])} multiply-adds, at x = [{worst}]"
+    )
+    click.echo(str(path))
 
 
 if __name__ == "__main__":

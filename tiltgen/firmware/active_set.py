@@ -12,7 +12,8 @@ the firmware keeps the QP data (``O(nc (nth + nc))`` numbers) and one active-set
 region, and finds the region of ``theta`` with the dual active-set method of Goldfarb & Idnani,
 "A numerically stable dual method for solving strictly convex quadratic programs", Math. Prog.
 27 (1983). It starts from ``z_u`` and adds the most violated constraint (by its distance in the
-``H`` metric) or drops the multiplier that reaches zero first, one step at a time, and stops
+``H`` metric) or drops the multiplier that reaches zero first (among those whose ratio exceeds
+the dependency tolerance), one step at a time, and stops
 where the KKT conditions hold. After each constraint joins, the multipliers and ``z`` are
 recomputed from the KKT system of the new set (steps reach 1e8 on the nearly dependent
 constraints of real MPC problems, and accumulated round-off would otherwise decide the next
@@ -41,6 +42,7 @@ partition's regions stay.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -173,13 +175,16 @@ class Located:
     """What :func:`locate` found, as the firmware returns it: ``status`` (OK, OUTSIDE or
     UNCERTIFIED), the ``region`` (``n_regions``, the firmware's NO_REGION, unless the status is
     OK and the optimal active set is a stored region's), the minimiser ``z`` (None unless OK),
-    its active set (the mp-QP's rows) and the steps."""
+    its active set (the mp-QP's rows), the steps and their trace (``row + 1`` where search row
+    ``row`` joined, ``-(row + 1)`` where it dropped; for OUTSIDE the row that could not join
+    last), as :mod:`tiltgen.firmware.certify` names its cells."""
 
     status: FirmwareStatus
     region: int
     z: np.ndarray | None
     active: tuple[int, ...]
     steps: int
+    trace: tuple[int, ...] = ()
 
 
 def active_set_tables(mpqp: MPQP, partition: Partition, nu: int | None = None) -> ActiveSetTables:
@@ -318,20 +323,22 @@ def outside_eps(tables: ActiveSetTables, theta: np.ndarray, eps: float, real: st
 
 
 def evaluate(tables: ActiveSetTables, theta: np.ndarray, eps: float, real: str) -> Located:
-    """The firmware's evaluate function in double: :func:`locate` at ``theta`` in the box; beyond
-    it at ``theta`` itself with the tolerance of :func:`outside_eps`, an answer then being
-    ``CERTIFIED_OUTSIDE`` with no region (the caller checks the entries are finite)."""
+    """The firmware's evaluate function in double: :func:`locate` at ``theta`` in the box (with
+    the firmware's ``AS_EPS``, :func:`distance_eps`); beyond it at ``theta`` itself with the
+    tolerance of :func:`outside_eps`, an answer then being ``CERTIFIED_OUTSIDE`` with no region
+    (the caller checks the entries are finite)."""
     theta = np.asarray(theta, dtype=np.float64)
     if np.all((theta >= tables.theta_lb - eps) & (theta <= tables.theta_ub + eps)):
-        return locate(tables, np.clip(theta, tables.theta_lb, tables.theta_ub), eps, real=real)
+        box = np.clip(theta, tables.theta_lb, tables.theta_ub)
+        return locate(tables, box, eps, distance_eps(tables, real), real)
     tol = outside_eps(tables, theta, distance_eps(tables, real), real)
     if not np.isfinite(tol):  # too far out for a certificate
         return Located(FirmwareStatus.OUTSIDE, tables.n_regions, None, (), 0)
     found = locate(tables, theta, eps, tol, real)
     if found.status != FirmwareStatus.OK:
         return found
-    return Located(
-        FirmwareStatus.CERTIFIED_OUTSIDE, tables.n_regions, found.z, found.active, found.steps
+    return dataclasses.replace(
+        found, status=FirmwareStatus.CERTIFIED_OUTSIDE, region=tables.n_regions
     )
 
 
@@ -382,6 +389,7 @@ def locate(
     lam = np.zeros(0)
     dep_rtol = DEPENDENCY_RTOL[real]
     steps = 0
+    trace: list[int] = []
     while True:
         distance = t.violations(z, s)  # unit rows: the distance in the H metric
         distance[active] = 0.0
@@ -392,33 +400,48 @@ def locate(
             steps += 1
             if steps > t.max_steps:
                 return Located(
-                    FirmwareStatus.UNCERTIFIED, t.n_regions, None, _original(t, active), steps
+                    FirmwareStatus.UNCERTIFIED,
+                    t.n_regions,
+                    None,
+                    _original(t, active),
+                    steps,
+                    tuple(trace),
                 )
             ratios = _solve(t.M[np.ix_(active, active)], t.M[active, p])
             curvature = t.M[p, p] - t.M[p, active] @ ratios
             dependent = len(active) >= t.nz or curvature <= dep_rtol * t.M[p, p]
-            # The first multiplier to reach zero, compared cross-multiplied as in C.
+            # The first multiplier to reach zero, compared cross-multiplied as in C; a ratio
+            # limits the step only beyond the dependency tolerance (a structural zero computes
+            # as +-1e-18, and its step of 1e17 would be round-off's choice).
             k = -1
             for q, rq in enumerate(ratios):
-                if rq > 0.0 and (k < 0 or lam[q] * ratios[k] < lam[k] * rq):
+                if rq > dep_rtol and (k < 0 or lam[q] * ratios[k] < lam[k] * rq):
                     k = q
             partial = lam[k] / ratios[k] if k >= 0 else np.inf
             full = np.inf if dependent else t.violations(z, s)[p] / curvature
             step = min(partial, full)
             if not np.isfinite(step):
+                trace.append(p + 1)
                 return Located(
-                    FirmwareStatus.OUTSIDE, t.n_regions, None, _original(t, active), steps
+                    FirmwareStatus.OUTSIDE,
+                    t.n_regions,
+                    None,
+                    _original(t, active),
+                    steps,
+                    tuple(trace),
                 )
             if not dependent:
                 z = z - step * (t.HiGt[:, p] - t.HiGt[:, active] @ ratios)
             lam = lam - step * ratios
             if full <= partial:
+                trace.append(p + 1)
                 active.append(p)
                 # Restart from the exact KKT point of the new set: steps reach 1e8 on nearly
                 # dependent constraints, and their round-off would decide the next ones.
                 lam = _solve(t.M[np.ix_(active, active)], t.violations(z_u, s)[active])
                 z = z_u - t.HiGt[:, active] @ lam
                 break
+            trace.append(-(active[k] + 1))
             del active[k]
             lam = np.delete(lam, k)
     # The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0, up
@@ -432,9 +455,16 @@ def locate(
             and np.all(lam >= -(distance_eps + dual_rtol(t, real) * size))
         ):
             return Located(
-                FirmwareStatus.UNCERTIFIED, t.n_regions, None, _original(t, active), steps
+                FirmwareStatus.UNCERTIFIED,
+                t.n_regions,
+                None,
+                _original(t, active),
+                steps,
+                tuple(trace),
             )
-    return Located(FirmwareStatus.OK, _region_of(t, active), z, _original(t, active), steps)
+    return Located(
+        FirmwareStatus.OK, _region_of(t, active), z, _original(t, active), steps, tuple(trace)
+    )
 
 
 def _solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:

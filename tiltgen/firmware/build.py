@@ -119,6 +119,7 @@ def build_extension(
     openmp: bool = False,
     extra_cflags: tuple[str, ...] = (),
     sanitize: bool = False,
+    count_steps: bool = False,
     build_dir: str | Path | None = None,
 ) -> ModuleType:
     """Compile the firmware sources of ``c_dir`` into an extension module (cached under
@@ -126,25 +127,32 @@ def build_extension(
 
     ``sanitize`` adds ``-fsanitize=address,undefined``; such a module only loads into a Python
     started with the ASan runtime preloaded (``LD_PRELOAD=$(gcc -print-file-name=libasan.so)``).
-    The module's ``lib`` has the evaluate functions, the status enum and the size macros.
+    The module's ``lib`` has the evaluate functions, the status enum and the size macros;
+    ``count_steps`` (an active-set search needed) builds with ``-D<PREFIX>_COUNT_STEPS``, which
+    adds ``lib.<prefix>_steps``, the steps of the last active-set search.
     """
     c_dir = Path(c_dir).resolve()
     info = read_header(c_dir, prefix)
     sources = [c_dir / name for name in info.sources]
     cflags = [*BASE_CFLAGS, *(("-fopenmp",) if openmp else ()), *extra_cflags]
     cflags += list(SANITIZE_FLAGS) if sanitize else []
+    if count_steps:
+        if "activeset" not in info.searches:
+            raise ValueError("count_steps needs the active-set search")
+        cflags.append(f"-D{prefix.upper()}_COUNT_STEPS")
     ldflags = [f for f in cflags if f.startswith(("-fopenmp", "-fsanitize"))]
     digest = hashlib.sha256()
     for path in [c_dir / f"{prefix}.h", c_dir / f"{prefix}_tables.h", *sources]:
         digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
-    digest.update(repr((cflags, _cdef(info), sys.version, cffi.__version__)).encode())
+    cdef = _cdef(info, count_steps)
+    digest.update(repr((cflags, cdef, sys.version, cffi.__version__)).encode())
     name = f"_{prefix}_{digest.hexdigest()[:16]}"
     out = Path(build_dir) if build_dir is not None else default_build_dir()
     suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
     target = out / f"{name}{suffix}"
     if not target.exists():
         ffi = cffi.FFI()
-        ffi.cdef(_cdef(info))
+        ffi.cdef(cdef)
         ffi.set_source(
             name,
             f'#include "{prefix}.h"',
@@ -166,9 +174,10 @@ def build_extension(
     return module
 
 
-def _cdef(info: FirmwareInfo) -> str:
+def _cdef(info: FirmwareInfo, count_steps: bool = False) -> str:
     """The declarations cffi needs from ``<prefix>.h`` (pointers instead of sized arrays), the
-    status enum from :class:`~tiltgen.firmware.status.FirmwareStatus`."""
+    status enum from :class:`~tiltgen.firmware.status.FirmwareStatus`, and the step counter of
+    an instrumented build."""
     p, P = info.prefix, info.prefix.upper()
     statuses = ", ".join(f"{name} = {value}" for name, value, _ in c_enum(p))
     signature = f"(const {p}_real *x, {p}_real *u, uint32_t *region);"
@@ -180,6 +189,7 @@ def _cdef(info: FirmwareInfo) -> str:
         f"{p}_status {p}_evaluate{signature}",
     ]
     lines += [f"{p}_status {p}_evaluate_{_FUNCTIONS[s]}{signature}" for s in info.searches]
+    lines += [f"extern uint32_t {p}_steps;"] if count_steps else []
     return "\n".join(lines)
 
 
@@ -221,6 +231,18 @@ class CController:
             region,
         )
         return Evaluation(FirmwareStatus(status), int(region[0]), u.astype(np.float64))
+
+    def steps_many(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Statuses (n,) and active-set steps (n,) at the parameters ``X`` (n, nx), from a
+        module built with ``count_steps``."""
+        name = f"{self.info.prefix}_steps"
+        if not hasattr(self._lib, name):
+            raise RuntimeError("the firmware was built without count_steps")
+        status, steps = [], []
+        for x in np.atleast_2d(np.asarray(X, dtype=np.float64)):
+            status.append(int(self.evaluate(x, "activeset").status))
+            steps.append(int(getattr(self._lib, name)))
+        return np.array(status, dtype=np.int64), np.array(steps, dtype=np.int64)
 
     def evaluate_many(
         self, X: np.ndarray, search: str | None = None

@@ -17,6 +17,7 @@ Python only supplies numbers. Output is byte-identical for the same inputs and w
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import re
 import tempfile
@@ -42,6 +43,7 @@ from tiltgen.firmware.active_set import (
     dual_rtol,
     multiplier_rtol,
 )
+from tiltgen.firmware.certify import Certificate
 from tiltgen.firmware.precision import containment_eps, float_refusal
 from tiltgen.firmware.search_tree import (
     CompactPartition,
@@ -185,6 +187,7 @@ def emit_c(
     options: EmitOptions = EmitOptions(),
     *,
     tree: SearchTree | None = None,
+    certificate: Certificate | None = None,
 ) -> EmitReport:
     """Write the firmware of ``partition``, the explicit solution of ``mpqp``, into ``out_dir``
     (all files or none; see the module docstring and :class:`EmitOptions`).
@@ -195,9 +198,12 @@ def emit_c(
     clamped, instead of the nearest region's law) and the configuration hash; without a spec
     every entry of ``z`` is an output, unclamped, with no fallback gain. ``tree`` reuses a tree
     built by
-    :func:`~tiltgen.firmware.search_tree.build_tree` for the same partition and ``nu``. On bad
-    input, a tree over ``options.tree_budget`` or float on an ill-conditioned problem,
-    :class:`CodegenError` is raised and nothing is written.
+    :func:`~tiltgen.firmware.search_tree.build_tree` for the same partition and ``nu``. A
+    ``certificate`` of the active-set search (:func:`~tiltgen.firmware.certify.certify`, saved
+    for this mp-QP and partition) makes its certified maximum the header's
+    ``<PREFIX>_CERTIFIED_MAX_STEPS`` and the search's loop bound. On bad input, a tree over
+    ``options.tree_budget``, float on an ill-conditioned problem or a certificate that is not
+    this firmware's, :class:`CodegenError` is raised and nothing is written.
     """
     searches = _checked_searches(partition, options)
     real, prefix = options.real, options.prefix
@@ -208,6 +214,8 @@ def emit_c(
     else:
         tree, tables = None, compact_partition(partition, problem.nu)
     qp = _active_set(partition, mpqp, problem.nu) if "activeset" in searches else None
+    if certificate is not None:
+        qp = _certified(qp, certificate, partition, mpqp, real)
     if real == "float":
         refusal = float_refusal(tables, searches, qp, mpqp.H if mpqp is not None else None)
         if refusal is not None:
@@ -218,7 +226,7 @@ def emit_c(
     context = {
         **_base_context(partition, tables, problem, out, eps),
         **(_tree_context(tree, out) if tree is not None else {}),
-        **(_active_set_context(qp, out) if qp is not None else {}),
+        **(_active_set_context(qp, out, certificate) if qp is not None else {}),
     }
     fast_bytes = out.nbytes
     if sequential:
@@ -368,6 +376,38 @@ def _active_set(partition: Partition, mpqp: MPQP | None, nu: int) -> ActiveSetTa
     return tables
 
 
+def _certified(
+    qp: ActiveSetTables | None,
+    certificate: Certificate,
+    partition: Partition,
+    mpqp: MPQP | None,
+    real: str,
+) -> ActiveSetTables:
+    """The active-set tables with the certified maximum as their step bound, after refusing a
+    certificate that is not this firmware's: stale, incomplete, of another type, or with cells
+    where the search exceeds its own bound."""
+    if qp is None or mpqp is None:
+        raise CodegenError("a certificate is for the active-set search: add activeset to search")
+    meta = certificate.meta
+    if (meta.get("mpqp_hash"), meta.get("partition_hash")) != (
+        mpqp.content_hash(),
+        partition.content_hash(),
+    ):
+        raise CodegenError("the certificate is stale: it certifies another mp-QP or partition")
+    if not certificate.complete:
+        raise CodegenError(
+            "the certificate is incomplete (its search stopped or met singular joins)"
+        )
+    if meta.get("real") != real:
+        raise CodegenError(f"the certificate is for {meta.get('real')}, not {real}")
+    if certificate.max_steps > qp.max_steps:
+        raise CodegenError(
+            f"the certificate has cells of {certificate.max_steps} steps, beyond the search's "
+            f"bound {qp.max_steps}"
+        )
+    return dataclasses.replace(qp, max_steps=certificate.max_steps)
+
+
 @dataclass
 class _Tables:
     """Formats the tables' numbers for the templates, counting their bytes and choosing the
@@ -494,8 +534,11 @@ def _sequential_context(tables: CompactPartition, out: _Tables, laws: bool) -> d
     }
 
 
-def _active_set_context(qp: ActiveSetTables, out: _Tables) -> dict[str, object]:
-    """The active-set search's tables: the mp-QP's data and the regions' masks."""
+def _active_set_context(
+    qp: ActiveSetTables, out: _Tables, certificate: Certificate | None
+) -> dict[str, object]:
+    """The active-set search's tables: the mp-QP's data and the regions' masks, and the step
+    bound (the certified maximum, given a certificate)."""
     as_eps = distance_eps(qp, out.real)
     s_cols = _columns(qp.S)
     param_cols = _columns(qp.param_S)
@@ -516,7 +559,11 @@ def _active_set_context(qp: ActiveSetTables, out: _Tables) -> dict[str, object]:
         "n_param_cols": param_cols.size,
         "n_words": qp.n_words,
         "max_steps": qp.max_steps,
-        "steps_doc": "a bound on the steps: 4 (NC + NZ)",
+        "steps_doc": "the certified maximum, CERTIFIED_MAX_STEPS"
+        if certificate is not None
+        else "a bound on the steps: 4 (NC + NZ)",
+        "certified_steps": certificate.max_steps if certificate is not None else None,
+        "certified_cells": certificate.n_cells if certificate is not None else None,
         "dep_rtol": out.literal(DEPENDENCY_RTOL[out.real]),
         "as_eps": out.literal(as_eps),
         "as_eps_doc": _as_eps_doc(out.real, as_eps),
