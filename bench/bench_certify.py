@@ -73,16 +73,19 @@ def main(argv: list[str] | None = None) -> None:
             f"instrumented C on {len(X)} box states: steps max {steps.max()}, median "
             f"{np.median(steps):.0f}; statuses {tally}"
         )
-        if not cert.complete:
-            print("no certified maximum (incomplete certificate): nothing to compare")
-            return
-        print(
-            f"certified max {cert.max_steps} steps (at x = {np.array2string(cert.worst_state)}), "
-            f"sampled max {steps.max()}: ratio {cert.max_steps / max(steps.max(), 1):.2f}; "
-            f"states beyond the certificate: {int(np.sum(steps > cert.max_steps))}"
-        )
+        if cert.complete:
+            print(
+                f"certified max {cert.max_steps} steps (at x = "
+                f"{np.array2string(cert.worst_state)}), sampled max {steps.max()}: ratio "
+                f"{cert.max_steps / max(steps.max(), 1):.2f}; states beyond the certificate: "
+                f"{int(np.sum(steps > cert.max_steps))}"
+            )
+        else:
+            print("no certified maximum (incomplete certificate): the sampled figures alone")
         exe = _harness(work / "c", work / "bench", ("-std=c99", "-O2"))
-        files = {"box": X[: args.timed], "certified": cert.worst_state, "most": X[worst]}
+        files = {"box": X[: args.timed], "most": X[worst]}
+        if cert.complete:
+            files["certified"] = cert.worst_state
         ns = {}
         for label, states in files.items():
             np.atleast_2d(states).astype(np.float64).tofile(work / f"{label}.f64")
@@ -90,10 +93,14 @@ def main(argv: list[str] | None = None) -> None:
     slowest = max(ns["box"]["max"], 1e-9)
     print(
         f"C -O2, ns: {args.timed} sampled states median {ns['box']['median']:.0f}, max "
-        f"{ns['box']['max']:.0f}; the certified worst state {ns['certified']['max']:.0f} "
-        f"({ns['certified']['max'] / slowest:.2f} of the slowest sampled), the sampled state of "
-        f"most steps {ns['most']['max']:.0f} ({ns['most']['max'] / slowest:.2f})"
+        f"{ns['box']['max']:.0f}; the sampled state of most steps {ns['most']['max']:.0f} "
+        f"({ns['most']['max'] / slowest:.2f} of the slowest sampled)"
     )
+    if cert.complete:
+        print(
+            f"the certified worst state: {ns['certified']['max']:.0f} ns "
+            f"({ns['certified']['max'] / slowest:.2f} of the slowest sampled)"
+        )
 
 
 if __name__ == "__main__":

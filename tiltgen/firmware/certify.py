@@ -221,9 +221,12 @@ class _Step(NamedTuple):
 
 
 class _Leaf(NamedTuple):
+    """A cell found: its trace and final status, a point of it (``y``) and whether that point
+    is where the model takes the trace (inside the exact rows, on an exact path)."""
+
     trace: tuple[int, ...]
     status: int
-    cell: _Cell
+    point: np.ndarray
     exact: bool
 
 
@@ -404,13 +407,18 @@ class _Explorer:
             node = stack.pop()
             self.nodes += 1
             if len(node.trace) > self.s.t.max_steps:  # the firmware gives up: UNCERTIFIED
-                self.leaves.append(_Leaf(node.trace, -3, node.cell, node.exact))
+                self._leaf(node.trace, -3, node.cell, node.exact)
                 continue
             if self.budget is not None and self.nodes > self.budget:
                 self.open = len(stack) + 1
                 return
             children = self._select(node) if node.adding < 0 else self._step(node)
             stack += children
+
+    def _leaf(self, trace: tuple[int, ...], status: int, cell: _Cell, exact: bool) -> None:
+        """Record a cell by a point of it (its rows are not kept: memory)."""
+        y, inside = self.g.interior(cell)
+        self.leaves.append(_Leaf(trace, status, y, inside and exact))
 
     def _select(self, node: _Node) -> list[_Node]:
         children = []
@@ -419,7 +427,7 @@ class _Explorer:
             if cell is None:
                 continue
             if p < 0:
-                self.leaves.append(_Leaf(node.trace, 0, cell, node.exact))
+                self._leaf(node.trace, 0, cell, node.exact)
             else:
                 children.append(node._replace(adding=p, cell=cell))
         return children
@@ -450,7 +458,7 @@ class _Explorer:
         p = node.adding
         if drops.size == 0:
             if step.dependent:  # no dual direction: the QP is infeasible (OUTSIDE)
-                self.leaves.append(_Leaf((*node.trace, p + 1), -1, node.cell, step.exact))
+                self._leaf((*node.trace, p + 1), -1, node.cell, step.exact)
                 return []
             return self._join(node, node.cell, step.exact)
         d = step.divisors[drops]
@@ -563,10 +571,9 @@ def certify(tables: ActiveSetTables, options: CertifyOptions = CertifyOptions())
         root = search.root(geometry)
         if root is not None:
             explorer.run(root)
+        centre, half = _centre_half(piece)
         for leaf in explorer.leaves:
-            y, inside = geometry.interior(leaf.cell)
-            centre, half = _centre_half(piece)
-            cells.append((index, leaf, centre + half * y, inside and leaf.exact))
+            cells.append((index, leaf, centre + half * leaf.point, leaf.exact))
         counters["nodes"] += explorer.nodes
         counters["open"] += explorer.open
         counters["singular"] += explorer.singular
