@@ -30,6 +30,7 @@ from tiltgen.firmware.certify import (
     certify,
     check_samples,
     load_certificate,
+    operation_count,
     save_certificate,
 )
 from tiltgen.firmware.codegen import emit_c
@@ -97,6 +98,18 @@ def test_the_ring_beyond_the_box_is_certified(name: str) -> None:
     rng = np.random.default_rng(8)
     X = rng.uniform(mpqp.theta_lb - 0.5 * half, mpqp.theta_ub + 0.5 * half, (2000, mpqp.nth))
     assert check_samples(tables, ring, X).passed
+
+
+def test_operation_counts_grow_along_each_trace() -> None:
+    """Each cell's operation count is its trace's, and every step (a join, a drop) costs."""
+    _, _, tables, cert = certified("double_integrator_N5")
+    for k in range(cert.n_cells):
+        trace = cert.trace(k)
+        counts = [operation_count(tables, trace[:i]) for i in range(len(trace) + 1)]
+        assert counts[-1] == cert.ops[k] and np.all(np.diff(counts) > 0)
+    # the worst state: of most steps, exact if one such cell is, of most operations among them
+    worst = (cert.steps == cert.max_steps) & cert.interior
+    assert worst.any() and cert.ops[cert.worst_cell] == cert.ops[worst].max()
 
 
 def test_a_certificate_one_step_short_is_caught() -> None:
