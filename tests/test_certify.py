@@ -112,6 +112,18 @@ def test_operation_counts_grow_along_each_trace() -> None:
     assert worst.any() and cert.ops[cert.worst_cell] == cert.ops[worst].max()
 
 
+def test_constant_decisions_as_double_computes_them() -> None:
+    """Without exploring constant decisions both ways the certificate is the double model's:
+    fewer cells, no more steps, the sampled states still covered."""
+    mpqp, _, tables, cert = certified("double_integrator_N5")
+    model = certify(tables, CertifyOptions(constant_roundoff=False))
+    assert model.complete and model.n_cells < cert.n_cells
+    assert model.meta["roundoff_decisions"] == 0 and model.max_steps <= cert.max_steps
+    rng = np.random.default_rng(9)
+    X = rng.uniform(mpqp.theta_lb, mpqp.theta_ub, (2000, mpqp.nth))
+    assert check_samples(tables, model, X).passed
+
+
 def test_a_certificate_one_step_short_is_caught() -> None:
     """Drop the cells of most steps: the sampling check at the true worst state, and at enough
     samples, finds a trace no cell has, taking more than the (now wrong) maximum."""

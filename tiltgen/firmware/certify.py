@@ -84,11 +84,15 @@ _SINGULAR = 1e3
 @dataclass(frozen=True)
 class CertifyOptions:
     """What :func:`certify` covers and how: ``enlarge`` (fraction of each half-width beyond
-    each face of the box, 0: the box alone), ``margin`` (None: the firmware's ``AS_EPS``) and a
-    budget of search nodes (None: none) past which the certificate is returned incomplete."""
+    each face of the box, 0: the box alone), ``margin`` (None: :func:`default_margin`), whether
+    constant decisions within their solve's round-off of their threshold are explored both ways
+    (``constant_roundoff``; False: as double computes them, which certifies the double model,
+    not every rounding of it) and a budget of search nodes (None: none) past which the
+    certificate is returned incomplete."""
 
     enlarge: float = 0.0
     margin: float | None = None
+    constant_roundoff: bool = True
     max_nodes: int | None = None
     real: str = "double"
 
@@ -288,7 +292,9 @@ class _Search:
     """The firmware's search as affine maps of ``y`` (see the module docstring), on one
     piece."""
 
-    def __init__(self, tables: ActiveSetTables, piece: Piece, margin: float, real: str) -> None:
+    def __init__(
+        self, tables: ActiveSetTables, piece: Piece, margin: float, real: str, roundoff: bool
+    ) -> None:
         self.t = tables
         centre, half = _centre_half(piece)
         self.G = tables.G_rows
@@ -297,6 +303,7 @@ class _Search:
         self.zu = _Affine(tables.Ku * half, tables.Ku @ centre)
         self.piece, self.margin = piece, margin
         self.dep_rtol = DEPENDENCY_RTOL[real]
+        self.roundoff = roundoff
         self.roundoff_decisions = 0
 
     def violations(self, z: _Affine) -> _Affine:
@@ -354,6 +361,7 @@ class _Search:
         block = M[np.ix_(idx, idx)]
         ratio = np.linalg.solve(block, M[idx, p]) if idx else np.zeros(0)
         roundoff = 8.0 * (len(idx) + 1) * 2.0**-53 * (np.linalg.cond(block) if idx else 1.0)
+        roundoff = roundoff if self.roundoff else 0.0
         curvature = float(M[p, p] - M[p, idx] @ ratio)
         threshold = self.dep_rtol * M[p, p]
         if len(act) >= self.t.nz:
@@ -565,7 +573,7 @@ def certify(tables: ActiveSetTables, options: CertifyOptions = CertifyOptions())
     cells: list[tuple[int, _Leaf, np.ndarray, bool]] = []
     counters = {"nodes": 0, "ldp": 0, "lp": 0, "open": 0, "roundoff_decisions": 0, "singular": 0}
     for index, piece in enumerate(covered):
-        search = _Search(tables, piece, margin, options.real)
+        search = _Search(tables, piece, margin, options.real, options.constant_roundoff)
         geometry = _Geometry(tables.nth)
         explorer = _Explorer(search, geometry, options.max_nodes)
         root = search.root(geometry)
