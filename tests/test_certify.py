@@ -33,7 +33,7 @@ from tiltgen.firmware.certify import (
     operation_count,
     save_certificate,
 )
-from tiltgen.firmware.codegen import emit_c
+from tiltgen.firmware.codegen import CodegenError, emit_c
 from tiltgen.firmware.status import FirmwareStatus
 
 SMALL = Path(__file__).resolve().parent / "data" / "di5"
@@ -122,6 +122,20 @@ def test_constant_decisions_as_double_computes_them() -> None:
     rng = np.random.default_rng(9)
     X = rng.uniform(mpqp.theta_lb, mpqp.theta_ub, (2000, mpqp.nth))
     assert check_samples(tables, model, X).passed
+    # full-dimensional cells alone: fewer still, and still every sampled state's
+    solid = certify(tables, CertifyOptions(constant_roundoff=False, min_radius=1e-6))
+    assert solid.complete and solid.n_cells < model.n_cells
+    assert check_samples(tables, solid, X).passed
+
+
+def test_emit_c_takes_only_the_firmwares_certificate(tmp_path) -> None:
+    mpqp, partition, tables, _ = certified("double_integrator_N5")
+    model = certify(tables, CertifyOptions(constant_roundoff=False))
+    save_certificate(model, tmp_path / "m.npz", mpqp.content_hash(), partition.content_hash())
+    model = load_certificate(tmp_path / "m.npz")
+    with pytest.raises(CodegenError, match="emit-c takes only a default one"):
+        emit_c(partition, mpqp, tmp_path / "c", certificate=model)
+    assert not (tmp_path / "c").exists()
 
 
 def test_a_certificate_one_step_short_is_caught() -> None:

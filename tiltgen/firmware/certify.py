@@ -87,12 +87,16 @@ class CertifyOptions:
     each face of the box, 0: the box alone), ``margin`` (None: :func:`default_margin`), whether
     constant decisions within their solve's round-off of their threshold are explored both ways
     (``constant_roundoff``; False: as double computes them, which certifies the double model,
-    not every rounding of it) and a budget of search nodes (None: none) past which the
-    certificate is returned incomplete."""
+    not every rounding of it), ``min_radius`` (cells with no ball of this radius, in normalised
+    box units, are dropped: a certificate of the full-dimensional cells only, leaving the
+    boundaries between them to ``MAX_STEPS``; 0: none dropped) and a budget of search nodes
+    (None: none) past which the certificate is returned incomplete. emit-c takes only a
+    certificate of the defaults (``constant_roundoff`` and no ``min_radius``)."""
 
     enlarge: float = 0.0
     margin: float | None = None
     constant_roundoff: bool = True
+    min_radius: float = 0.0
     max_nodes: int | None = None
     real: str = "double"
 
@@ -238,16 +242,17 @@ class _Geometry:
     """Non-emptiness of cells by the explicit solver's checked LDPs, in ``y`` within a piece's
     bounds, with counters."""
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, radius: float = 0.0) -> None:
         self.ldp = ClosestPoint(n, CheckTolerances(), FallbackLP())
         self.lo = -np.ones(n)
         self.hi = np.ones(n)
+        self.radius = radius
 
     def restrict(
         self, cell: _Cell, A: np.ndarray, b: np.ndarray, slack: np.ndarray
     ) -> _Cell | None:
         """``cell`` and the rows ``A y <= b + slack`` (rows implied by the piece's bounds are
-        dropped), or None if that is empty."""
+        dropped), or None if that is empty (holds no ball of the geometry's ``radius``)."""
         A, b, slack = self._unit(A, b, slack)
         reach = np.abs(A) @ np.maximum(np.abs(self.lo), np.abs(self.hi))
         keep = reach > b + slack
@@ -258,9 +263,9 @@ class _Geometry:
             np.concatenate([cell.slack, slack]),
             cell.point,
         )
-        if not A.size or np.all(A @ cell.point <= b + slack):
+        if not A.size or np.all(A @ cell.point <= b + slack - self.radius):
             return joined
-        point = self.point(joined, cell.point)
+        point = self.point(joined, cell.point, self.radius)
         return None if point is None else joined._replace(point=point)
 
     def point(self, cell: _Cell, target: np.ndarray, shrink: float = 0.0) -> np.ndarray | None:
@@ -574,7 +579,7 @@ def certify(tables: ActiveSetTables, options: CertifyOptions = CertifyOptions())
     counters = {"nodes": 0, "ldp": 0, "lp": 0, "open": 0, "roundoff_decisions": 0, "singular": 0}
     for index, piece in enumerate(covered):
         search = _Search(tables, piece, margin, options.real, options.constant_roundoff)
-        geometry = _Geometry(tables.nth)
+        geometry = _Geometry(tables.nth, options.min_radius)
         explorer = _Explorer(search, geometry, options.max_nodes)
         root = search.root(geometry)
         if root is not None:
@@ -607,6 +612,8 @@ def _certificate(
     meta = {
         **counters,
         "enlarge": options.enlarge,
+        "constant_roundoff": options.constant_roundoff,
+        "min_radius": options.min_radius,
         "max_nodes": options.max_nodes,
         "real": options.real,
         "seconds": seconds,

@@ -398,6 +398,11 @@ def _certified(
         raise CodegenError(
             "the certificate is incomplete (its search stopped or met singular joins)"
         )
+    if not meta.get("constant_roundoff", False) or meta.get("min_radius", 1.0) != 0.0:
+        raise CodegenError(
+            "the certificate is not the firmware's (made with constant_roundoff off or a "
+            "min_radius): emit-c takes only a default one"
+        )
     if meta.get("real") != real:
         raise CodegenError(f"the certificate is for {meta.get('real')}, not {real}")
     if certificate.max_steps > qp.max_steps:
