@@ -6,7 +6,8 @@ one run (``bench/bench_c.c``, -O2).
 The partition is ``--partition DIR`` (or ``$TILTGEN_BENCH_PARTITION``, a ``tiltgen synth``
 output), by default the 5-step double integrator solved on the spot; ``--max-nodes`` (or
 ``$TILTGEN_BENCH_CERTIFY_NODES``) bounds the certification's search (an incomplete certificate
-bounds nothing: then only the sampled figures are printed).
+bounds nothing: then only the sampled figures are printed); ``--margin``, ``--model`` and
+``--min-radius`` are :class:`~tiltgen.firmware.certify.CertifyOptions`.
 """
 
 from __future__ import annotations
@@ -36,6 +37,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--partition", default=os.environ.get("TILTGEN_BENCH_PARTITION"))
     nodes = os.environ.get("TILTGEN_BENCH_CERTIFY_NODES")
     parser.add_argument("--max-nodes", type=int, default=int(nodes) if nodes else None)
+    parser.add_argument("--margin", type=float, help="round-off margin (default: half AS_EPS)")
+    parser.add_argument(
+        "--model", action="store_true", help="constant decisions as double computes them"
+    )
+    parser.add_argument("--min-radius", type=float, default=0.0, help="full-dimensional cells")
     parser.add_argument("-n", type=int, default=1_000_000, help="sampled box states")
     parser.add_argument("--timed", type=int, default=100_000, help="of them, timed in C")
     args = parser.parse_args([] if argv is None else argv)
@@ -51,7 +57,13 @@ def main(argv: list[str] | None = None) -> None:
 
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     start = time.perf_counter()
-    cert = certify(tables, CertifyOptions(max_nodes=args.max_nodes))
+    options = CertifyOptions(
+        margin=args.margin,
+        constant_roundoff=not args.model,
+        min_radius=args.min_radius,
+        max_nodes=args.max_nodes,
+    )
+    cert = certify(tables, options)
     seconds = time.perf_counter() - start
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     meta = cert.meta
