@@ -119,10 +119,12 @@ class Certificate:
     and drops of ``traces[k]`` (ragged with ``trace_offsets``: ``row + 1`` for a join of search
     row ``row``, ``-(row + 1)`` for a drop), ``ops[k]`` multiply-adds (:func:`operation_count`),
     and ends with ``status[k]`` (a :class:`~tiltgen.firmware.status.FirmwareStatus` value);
-    ``points[k]`` is a point of the cell, ``interior[k]`` whether it lies inside the cell's exact
-    rows rather than only in the margin. ``max_steps`` is the largest step count over the
-    cells (a bound over the pieces if ``complete``), ``worst_state`` a point of a cell that
-    attains it; ``meta`` holds the options, sizes, counters and timings.
+    ``points[k]`` is a point of the cell, ``interior[k]`` whether the cell is exact (the point
+    lies inside its exact rows rather than only in the margin, and its path's constant
+    decisions are those double computes): there the firmware's model takes the cell's steps.
+    ``max_steps`` is the largest step count over the cells (a bound over the pieces if
+    ``complete``), ``worst_state`` a point of a cell that attains it (an exact one if one
+    does); ``meta`` holds the options, sizes, counters and timings.
     """
 
     pieces: tuple[Piece, ...]
