@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
         f"certify: {seconds:.1f} s, peak RSS {peak / 1024:.0f} MiB (before {before / 1024:.0f}); "
         f"{cert.n_cells} cells ({int(cert.interior.sum())} exact), {meta['nodes']} nodes, "
         f"{meta['ldp']} LDPs, complete: {cert.complete} ({meta['open']} open, "
-        f"{meta['singular']} singular joins)"
+        f"{meta['singular']} singular joins); most steps in a cell {cert.max_steps}"
     )
     X = draw_states(partition, args.n, None, seed=0)
     with tempfile.TemporaryDirectory(prefix="tiltgen_bench_certify_") as tmp:
