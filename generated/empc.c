@@ -132,6 +132,11 @@ static empc_status begin(const real_t x[EMPC_NX], real_t xc[EMPC_NX], real_t u[E
     }
     return status;
 }
+#ifdef EMPC_COUNT_STEPS
+
+/* Instrumented build only: the steps of the last active-set search (0 if none ran). */
+uint32_t empc_steps;
+#endif
 
 /* L D L' of M restricted to the m constraints in act: L unit lower triangular (below the
  * diagonal), D and its reciprocal (the solves multiply: a division costs a dozen products). */
@@ -366,10 +371,11 @@ static empc_status dual_active_set(const real_t xc[EMPC_NX], real_t eps, real_t 
             }
             backward(m, &f, ratio);
             const bool dependent = (m >= EMPC_NZ) || (curvature <= (EMPC_DEP_RTOL * empc_tables.as_M[p][p]));
-            /* The first multiplier to reach zero: the least lam_q / ratio_q over ratio_q > 0,
-             * compared cross-multiplied (one division for the winner). */
+            /* The first multiplier to reach zero: the least lam_q / ratio_q over ratio_q >
+             * DEP_RTOL (a structural zero computes as +-1e-18: its step must not be round-off's
+             * choice), compared cross-multiplied (one division for the winner). */
             for (int q = 0; q < m; ++q) {
-                if ((ratio[q] > 0.0) && ((drop < 0) || ((lam[q] * ratio[drop]) < (lam[drop] * ratio[q])))) {
+                if ((ratio[q] > EMPC_DEP_RTOL) && ((drop < 0) || ((lam[q] * ratio[drop]) < (lam[drop] * ratio[q])))) {
                     drop = q;
                 }
             }
@@ -421,6 +427,9 @@ static empc_status dual_active_set(const real_t xc[EMPC_NX], real_t eps, real_t 
         }
         searching = searching && (status == EMPC_OK);
     }
+#ifdef EMPC_COUNT_STEPS
+    empc_steps = (uint32_t)steps;
+#endif
     if ((status == EMPC_OK) && !certified(act, m, lam, z, s, eps)) {
         status = EMPC_UNCERTIFIED;
     }
@@ -458,6 +467,9 @@ empc_status empc_evaluate_active_set(const real_t x[EMPC_NX], real_t u[EMPC_NU],
     real_t xc[EMPC_NX];
     bool outside;
     empc_status status = begin(x, xc, u, region, &outside);
+#ifdef EMPC_COUNT_STEPS
+    empc_steps = 0u;
+#endif
     if (status == EMPC_OK) {
         /* Beyond the box the method still solves the QP at x itself: its law is certified by
          * the same KKT check, with the tolerance grown with x (none too far out). */

@@ -72,6 +72,10 @@ empc_status empc_evaluate(const empc_real x[EMPC_NX], empc_real u[EMPC_NU], uint
 /* Active-set search: the dual active-set method of Goldfarb & Idnani (1983) on the mp-QP's data,
  * the law from the active set, returned only with its KKT certificate. */
 empc_status empc_evaluate_active_set(const empc_real x[EMPC_NX], empc_real u[EMPC_NU], uint32_t *region);
+#ifdef EMPC_COUNT_STEPS
+/* Built with -DEMPC_COUNT_STEPS (tests only): the last active-set search's steps. */
+extern uint32_t empc_steps;
+#endif
 
 #ifdef __cplusplus
 }

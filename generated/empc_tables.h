@@ -34,7 +34,8 @@ typedef empc_real real_t;
 #define EMPC_N_WORDS 1 /* 32-bit words per active-set mask */
 #define EMPC_MAX_STEPS 136 /* a bound on the steps: 4 (NC + NZ) */
 /* A constraint joins only if its normal's part independent of the active ones (H^-1 metric)
- * is at least this fraction of it; otherwise the step drops a constraint instead. */
+ * is at least this fraction of it; otherwise the step drops a constraint instead. A multiplier
+ * limits a step only if its ratio exceeds it too. */
 #define EMPC_DEP_RTOL 1e-12
 /* A constraint may stay violated by this distance from z in the H metric:
  * 2 (NZ + NX + 1) 2^-53 max_i ((|G_i| |Ku| + |S_i|) |x|_box + |w_i|) (unit rows),

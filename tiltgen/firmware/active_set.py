@@ -390,6 +390,10 @@ def locate(
     dep_rtol = DEPENDENCY_RTOL[real]
     steps = 0
     trace: list[int] = []
+
+    def stopped(status: FirmwareStatus) -> Located:
+        return Located(status, t.n_regions, None, _original(t, active), steps, tuple(trace))
+
     while True:
         distance = t.violations(z, s)  # unit rows: the distance in the H metric
         distance[active] = 0.0
@@ -399,14 +403,7 @@ def locate(
         while True:
             steps += 1
             if steps > t.max_steps:
-                return Located(
-                    FirmwareStatus.UNCERTIFIED,
-                    t.n_regions,
-                    None,
-                    _original(t, active),
-                    steps,
-                    tuple(trace),
-                )
+                return stopped(FirmwareStatus.UNCERTIFIED)
             ratios = _solve(t.M[np.ix_(active, active)], t.M[active, p])
             curvature = t.M[p, p] - t.M[p, active] @ ratios
             dependent = len(active) >= t.nz or curvature <= dep_rtol * t.M[p, p]
@@ -422,14 +419,7 @@ def locate(
             step = min(partial, full)
             if not np.isfinite(step):
                 trace.append(p + 1)
-                return Located(
-                    FirmwareStatus.OUTSIDE,
-                    t.n_regions,
-                    None,
-                    _original(t, active),
-                    steps,
-                    tuple(trace),
-                )
+                return stopped(FirmwareStatus.OUTSIDE)
             if not dependent:
                 z = z - step * (t.HiGt[:, p] - t.HiGt[:, active] @ ratios)
             lam = lam - step * ratios
@@ -444,26 +434,30 @@ def locate(
             trace.append(-(active[k] + 1))
             del active[k]
             lam = np.delete(lam, k)
-    # The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0, up
-    # to the tolerance and the round-off that grows with the multipliers (lam and z are those
-    # of the last join's KKT system).
-    if active:
-        size = float(np.sum(np.abs(lam)))
-        tight = np.abs(t.violations(z, s)[active])
-        if not (
-            np.all(tight <= distance_eps + multiplier_rtol(t, real) * size)
-            and np.all(lam >= -(distance_eps + dual_rtol(t, real) * size))
-        ):
-            return Located(
-                FirmwareStatus.UNCERTIFIED,
-                t.n_regions,
-                None,
-                _original(t, active),
-                steps,
-                tuple(trace),
-            )
+    if active and not _certified(t, z, s, active, lam, distance_eps, real):
+        return stopped(FirmwareStatus.UNCERTIFIED)
     return Located(
         FirmwareStatus.OK, _region_of(t, active), z, _original(t, active), steps, tuple(trace)
+    )
+
+
+def _certified(
+    t: ActiveSetTables,
+    z: np.ndarray,
+    s: np.ndarray,
+    active: list[int],
+    lam: np.ndarray,
+    distance_eps: float,
+    real: str,
+) -> bool:
+    """The KKT certificate, as the firmware checks it: active rows tight, multipliers >= 0, up
+    to the tolerance and the round-off that grows with the multipliers (``lam`` and ``z`` are
+    those of the last join's KKT system)."""
+    size = float(np.sum(np.abs(lam)))
+    tight = np.abs(t.violations(z, s)[active])
+    return bool(
+        np.all(tight <= distance_eps + multiplier_rtol(t, real) * size)
+        and np.all(lam >= -(distance_eps + dual_rtol(t, real) * size))
     )
 
 
