@@ -19,6 +19,7 @@ import numpy as np
 
 from firmware_sim.online_mpc import OnlineMPC
 from tiltgen.design.pipeline import Design
+from tiltgen.explicit.mpqp import MPQP
 from tiltgen.explicit.partition import Partition
 from tiltgen.firmware.build import CController
 from tiltgen.firmware.codegen import EmitOptions, emit_c
@@ -57,9 +58,12 @@ def build_firmware(
     out_dir: str | Path,
     real: str = "double",
     search: str = "activeset,sequential",
+    mpqp: MPQP | None = None,
 ) -> CController:
-    """Emit the C for ``partition`` (the explicit solution of ``design.mpqp()``, whose firmware
-    spec carries the input-error bounds, the terminal gain and the configuration) into
-    ``out_dir`` and compile it."""
-    emit_c(partition, design.mpqp(), out_dir, EmitOptions(real=real, search=search))
+    """Emit the C for ``partition``, the explicit solution of ``mpqp`` (default
+    ``design.mpqp()``, whose firmware spec carries the input-error bounds, the terminal gain and
+    the configuration; pass the one the partition was solved from when it was loaded: it equals
+    the design's to 1e-9, not to the last bit) into ``out_dir`` and compile it."""
+    problem = design.mpqp() if mpqp is None else mpqp
+    emit_c(partition, problem, out_dir, EmitOptions(real=real, search=search))
     return CController.build(out_dir)

@@ -36,13 +36,18 @@ from tiltgen.firmware.status import FirmwareStatus
 PRIMAL_TOL = 1e-9
 
 
-def solve_condensed(
-    H: np.ndarray, f: np.ndarray, G: np.ndarray, b: np.ndarray
-) -> tuple[np.ndarray | None, FirmwareStatus]:
+def checked_qp(H: np.ndarray, G: np.ndarray) -> CheckedQP:
     """min 1/2 z'Hz + f'z s.t. G z <= b by DAQP, checked as the explicit solver checks its QPs
-    (the reference solver where DAQP fails): (z, OK), (None, OUTSIDE) if the QP is infeasible,
-    (None, UNCERTIFIED) if neither solver certifies a solution."""
-    qp = CheckedQP(H, G, lambda: ReferenceQP(H, G), daqp_tol=PRIMAL_TOL)
+    (the reference solver, set up on its first use, where DAQP fails)."""
+    H, G = np.array(H), np.array(G)
+    return CheckedQP(H, G, lambda: ReferenceQP(H, G), daqp_tol=PRIMAL_TOL)
+
+
+def solve_condensed(
+    qp: CheckedQP, f: np.ndarray, b: np.ndarray
+) -> tuple[np.ndarray | None, FirmwareStatus]:
+    """The :func:`checked_qp` ``qp`` at ``f, b``: (z, OK), (None, OUTSIDE) if the QP is
+    infeasible, (None, UNCERTIFIED) if neither solver certifies a solution."""
     try:
         sol = qp.solve(f, b)
     except RuntimeError:
@@ -61,6 +66,10 @@ class OnlineMPC:
     ltv: ca.Function | None = None
     status: list[FirmwareStatus] = field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        # The nominal QP's H and G never change: one checked QP for the whole flight.
+        self._nominal = checked_qp(self.condensed.H, self.condensed.G) if self.ltv is None else None
+
     def fallback(self, x_a: np.ndarray) -> np.ndarray:
         bounds = self.condensed.bounds
         return np.clip(self.terminal.K @ x_a, bounds.u_tilde_min, bounds.u_tilde_max)
@@ -70,8 +79,8 @@ class OnlineMPC:
             self.status.append(FirmwareStatus.NONFINITE)
             return np.zeros(NU)
         c = self.condensed
-        if self.ltv is None:
-            H, F, G, W, E = c.H, c.F, c.G, c.W, c.E
+        if self._nominal is not None:
+            qp, F, W, E = self._nominal, c.F, c.W, c.E
         else:
             s = self.settings
             qp = condensed_qp(
@@ -89,6 +98,7 @@ class OnlineMPC:
             if c.soft is not None:  # the nominal design's penalty, on all rows of eq. (16)
                 state_rows = np.arange(W.size) >= 2 * H.shape[0]
                 H, F, G, W, E, _ = soften(H, F, G, W, E, state_rows, c.soft.rho)
-        z, status = solve_condensed(np.array(H), F @ x_a, np.array(G), W + E @ x_a)
+            qp = checked_qp(H, G)
+        z, status = solve_condensed(qp, F @ x_a, W + E @ x_a)
         self.status.append(status)
         return self.fallback(x_a) if z is None else z[:NU]

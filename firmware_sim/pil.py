@@ -91,14 +91,17 @@ def fly_pil(
     case: str = "nominal",
     duration: float | None = None,
     worst_candidate: np.ndarray | None = None,
+    sil: Run | None = None,
 ) -> PILFlight:
     """Fly ``case`` for ``duration`` s with the law on ``target``, compare it with ``host`` (the
-    same C built for this machine) step by step and with the host SIL flight, and measure the
-    instructions of the median and the worst state (``worst_candidate``: e.g. the state with the
-    most active-set steps on a sample)."""
+    same C built for this machine) step by step and with the host SIL flight (``sil``, the same
+    case and duration flown with ``host``; flown here if None), and measure the instructions of
+    the median and the worst state (``worst_candidate``: e.g. the state with the most active-set
+    steps on a sample)."""
     twin = _Twin(target, host)
     run = fly(design, "empc", case, duration, firmware=twin)
-    sil = fly(design, "empc", case, duration, firmware=host)
+    if sil is None:
+        sil = fly(design, "empc", case, duration, firmware=host)
     u_target = np.array([e.u for e in twin.answers])
     u_host = np.array([e.u for e in twin.host_answers])
     mismatches = sum(
@@ -155,13 +158,14 @@ def fly_boards(
     worst_candidate: np.ndarray | None = None,
 ) -> list[BoardRun]:
     """Build the firmware of ``c_dir`` for the host and for each board (under ``work_dir``), and
-    fly :func:`fly_pil` on each, one QEMU process per board."""
+    fly :func:`fly_pil` on each, one QEMU process per board, against one host SIL flight."""
     host = CController.build(c_dir)
+    sil = fly(design, "empc", case, duration, firmware=host)
     runs = []
     for board in boards:
         image = build_image(c_dir, board, work_dir / board.name)
         with Target(image) as target:
-            flight = fly_pil(design, target, host, case, duration, worst_candidate)
+            flight = fly_pil(design, target, host, case, duration, worst_candidate, sil)
         runs.append(BoardRun(image, flight))
     return runs
 

@@ -98,6 +98,7 @@ def test_verify_passes_the_synth_output(synth_dir):
         ({"K": lambda a: a + 1e-3}, False, "content hash"),
         ({"K": lambda a: np.where(np.arange(a.shape[0])[:, None, None] == 7, np.nan, a)}, False,
          "region 7: K has NaN"),
+        ({"active_sets": lambda a: a + 1000}, True, "constraints the mp-QP lacks"),
     ],
 )  # fmt: skip
 def test_verify_fails_a_tampered_partition(synth_dir, tmp_path, change, rehash, needle):

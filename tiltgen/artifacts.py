@@ -66,9 +66,7 @@ def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[BinaryIO]:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     except OSError as exc:
         raise ArtifactError(f"{path}: cannot write ({_reason(exc)})") from None
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would make the artifact private
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp's 0600 would make the artifact private
     try:
         with os.fdopen(fd, mode) as fh:
             yield fh

@@ -60,6 +60,24 @@ def _positive_finite(ctx: click.Context, param: click.Parameter, value: float | 
     return value
 
 
+def _checked_duration(duration: float | None, period: float) -> float | None:
+    """``--duration`` (None: the configuration's) refused below one control period."""
+    if duration is not None and duration < period:
+        raise click.BadParameter(
+            f"must be at least one control period ({period:g} s), got {duration:g}",
+            param_hint="--duration",
+        )
+    return duration
+
+
+#: --duration of the commands that fly (positive and finite; one period at least: see
+#: :func:`_checked_duration`).
+duration_option = click.option(
+    "--duration", type=float, callback=_positive_finite,
+    help="Seconds of flight (default: from the configuration).",
+)  # fmt: skip
+
+
 def config_options(fn: Callable) -> Callable:
     """--config FILE and --preset NAME (used when --config is not given)."""
     fn = click.option(
@@ -118,9 +136,7 @@ def equilibrium(
 
 def flight_options(fn: Callable) -> Callable:
     """--case, --controller, --partition and --duration of the closed-loop commands."""
-    fn = click.option(
-        "--duration", type=float, help="Seconds of flight (default: from the configuration)."
-    )(fn)
+    fn = duration_option(fn)
     fn = click.option(
         "--controller",
         "controllers",
@@ -166,11 +182,7 @@ def _fly_all(
     unknown = [c for c in names if c not in CONTROLLERS]
     if unknown:
         raise click.BadParameter(f"unknown controller {unknown[0]!r}", param_hint="--controller")
-    if duration is not None and duration < config.mpc.period:
-        raise click.BadParameter(
-            f"must be at least one control period ({config.mpc.period:g} s), got {duration:g}",
-            param_hint="--duration",
-        )
+    _checked_duration(duration, config.mpc.period)
     click.echo(f"tiltgen {__version__}: configuration {config.name} ({config.hash})")
     d = design(config)
     selected, refused = [], {}
@@ -186,10 +198,11 @@ def _fly_all(
     firmware = None
     if any(c in EXPLICIT for c in names):
         if partition_dir is not None:
-            partition = _load_synth(partition_dir, design=d)[0]
+            partition, mpqp = _load_synth(partition_dir, design=d)
         else:
-            partition = _synthesise(d.mpqp())
-        firmware = build_firmware(d, partition, work_dir / "firmware")
+            mpqp = d.mpqp()
+            partition = _synthesise(mpqp)
+        firmware = build_firmware(d, partition, work_dir / "firmware", mpqp=mpqp)
         click.echo(f"emit-c + cffi build: {work_dir / 'firmware'}")
     seconds = config.simulation.duration if duration is None else duration
     click.echo(
@@ -298,7 +311,7 @@ def demo(**options: Any) -> None:
     "--margin", type=float, default=0.2, show_default=True, callback=_positive_finite,
     help="Relative margin of the box over the largest |x_a| flown.",
 )  # fmt: skip
-@click.option("--duration", type=float, help="Seconds of flight (default: from the configuration).")
+@duration_option
 @click.option(
     "--skip", type=float, default=0.0, show_default=True,
     help="Seconds after take-off left out of the envelope (the fast path answers them outside "
@@ -330,8 +343,7 @@ def box(
             raise click.BadParameter("needs --preset, not --config", param_hint="--write")
         check_writable(write_path, directory=False)
     config = load_config(config_path, preset)
-    if duration is not None and duration < config.mpc.period:
-        raise click.BadParameter("must be at least one control period", param_hint="--duration")
+    _checked_duration(duration, config.mpc.period)
     states = mission_states(design(config), duration)
     kept = np.vstack([settled(x_a, config.mpc.period, skip) for x_a in states.values()])
     current = np.asarray(config.mpc.parameter_box)
@@ -638,10 +650,7 @@ def emit_c_cmd(
 @click.option(
     "--case", type=click.Choice(["nominal", "heavy", "light"]), default="nominal", show_default=True
 )
-@click.option(
-    "--duration", type=float, callback=_positive_finite,
-    help="Seconds of flight (default: from the configuration).",
-)  # fmt: skip
+@duration_option
 @click.option(
     "--out",
     type=click.Path(file_okay=False, path_type=Path),
@@ -676,6 +685,7 @@ def pil(
         raise click.BadParameter(f"unknown board {unknown[0]!r}", param_hint="--board")
     check_writable(out, directory=True)
     config = load_config(config_path, preset)
+    _checked_duration(duration, config.mpc.period)
     d = design(config)
     reason = case_infeasibility(d, case, duration)
     if reason is not None:

@@ -43,11 +43,6 @@ class SoftConstraints:
     kappa: float
     rows: np.ndarray
 
-    @property
-    def offset(self) -> float:
-        """s at eps = 0."""
-        return 1.0 / self.kappa
-
 
 def exact_penalty_weight(
     H: np.ndarray,

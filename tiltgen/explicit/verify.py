@@ -100,46 +100,53 @@ class VerifyReport:
 def check_artifact(partition: Partition, mpqp: MPQP) -> list[str]:
     """What is wrong with ``partition`` as the explicit solution of ``mpqp`` before any number
     is checked: one line per problem, the first offending region named; [] if nothing."""
+    return [message for message, _ in _artifact_problems(partition, mpqp)]
+
+
+def _artifact_problems(partition: Partition, mpqp: MPQP) -> list[tuple[str, bool]]:
+    """:func:`check_artifact`'s problems, each with whether it keeps the numbers from being
+    checked at all (sizes, NaN, constraints the mp-QP lacks)."""
     if partition.theta_lb.shape != mpqp.theta_lb.shape or partition.K.shape[1:] != (
         mpqp.nz,
         mpqp.nth,
     ):
-        return [
+        sizes = (
             f"sizes: the partition is for nz = {partition.K.shape[1]}, nth = "
             f"{partition.theta_lb.size}, the mp-QP has nz = {mpqp.nz}, nth = {mpqp.nth}"
-        ]
-    problems = []
+        )
+        return [(sizes, True)]
+    problems: list[tuple[str, bool]] = []
     if not (
         np.array_equal(partition.theta_lb, mpqp.theta_lb)
         and np.array_equal(partition.theta_ub, mpqp.theta_ub)
     ):
-        problems.append("box: the partition's parameter box is not the mp-QP's")
+        problems.append(("box: the partition's parameter box is not the mp-QP's", False))
     expected = partition.meta.get("mpqp_hash")
     if expected != mpqp.content_hash():
-        problems.append(
+        problems.append((
             f"mp-QP hash: the partition was computed from {expected or 'an unknown mp-QP'}, "
-            f"this mp-QP is {mpqp.content_hash()}"
-        )
+            f"this mp-QP is {mpqp.content_hash()}",
+            False,
+        ))  # fmt: skip
     if "partition_hash" not in partition.meta:
-        problems.append("content hash: none recorded (not written by tiltgen synth)")
+        problems.append(("content hash: none recorded (not written by tiltgen synth)", False))
     elif not partition.unmodified:
-        problems.append("content hash: the arrays were changed after synthesis")
-    for name, per_region in (("K", True), ("c", True), ("interior_points", True), ("A", False)):
+        problems.append(("content hash: the arrays were changed after synthesis", False))
+    names = (("K", True), ("c", True), ("interior_points", True), ("A", False), ("b", False))
+    for name, per_region in names:
         values = getattr(partition, name)
         bad = ~np.isfinite(values.reshape(values.shape[0], -1)).all(axis=1)
         if bad.any():
             first = int(np.flatnonzero(bad)[0])
             if not per_region:
                 first = int(np.searchsorted(partition.row_offsets, first, side="right") - 1)
-            problems.append(f"region {first}: {name} has NaN or infinite entries")
-    if not np.all(np.isfinite(partition.b)):
-        row = int(np.flatnonzero(~np.isfinite(partition.b))[0])
-        region = int(np.searchsorted(partition.row_offsets, row, side="right") - 1)
-        problems.append(f"region {region}: b has NaN or infinite entries")
+            problems.append((f"region {first}: {name} has NaN or infinite entries", True))
     if partition.active_sets.size and partition.active_sets.max() >= mpqp.nc:
         row = int(np.argmax(partition.active_sets))
         region = int(np.searchsorted(partition.active_set_offsets, row, side="right") - 1)
-        problems.append(f"region {region}: its active set names constraints the mp-QP lacks")
+        problems.append(
+            (f"region {region}: its active set names constraints the mp-QP lacks", True)
+        )
     return problems
 
 
@@ -304,11 +311,13 @@ def verify(
         raise MPQPError(f"tol must be a positive finite number, got {tol}")
     if samples < 1:
         raise MPQPError(f"samples must be at least 1, got {samples}")
-    artifact = tuple(check_artifact(partition, mpqp))
-    sized = not artifact or not artifact[0].startswith("sizes")
-    finite = sized and not any("NaN" in p for p in artifact)
-    regions = check_regions(partition, mpqp, tol) if finite else RegionCheck(0, 0, float("nan"), ())
-    counts = _sample(partition, mpqp, samples, seed, tol, locate_tol) if finite else None
+    problems = _artifact_problems(partition, mpqp)
+    artifact = tuple(message for message, _ in problems)
+    checkable = not any(blocking for _, blocking in problems)
+    regions = (
+        check_regions(partition, mpqp, tol) if checkable else RegionCheck(0, 0, float("nan"), ())
+    )
+    counts = _sample(partition, mpqp, samples, seed, tol, locate_tol) if checkable else None
     no_samples = (0, float("nan"), 0, 0, 0, 0, False)
     feasible, max_err, holes, overlaps, claimed, unpolished, samples_ok = counts or no_samples
     passed = not artifact and regions.passed and samples_ok
