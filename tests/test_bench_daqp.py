@@ -1,0 +1,79 @@
+"""bench/bench_daqp.py's DAQP build: DAQP's C with the static workspace the bench renders solves
+the example mp-QP's QP at sampled states as the emitted active-set search does, to 1e-8, with
+the same verdicts. Skipped without gcc or DAQP's sdist (pip)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench import bench_daqp
+from tiltgen.explicit import examples
+from tiltgen.explicit.solver import solve
+from tiltgen.firmware.build import compile_executable, read_header
+from tiltgen.firmware.codegen import EmitOptions, emit_c
+from tiltgen.firmware.status import FirmwareStatus
+
+CACHE = os.environ.get("TILTGEN_DAQP_CACHE") or str(
+    Path(tempfile.gettempdir()) / f"tiltgen_daqp_{bench_daqp.DAQP_VERSION}"
+)
+
+
+@pytest.fixture(scope="module")
+def daqp_csrc() -> Path:
+    if shutil.which("gcc") is None:
+        pytest.skip("no gcc")
+    csrc = bench_daqp.daqp_source(Path(CACHE))
+    if isinstance(csrc, str):
+        pytest.skip(csrc)
+    return csrc
+
+
+def test_static_daqp_solves_as_our_c(daqp_csrc: Path, tmp_path: Path) -> None:
+    mpqp = examples.random_system(3, 1, 3, seed=1, unstable=True)
+    partition = solve(mpqp)
+    c_dir = tmp_path / "empc"
+    emit_c(partition, mpqp, c_dir, EmitOptions(search="activeset"))
+    info = read_header(c_dir)
+    rows = bench_daqp.two_sided(mpqp)
+    assert rows.pairs > 0 and rows.A.shape[0] == mpqp.nc - rows.pairs  # |u| <= 1, |x| <= 5
+    # A wider box than the partition's: states where the QP is infeasible are in it too.
+    rng = np.random.default_rng(3)
+    X = rng.uniform(1.5 * partition.theta_lb, 1.5 * partition.theta_ub, (400, mpqp.nth))
+    states = tmp_path / "states.f64"
+    X.tofile(states)
+    inc = f"-I{daqp_csrc / 'include'}"
+    sources = [bench_daqp.HARNESS, *(c_dir / s for s in info.sources)]
+    ours = compile_executable(
+        sources, c_dir, tmp_path / "ours", cflags=("-O2", "-DBENCH_EMPC", "-DEMPC_COUNT_STEPS")
+    )
+    ours = bench_daqp.run(ours, states, "empc", 0, tmp_path / "ours.bin", info.nu)["data"]
+    ok = np.isin(ours["status"], (FirmwareStatus.OK, FirmwareStatus.CERTIFIED_OUTSIDE))
+    assert 50 < ok.sum() < ok.size and ours["iterations"][ok].max() >= 2
+    out = tmp_path / "daqp"
+    out.mkdir()
+    bench_daqp.render("daqp_workspace", bench_daqp.ldp_context(mpqp, rows, info.nu), out)
+    exe = compile_executable(
+        [bench_daqp.HARNESS, out / "daqp_workspace.c", *bench_daqp.daqp_sources(daqp_csrc)],
+        out,
+        out / "bench",
+        cflags=("-O2", inc, "-DBENCH_DAQP", *bench_daqp.DAQP_GEN_DEFINES),
+    )
+    # One timed pass first: the results come after it, from a workspace used many times.
+    data = bench_daqp.run(exe, states, "daqp", 1, out / "out.bin", info.nu)["data"]
+    solved = np.isin(data["status"], bench_daqp.DAQP_SOLVED)
+    inside = np.all((X >= partition.theta_lb) & (X <= partition.theta_ub), axis=1)
+    # Inside the box ours answers exactly where the QP is feasible; beyond it ours gives up far
+    # out, never where DAQP finds the QP infeasible.
+    np.testing.assert_array_equal(ok[inside], solved[inside])
+    assert not np.any(ok & ~solved)
+    np.testing.assert_allclose(data["u"][ok], ours["u"][ok], rtol=0, atol=1e-8)
+    assert np.all(data["iterations"][solved] >= 1)
