@@ -6,13 +6,16 @@ one run (``bench/bench_c.c``, -O2).
 The partition is ``--partition DIR`` (or ``$TILTGEN_BENCH_PARTITION``, a ``tiltgen synth``
 output), by default the 5-step double integrator solved on the spot; ``--max-nodes`` (or
 ``$TILTGEN_BENCH_CERTIFY_NODES``) bounds the certification's search (an incomplete certificate
-bounds nothing: then only the sampled figures are printed); ``--margin``, ``--model`` and
-``--min-radius`` are :class:`~tiltgen.firmware.certify.CertifyOptions`.
+bounds nothing: then only the sampled figures are printed); without it, a search that the
+estimate of ``--probes`` random walks puts beyond 10 minutes is bounded to 10 minutes' nodes.
+``--margin``, ``--model`` and ``--min-radius`` are
+:class:`~tiltgen.firmware.certify.CertifyOptions`.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import resource
 import tempfile
@@ -28,8 +31,12 @@ from tiltgen.explicit.partition import load_partition
 from tiltgen.explicit.solver import solve
 from tiltgen.firmware.active_set import active_set_tables
 from tiltgen.firmware.build import CController
-from tiltgen.firmware.certify import CertifyOptions, certify
+from tiltgen.firmware.certify import CertifyOptions, certify, estimate
 from tiltgen.firmware.codegen import emit_c
+
+# Seconds a certification may take here (the target for the tiltrotor); a search estimated
+# (:func:`~tiltgen.firmware.certify.estimate`) to take longer runs within that many seconds' nodes.
+TIME_BUDGET = 600.0
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -44,6 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--min-radius", type=float, default=0.0, help="full-dimensional cells")
     parser.add_argument("-n", type=int, default=1_000_000, help="sampled box states")
     parser.add_argument("--timed", type=int, default=100_000, help="of them, timed in C")
+    parser.add_argument("--probes", type=int, default=200, help="random walks of the estimate")
     args = parser.parse_args([] if argv is None else argv)
     if args.partition:
         partition = load_partition(args.partition)
@@ -55,15 +63,22 @@ def main(argv: list[str] | None = None) -> None:
     name = args.partition or "example double_integrator_N5"
     print(f"partition {name}: {partition.n_regions} regions, nz {tables.nz}, nc {tables.nc}")
 
+    options = CertifyOptions(
+        margin=args.margin, constant_roundoff=not args.model, min_radius=args.min_radius
+    )
+    size = estimate(tables, options, probes=args.probes)
+    print(
+        f"estimate ({size.probes} walks): {size.nodes:.3g} nodes (standard error "
+        f"{size.stderr:.2g}, up to {size.deepest} steps), {size.seconds:.3g} s at "
+        f"{size.nodes_per_second:.0f} nodes/s"
+    )
+    budget = args.max_nodes
+    if budget is None and size.seconds > TIME_BUDGET:
+        budget = int(size.nodes_per_second * TIME_BUDGET)
+        print(f"past the bench's {TIME_BUDGET:.0f} s: certifying within {budget} nodes")
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     start = time.perf_counter()
-    options = CertifyOptions(
-        margin=args.margin,
-        constant_roundoff=not args.model,
-        min_radius=args.min_radius,
-        max_nodes=args.max_nodes,
-    )
-    cert = certify(tables, options)
+    cert = certify(tables, dataclasses.replace(options, max_nodes=budget))
     seconds = time.perf_counter() - start
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     meta = cert.meta

@@ -29,6 +29,7 @@ from tiltgen.firmware.certify import (
     CertifyOptions,
     certify,
     check_samples,
+    estimate,
     load_certificate,
     operation_count,
     save_certificate,
@@ -226,3 +227,28 @@ def test_certify_then_emit_c_bounds_the_loop_by_the_certificate(tmp_path) -> Non
     assert result.exit_code == 2
     assert result.output.startswith("error: ") and "stale" in result.output
     assert result.output.count("\n") == 1
+
+
+@pytest.mark.parametrize("name", ["double_integrator_N5", "random_3x1"])
+def test_the_estimate_predicts_the_search(name: str) -> None:
+    """Knuth's estimate from 300 random walks is within 40 % of the nodes the search visits
+    (it is unbiased: on these trees 300 walks land within about 15 %), reaches the certified
+    maximum of steps and predicts a positive time; a wrong product of branching factors (the
+    sum, or a missing level) would miss by far more."""
+    _, _, tables, cert = certified(name)
+    size = estimate(tables, probes=300, seed=3)
+    assert abs(size.nodes - cert.meta["nodes"]) <= 0.4 * cert.meta["nodes"], size
+    assert 0 < size.stderr < size.nodes and size.deepest <= cert.max_steps
+    assert size.deepest >= cert.max_steps - 1 and size.seconds > 0
+    with pytest.raises(ValueError, match="probes"):
+        estimate(tables, probes=1)
+
+
+def test_certify_estimate_writes_nothing(tmp_path) -> None:
+    """`tiltgen certify DIR --estimate N` prints the estimate on one line and writes nothing."""
+    synth = tmp_path / "di5"
+    shutil.copytree(SMALL, synth)
+    result = CliRunner().invoke(main, ["certify", str(synth), "--estimate", "50"])
+    assert result.exit_code == 0, result.output
+    assert result.output.startswith("certify: about ") and result.output.count("\n") == 1
+    assert not (synth / CERTIFICATE_FILE).exists()

@@ -714,10 +714,15 @@ def pil(
 @main.command("certify")
 @click.argument("directory", type=click.Path(file_okay=False, exists=True, path_type=Path))
 @click.option(
-    "--max-nodes", type=click.IntRange(min=1),
+    "--max-nodes",
+    type=click.IntRange(min=1),
     help="Stop (exit 3, nothing written) past this many search nodes.",
+)
+@click.option(
+    "--estimate", "probes", type=click.IntRange(min=2), metavar="PROBES",
+    help="Only estimate the search's size and time from PROBES random walks; write nothing.",
 )  # fmt: skip
-def certify_cmd(directory: Path, max_nodes: int | None) -> None:
+def certify_cmd(directory: Path, max_nodes: int | None, probes: int | None) -> None:
     """Certify the active-set search's worst case on a synth output: the cells of the box on
     which the firmware takes the same steps, their exact maximum and a state that attains it
     (Cimini & Bemporad, IEEE TAC 2017); writes DIR/certificate.npz, tied to the mp-QP and the
@@ -727,15 +732,25 @@ def certify_cmd(directory: Path, max_nodes: int | None) -> None:
         CERTIFICATE_FILE,
         CertifyOptions,
         certify,
+        estimate,
         save_certificate,
     )
 
-    check_writable(directory / CERTIFICATE_FILE, directory=False)
+    if probes is None:
+        check_writable(directory / CERTIFICATE_FILE, directory=False)
     partition, mpqp = _load_synth(directory)
     try:
         tables = active_set_tables(mpqp, partition)
     except ValueError as exc:
         raise MPQPError(str(exc)) from None
+    if probes is not None:
+        size = estimate(tables, probes=probes)
+        click.echo(
+            f"certify: about {size.nodes:.3g} search nodes (standard error {size.stderr:.2g}, "
+            f"{size.probes} walks, up to {size.deepest} steps), {size.seconds:.3g} s at "
+            f"{size.nodes_per_second:.0f} nodes/s here"
+        )
+        return
     cert = certify(tables, CertifyOptions(max_nodes=max_nodes))
     meta = cert.meta
     if not cert.complete:

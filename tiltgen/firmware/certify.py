@@ -67,8 +67,10 @@ __all__ = [
     "CertifyOptions",
     "Piece",
     "SampleCheck",
+    "SizeEstimate",
     "certify",
     "check_samples",
+    "estimate",
     "load_certificate",
     "operation_count",
     "save_certificate",
@@ -421,14 +423,39 @@ class _Explorer:
         while stack:
             node = stack.pop()
             self.nodes += 1
-            if len(node.trace) > self.s.t.max_steps:  # the firmware gives up: UNCERTIFIED
-                self._leaf(node.trace, -3, node.cell, node.exact)
+            if self._gives_up(node):
                 continue
             if self.budget is not None and self.nodes > self.budget:
                 self.open = len(stack) + 1
                 return
-            children = self._select(node) if node.adding < 0 else self._step(node)
-            stack += children
+            stack += self._children(node)
+
+    def _children(self, node: _Node) -> list[_Node]:
+        """The nodes a node branches into (its leaves recorded on the way)."""
+        return self._select(node) if node.adding < 0 else self._step(node)
+
+    def _gives_up(self, node: _Node) -> bool:
+        """Whether the firmware stops before this node (MAX_STEPS: UNCERTIFIED, a leaf)."""
+        if len(node.trace) <= self.s.t.max_steps:
+            return False
+        self._leaf(node.trace, -3, node.cell, node.exact)
+        return True
+
+    def probe(self, root: _Node, rng: np.random.Generator) -> tuple[float, int, int]:
+        """One random walk from ``root`` to a leaf, a child drawn uniformly at each node: the
+        nodes it implies (1 + the running product of the branching factors, Knuth's unbiased
+        estimate of the tree's size), the nodes it visited and the steps it ended at."""
+        node, weight, implied, visited = root, 1.0, 1.0, 1
+        while not self._gives_up(node):
+            children = self._children(node)
+            if not children:
+                break
+            weight *= len(children)
+            implied += weight
+            visited += 1
+            node = children[int(rng.integers(len(children)))]
+        self.leaves.clear()
+        return implied, visited, len(node.trace)
 
     def _leaf(self, trace: tuple[int, ...], status: int, cell: _Cell, exact: bool) -> None:
         """Record a cell by a point of it (its rows are not kept: memory)."""
@@ -598,6 +625,56 @@ def certify(tables: ActiveSetTables, options: CertifyOptions = CertifyOptions())
     return _certificate(
         tables, covered, cells, margin, counters, options, time.perf_counter() - start
     )
+
+
+class SizeEstimate(NamedTuple):
+    """What a certification would take, from :func:`estimate`: ``nodes`` the search nodes
+    (Knuth's estimator averaged over ``probes`` random walks, unbiased but heavy-tailed; so
+    ``stderr``, its standard error, and ``deepest``, the most steps a walk reached), and the
+    rate the walks ran at (``nodes_per_second``, LDPs included), hence ``seconds``."""
+
+    probes: int
+    nodes: float
+    stderr: float
+    deepest: int
+    nodes_per_second: float
+
+    @property
+    def seconds(self) -> float:
+        return self.nodes / self.nodes_per_second
+
+
+def estimate(
+    tables: ActiveSetTables,
+    options: CertifyOptions = CertifyOptions(),
+    probes: int = 200,
+    seed: int = 0,
+) -> SizeEstimate:
+    """The size of :func:`certify`'s search with ``options`` (its node budget aside), from
+    ``probes`` random root-to-leaf walks per piece (D. E. Knuth, "Estimating the efficiency of
+    backtrack programs", Math. Comp. 29, 1975): seconds, where the certification may take
+    hours."""
+    if probes < 2:
+        raise ValueError(f"probes must be at least 2, got {probes}")
+    margin = options.margin if options.margin is not None else default_margin(tables, options.real)
+    rng = np.random.default_rng(seed)
+    nodes, variance, deepest, visited = 0.0, 0.0, 0, 0
+    start = time.perf_counter()
+    for piece in pieces(tables, options.enlarge, options.real):
+        search = _Search(tables, piece, margin, options.real, options.constant_roundoff)
+        geometry = _Geometry(tables.nth, options.min_radius)
+        explorer = _Explorer(search, geometry, None)
+        root = search.root(geometry)
+        if root is None:
+            continue
+        walks = [explorer.probe(root, rng) for _ in range(probes)]
+        implied = np.array([w[0] for w in walks])
+        nodes += float(implied.mean())
+        variance += float(implied.var(ddof=1)) / probes
+        visited += sum(w[1] for w in walks)
+        deepest = max(deepest, max(w[2] for w in walks))
+    rate = visited / max(time.perf_counter() - start, 1e-9)
+    return SizeEstimate(probes, nodes, float(np.sqrt(variance)), deepest, rate)
 
 
 def _certificate(
