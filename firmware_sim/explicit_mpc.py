@@ -22,6 +22,7 @@ from tiltgen.design.pipeline import Design
 from tiltgen.explicit.mpqp import MPQP
 from tiltgen.explicit.partition import Partition
 from tiltgen.firmware.build import CController
+from tiltgen.firmware.certify import Certificate
 from tiltgen.firmware.codegen import EmitOptions, emit_c
 
 
@@ -59,11 +60,15 @@ def build_firmware(
     real: str = "double",
     search: str = "activeset,sequential",
     mpqp: MPQP | None = None,
+    certificate: Certificate | None = None,
 ) -> CController:
     """Emit the C for ``partition``, the explicit solution of ``mpqp`` (default
     ``design.mpqp()``, whose firmware spec carries the input-error bounds, the terminal gain and
     the configuration; pass the one the partition was solved from when it was loaded: it equals
-    the design's to 1e-9, not to the last bit) into ``out_dir`` and compile it."""
+    the design's to 1e-9, not to the last bit) into ``out_dir``, with the active-set search's
+    ``certificate`` (its maximum is then the loop bound) if given, and compile it."""
     problem = design.mpqp() if mpqp is None else mpqp
-    emit_c(partition, problem, out_dir, EmitOptions(real=real, search=search))
+    emit_c(
+        partition, problem, out_dir, EmitOptions(real=real, search=search), certificate=certificate
+    )
     return CController.build(out_dir)

@@ -252,3 +252,26 @@ def test_certify_estimate_writes_nothing(tmp_path) -> None:
     assert result.exit_code == 0, result.output
     assert result.output.startswith("certify: about ") and result.output.count("\n") == 1
     assert not (synth / CERTIFICATE_FILE).exists()
+
+
+def test_the_simulators_firmware_takes_the_certificate_too(tmp_path) -> None:
+    """The firmware sim, demo and pil fly is emitted with DIR's certificate as emit-c's is:
+    its loop bound is the certified maximum, not the generic MAX_STEPS."""
+    from firmware_sim.explicit_mpc import build_firmware
+
+    partition, mpqp = load_partition(SMALL), load_mpqp(SMALL / "mpqp.npz")
+    path = tmp_path / CERTIFICATE_FILE
+    save_certificate(certify(active_set_tables(mpqp, partition)), path, *_hashes(mpqp, partition))
+    cert = load_certificate(path, *_hashes(mpqp, partition))
+    build_firmware(None, partition, tmp_path / "fw", mpqp=mpqp, certificate=cert)
+    tables = (tmp_path / "fw" / "empc_tables.h").read_text()
+    assert f"#define EMPC_MAX_STEPS {cert.max_steps} " in tables
+    build_firmware(None, partition, tmp_path / "plain", mpqp=mpqp)
+    assert (
+        f"#define EMPC_MAX_STEPS {cert.max_steps} "
+        not in (tmp_path / "plain" / "empc_tables.h").read_text()
+    )
+
+
+def _hashes(mpqp, partition) -> tuple[str, str]:
+    return mpqp.content_hash(), partition.content_hash()

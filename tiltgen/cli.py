@@ -197,12 +197,16 @@ def _fly_all(
             click.echo(f"refused: {reason}")
     firmware = None
     if any(c in EXPLICIT for c in names):
+        certificate = None
         if partition_dir is not None:
             partition, mpqp = _load_synth(partition_dir, design=d)
+            certificate = _certificate(partition_dir, partition, mpqp)
         else:
             mpqp = d.mpqp()
             partition = _synthesise(mpqp)
-        firmware = build_firmware(d, partition, work_dir / "firmware", mpqp=mpqp)
+        firmware = build_firmware(
+            d, partition, work_dir / "firmware", mpqp=mpqp, certificate=certificate
+        )
         click.echo(f"emit-c + cffi build: {work_dir / 'firmware'}")
     seconds = config.simulation.duration if duration is None else duration
     click.echo(
@@ -235,6 +239,18 @@ def _load_synth(directory: Path, design: Any = None) -> tuple[Any, MPQP]:
                 raise MPQPError(f"{directory}: its mp-QP is not this design's ({name} differs)")
     require_sound(partition, mpqp)
     return partition, mpqp
+
+
+def _certificate(directory: Path, partition: Any, mpqp: MPQP) -> Any:
+    """DIR's certificate of the active-set search (tiltgen certify), or None if it has none; a
+    stale one (another mp-QP's or partition's) is refused: the firmware emitted from DIR is
+    then the same whichever command emits it."""
+    from tiltgen.firmware.certify import CERTIFICATE_FILE, load_certificate
+
+    path = directory / CERTIFICATE_FILE
+    if not path.exists():
+        return None
+    return load_certificate(path, mpqp.content_hash(), partition.content_hash())
 
 
 def _synthesise(problem: MPQP, control: Any = None, cluster: Any = None) -> Any:
@@ -592,16 +608,13 @@ def emit_c_cmd(
     in <prefix>_sequential.c and <prefix>_sequential_data.c. With DIR/certificate.npz (tiltgen
     certify) the active-set search's certified maximum is the header's and its loop bound (a
     stale certificate is refused)."""
-    from tiltgen.firmware.certify import CERTIFICATE_FILE, load_certificate
+    from tiltgen.firmware.certify import CERTIFICATE_FILE
     from tiltgen.firmware.codegen import EmitOptions, emit_c
 
     check_writable(out, directory=True)
     partition, mpqp = _load_synth(directory)
     options = EmitOptions(real=real, search=search, prefix=prefix, tree_budget=tree_budget)
-    certificate = None
-    if (directory / CERTIFICATE_FILE).exists() and "activeset" in search:
-        path = directory / CERTIFICATE_FILE
-        certificate = load_certificate(path, mpqp.content_hash(), partition.content_hash())
+    certificate = _certificate(directory, partition, mpqp) if "activeset" in search else None
     report = emit_c(partition, mpqp, out, options, certificate=certificate)
     for path in report.files:
         click.echo(str(path))
@@ -691,7 +704,8 @@ def pil(
     if reason is not None:
         raise InputError(reason)
     partition, mpqp = _load_synth(directory, design=d)
-    report = emit_c(partition, mpqp, out / "c", EmitOptions())
+    certificate = _certificate(directory, partition, mpqp)
+    report = emit_c(partition, mpqp, out / "c", EmitOptions(), certificate=certificate)
     worst = most_steps(report.active_set, partition.interior_points)
     try:
         runs = fly_boards(d, out / "c", [BOARDS[b] for b in names], out, case, duration, worst)
