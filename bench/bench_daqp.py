@@ -53,6 +53,11 @@ GC_FLAGS = ("-ffunction-sections", "-fdata-sections")
 # leaner embedded build; the workspace layout is the same either way).
 DAQP_GEN_DEFINES = ("-DDAQP_NO_SOFT_WEIGHTS",)
 SPEEDUP_MIN = 1.5
+NEAR_STATES = 10_000
+ROUNDS = 3
+GENERATED = "DAQP generated (static workspace)"
+LIBRARY = "DAQP library (setup once)"
+BOX_O2, NEAR_O2, BOX_NATIVE = "box, -O2", "near origin, -O2", "box, -O3 -march=native"
 
 
 @dataclass(frozen=True)
@@ -257,10 +262,12 @@ def library_calls(image: Path) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Emit, render, compile and time; print the table and the ratios of the issue."""
+    """Emit, render, compile, then time every build in interleaved rounds; print the tables and
+    the ratios of the issue."""
     parser = argparse.ArgumentParser(prog="bench_daqp", description=__doc__.splitlines()[0])
     parser.add_argument("--partition", default=os.environ.get("TILTGEN_BENCH_PARTITION"))
     parser.add_argument("-n", type=int, default=100_000, help="box states to time")
+    parser.add_argument("--rounds", type=int, default=ROUNDS, help="interleaved timing rounds")
     parser.add_argument(
         "--daqp-cache",
         default=os.environ.get("TILTGEN_DAQP_CACHE")
@@ -289,29 +296,19 @@ def main(argv: list[str] | None = None) -> None:
         report = emit_c(partition, mpqp, c_dir, EmitOptions(real="double", search="activeset"))
         info = read_header(c_dir)
         nu = info.nu
-        states = work / "states.f64"
-        X.astype(np.float64).tofile(states)
-        ours_src = [HARNESS, *(c_dir / s for s in info.sources)]
-        exe = compile_executable(
-            ours_src, c_dir, work / "ours", cflags=("-std=c99", "-O2", "-DBENCH_EMPC")
-        )
-        count = compile_executable(
-            ours_src,
-            c_dir,
-            work / "ours_count",
-            cflags=("-std=c99", "-O2", "-DBENCH_EMPC", "-DEMPC_COUNT_STEPS"),
-        )
-        rows: dict[str, dict[str, object]] = {}
-        rows["ours"] = run(exe, states, "empc", 3, work / "ours.bin", nu)
-        rows["ours"]["data"]["iterations"] = run(count, states, "empc", 0, work / "count.bin", nu)[
-            "data"
-        ]["iterations"]
+        box, near = work / "box.f64", work / "near.f64"
+        X.astype(np.float64).tofile(box)
+        near_origin(partition, NEAR_STATES).tofile(near)
+        builds = {
+            "ours": Build(
+                [HARNESS, *(c_dir / s for s in info.sources)], c_dir, ("-DBENCH_EMPC",), "empc"
+            )
+        }
         flash: dict[str, object] = {
             "ours": arm_image(
                 [c_dir / s for s in info.sources], [c_dir], "empc_evaluate", work, "ours"
             )
         }
-
         csrc = daqp_source(Path(args.daqp_cache))
         if isinstance(csrc, str):
             print(f"DAQP rows skipped: {csrc}")
@@ -322,19 +319,15 @@ def main(argv: list[str] | None = None) -> None:
                 f"{int(two.zero.sum())} on x alone), no simple bounds; DAQP {DAQP_VERSION} "
                 f"sdist, static build with {' '.join(DAQP_GEN_DEFINES)}"
             )
-            gen = work / "daqp_gen"
+            gen, dsrc = work / "daqp_gen", daqp_sources(csrc)
             gen.mkdir()
             render("daqp_workspace", ldp_context(mpqp, two, nu), gen)
             inc = (f"-I{csrc / 'include'}",)
-            dsrc = daqp_sources(csrc)
-            exe = compile_executable(
+            builds[GENERATED] = Build(
                 [HARNESS, gen / "daqp_workspace.c", *dsrc],
                 gen,
-                gen / "bench",
-                cflags=("-std=c99", "-O2", "-DBENCH_DAQP", *DAQP_GEN_DEFINES, *inc),
-            )
-            rows["DAQP generated (static workspace)"] = run(
-                exe, states, "daqp", 3, gen / "out.bin", nu
+                ("-DBENCH_DAQP", *DAQP_GEN_DEFINES, *inc),
+                "daqp",
             )
             flash["daqp"] = arm_image(
                 [gen / "daqp_workspace.c", *dsrc],
@@ -348,30 +341,113 @@ def main(argv: list[str] | None = None) -> None:
                 lib = work / "daqp_lib"
                 lib.mkdir()
                 render("daqp_library", library_context(mpqp, two, nu), lib)
-                exe = compile_executable(
+                builds[LIBRARY] = Build(
                     [HARNESS, lib / "daqp_library.c", *dsrc],
                     lib,
-                    lib / "bench",
-                    cflags=("-std=c99", "-O2", "-DBENCH_DAQPLIB", *inc),
+                    ("-DBENCH_DAQPLIB", *inc),
+                    "daqplib",
                 )
-                rows["DAQP library (setup once)"] = run(
-                    exe, states, "daqplib", 3, lib / "out.bin", nu
-                )
-    report_rows(rows, X, mpqp, load, os.getloadavg())
+        jobs = timing_jobs(builds, box, near, work)
+        best = time_rounds(jobs, args.rounds, nu)
+        steps = compile_executable(
+            builds["ours"].sources,
+            c_dir,
+            work / "ours_count",
+            cflags=("-std=c99", "-O2", "-DBENCH_EMPC", "-DEMPC_COUNT_STEPS"),
+        )
+        counted = run(steps, box, "empc", 0, work / "count.bin", nu)["data"]["iterations"]
+    rows = {label: best[(label, BOX_O2)] for label in builds}
+    rows["ours"]["data"]["iterations"] = counted
+    report_rows(rows, X, mpqp, load, os.getloadavg(), args.rounds)
+    report_conditions(best, [label for label in builds if label != LIBRARY])
     report_flash(flash, report.table_bytes)
     verdicts(rows, flash, report.table_bytes)
 
 
+@dataclass(frozen=True)
+class Build:
+    """A harness build: its sources, include directory, defines and the harness's mode."""
+
+    sources: list[Path]
+    include: Path
+    defines: tuple[str, ...]
+    mode: str
+
+
+def timing_jobs(
+    builds: dict[str, Build], box: Path, near: Path, work: Path
+) -> list[tuple[tuple[str, str], Path, Path, str]]:
+    """(key, executable, states, mode) for every build on the box at -O2 and, for all but the
+    library, the issue's other conditions: near the origin at -O2, the box at -O3
+    -march=native."""
+    jobs = []
+    for label, b in builds.items():
+        tag = label.split()[0].lower() + str(len(jobs))
+        o2 = compile_executable(
+            b.sources, b.include, work / f"{tag}_o2", cflags=("-std=c99", "-O2", *b.defines)
+        )
+        jobs.append(((label, BOX_O2), o2, box, b.mode))
+        if label == LIBRARY:
+            continue
+        native = compile_executable(
+            b.sources,
+            b.include,
+            work / f"{tag}_native",
+            cflags=("-std=c99", "-O3", "-march=native", *b.defines),
+        )
+        jobs.append(((label, NEAR_O2), o2, near, b.mode))
+        jobs.append(((label, BOX_NATIVE), native, box, b.mode))
+    return jobs
+
+
+def time_rounds(
+    jobs: list[tuple[tuple[str, str], Path, Path, str]], rounds: int, nu: int
+) -> dict[tuple[str, str], dict[str, object]]:
+    """Every job once per round, the rounds interleaved so that a busy spell of this shared
+    machine falls on all solvers alike; each statistic is the least over the rounds, the
+    answers those of the first round."""
+    best: dict[tuple[str, str], dict[str, object]] = {}
+    for _ in range(max(1, rounds)):
+        for key, exe, states, mode in jobs:
+            r = run(exe, states, mode, 3, exe.with_suffix(".bin"), nu)
+            if key not in best:
+                best[key] = r
+                continue
+            for stat in ("median", "p99", "max"):
+                best[key][stat] = min(best[key][stat], r[stat])
+    return best
+
+
+def near_origin(partition, n: int) -> np.ndarray:
+    """``n`` states uniform within 1 % of the box's half-widths around x = 0 (the reference,
+    where a closed loop spends its time), clipped to the box."""
+    half = 0.5 * (partition.theta_ub - partition.theta_lb)
+    rng = np.random.default_rng(1)
+    X = rng.uniform(-0.01 * half, 0.01 * half, (n, half.size))
+    return np.clip(X, partition.theta_lb, partition.theta_ub).astype(np.float64)
+
+
+def report_conditions(best: dict[tuple[str, str], dict[str, object]], labels: list[str]) -> None:
+    """The second table: median / p99 / max ns per solver and condition."""
+    conditions = (NEAR_O2, BOX_NATIVE)
+    print(f"\n{'solver':<36}" + "".join(f"{n:>28}" for n in conditions))
+    for label in labels:
+        cells = (best[(label, n)] for n in conditions)
+        text = (f"{r['median']:.0f} / {r['p99']:.0f} / {r['max']:.0f}" for r in cells)
+        print(f"{label:<36}" + "".join(f"{t:>28}" for t in text))
+    print(f"(median / p99 / max ns; {NEAR_STATES} states near the origin)")
+
+
 def report_rows(
-    rows: dict[str, dict[str, object]], X: np.ndarray, mpqp: MPQP, load, load_after
+    rows: dict[str, dict[str, object]], X: np.ndarray, mpqp: MPQP, load, load_after, rounds: int
 ) -> None:
     """The timing and iteration table, and the agreement of each DAQP path with ours (at the
     state of the largest difference, both against the reference solver)."""
     n = X.shape[0]
     print(
         f"\n{n} uniform box states, ns per solve (fastest of 3 per state, of up to 103 for the "
-        f"slowest 1 %, timer overhead removed), -O2; load average {load[0]:.2f} before, "
-        f"{load_after[0]:.2f} after:"
+        f"slowest 1 %, timer overhead removed; each figure the least of {rounds} interleaved "
+        f"rounds), -O2; load average {load[0]:.2f} before, {load_after[0]:.2f} after:"
     )
     print(f"{'solver':<36}{'median':>9}{'p99':>10}{'max':>10}{'iter med':>10}{'p99':>6}{'max':>6}")
     for label, r in rows.items():
@@ -451,7 +527,7 @@ def _flash(sizes: object) -> int | None:
 
 def verdicts(rows: dict[str, dict[str, object]], flash: dict[str, object], table: int) -> None:
     """The ratios of issue 16."""
-    gen = rows.get("DAQP generated (static workspace)")
+    gen = rows.get(GENERATED)
     if gen is None:
         return
     ours = rows["ours"]

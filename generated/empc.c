@@ -191,7 +191,7 @@ static void backward(int m, const struct factor *f, real_t b[EMPC_NZ])
 
 /* Row i's violation, its distance from z in the H metric (unit rows): g_i - w_i for a normal,
  * -g_n - w_i for the negation of normal n = i - N_NORMALS, with g = G z - s and s = S x. */
-static real_t violation(int i, const real_t z[EMPC_NZ], const real_t s[EMPC_N_NORMALS])
+static real_t violation(int i, const real_t z[EMPC_NZ], const real_t s[EMPC_N_LANES])
 {
     const int n = (i < EMPC_N_NORMALS) ? i : (i - EMPC_N_NORMALS);
     real_t g = -s[n];
@@ -204,14 +204,14 @@ static real_t violation(int i, const real_t z[EMPC_NZ], const real_t s[EMPC_N_NO
 /* v = every row's violation. g column by column (the tables hold G transposed): the inner loop
  * carries no dependency, so it pipelines (and vectorises on a host); a pair of rows shares its
  * g. */
-static void violations(const real_t z[EMPC_NZ], const real_t s[EMPC_N_NORMALS], real_t v[EMPC_NC])
+static void violations(const real_t z[EMPC_NZ], const real_t s[EMPC_N_LANES], real_t v[EMPC_NC])
 {
-    real_t g[EMPC_N_NORMALS];
-    for (int i = 0; i < EMPC_N_NORMALS; ++i) {
+    real_t g[EMPC_N_LANES];
+    for (int i = 0; i < EMPC_N_LANES; ++i) {
         g[i] = -s[i];
     }
     for (int k = 0; k < EMPC_NZ; ++k) {
-        for (int i = 0; i < EMPC_N_NORMALS; ++i) {
+        for (int i = 0; i < EMPC_N_LANES; ++i) {
             g[i] += empc_tables.as_Gt[k][i] * z[k];
         }
     }
@@ -225,7 +225,7 @@ static void violations(const real_t z[EMPC_NZ], const real_t s[EMPC_N_NORMALS], 
 
 /* The multipliers of the set act at this parameter (its KKT system, f its factor) and
  * z = z_u - Hi_G' lam. */
-static void kkt_point(const uint8_t act[EMPC_NZ], int m, const struct factor *f, const real_t zu[EMPC_NZ], const real_t s[EMPC_N_NORMALS], real_t lam[EMPC_NZ], real_t z[EMPC_NZ])
+static void kkt_point(const uint8_t act[EMPC_NZ], int m, const struct factor *f, const real_t zu[EMPC_NZ], const real_t s[EMPC_N_LANES], real_t lam[EMPC_NZ], real_t z[EMPC_NZ])
 {
     for (int q = 0; q < m; ++q) {
         lam[q] = violation(act[q], zu, s);
@@ -273,7 +273,7 @@ static uint32_t region_of_mask(const uint32_t mask[EMPC_N_WORDS])
  * units, up to eps (AS_EPS in the box) and the round-off that grows with the multipliers
  * (AS_LAM_RTOL, AS_DUAL_RTOL). Round-off on an ill-conditioned active set is caught here; the
  * tests are written so that a NaN fails them. */
-static bool certified(const uint8_t act[EMPC_NZ], int m, const real_t lam[EMPC_NZ], const real_t z[EMPC_NZ], const real_t s[EMPC_N_NORMALS], real_t eps)
+static bool certified(const uint8_t act[EMPC_NZ], int m, const real_t lam[EMPC_NZ], const real_t z[EMPC_NZ], const real_t s[EMPC_N_LANES], real_t eps)
 {
     real_t size = 0.0;
     bool ok = true;
@@ -298,7 +298,7 @@ static bool certified(const uint8_t act[EMPC_NZ], int m, const real_t lam[EMPC_N
  */
 static empc_status dual_active_set(const real_t xc[EMPC_NX], real_t eps, real_t z[EMPC_NZ], uint32_t *found)
 {
-    real_t s[EMPC_N_NORMALS];
+    real_t s[EMPC_N_LANES];
     real_t v[EMPC_NC];
     real_t zu[EMPC_NZ];
     real_t lam[EMPC_NZ];
@@ -312,12 +312,12 @@ static empc_status dual_active_set(const real_t xc[EMPC_NX], real_t eps, real_t 
     bool searching = true;
     /* s = S x over the columns of S that are not zero, and z_u = Ku x, column by column (see
      * violations). */
-    for (int i = 0; i < EMPC_N_NORMALS; ++i) {
+    for (int i = 0; i < EMPC_N_LANES; ++i) {
         s[i] = 0.0;
     }
     for (int j = 0; j < EMPC_N_S_COLS; ++j) {
         const real_t xj = xc[empc_tables.as_S_cols[j]];
-        for (int i = 0; i < EMPC_N_NORMALS; ++i) {
+        for (int i = 0; i < EMPC_N_LANES; ++i) {
             s[i] += empc_tables.as_St[j][i] * xj;
         }
     }

@@ -30,6 +30,7 @@ typedef empc_real real_t;
 #define EMPC_NZ 5 /* decision variables of the mp-QP */
 #define EMPC_NC 29 /* its constraints on z (distinct rows) */
 #define EMPC_N_NORMALS 27 /* rows N_NORMALS + j negate rows j (j < NC - N_NORMALS) */
+#define EMPC_N_LANES 28 /* N_NORMALS padded with zero rows to a multiple of 4 (vectorised loops) */
 #define EMPC_N_S_COLS 18 /* columns of S that are not zero */
 #define EMPC_N_WORDS 1 /* 32-bit words per active-set mask */
 #define EMPC_MAX_STEPS 136 /* a bound on the steps: 4 (NC + NZ) */
@@ -79,8 +80,8 @@ struct empc_tables {
     const empc_real *u_ub; /* [NU] */
     const empc_real (*fallback_gain)[EMPC_NU]; /* [NX]: u = K_f x outside, K_f transposed */
     const empc_real (*as_Kut)[EMPC_NZ]; /* [NX]: z_u = Kut' x = -H^-1 F x */
-    const empc_real (*as_Gt)[EMPC_N_NORMALS]; /* [NZ]: G of the normals, transposed */
-    const empc_real (*as_St)[EMPC_N_NORMALS]; /* [N_S_COLS]: S's columns S_cols, transposed */
+    const empc_real (*as_Gt)[EMPC_N_LANES]; /* [NZ]: G of the normals, transposed, zero-padded */
+    const empc_real (*as_St)[EMPC_N_LANES]; /* [N_S_COLS]: S's columns S_cols, transposed, zero-padded */
     const uint8_t *as_S_cols; /* [N_S_COLS] */
     const empc_real *as_w; /* [NC] */
     const empc_real *as_eps_growth; /* [NX]: AS_EPS grows by this per unit of |x_j| beyond the box */

@@ -90,6 +90,11 @@ _INDEX_COUNTS = {
 }
 _IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 _PER_LINE = 16  # integers per line in the tables
+# The loops over the normals (S x, G z) run over a multiple of this many rows, the tables padded
+# with zero rows: an AVX vector of doubles. GCC's -O2 vectorises a loop only if no remainder is
+# left (its "very cheap" cost model); this halves the host's time at -O2 and costs a Cortex-M,
+# which has no vector unit for double, at most three multiply-adds per column.
+VECTOR_LANES = 4
 
 
 class CodegenError(InputError):
@@ -548,6 +553,11 @@ def _sequential_context(tables: CompactPartition, out: _Tables, laws: bool) -> d
     }
 
 
+def _padded(rows: np.ndarray, lanes: int) -> np.ndarray:
+    """``rows`` with zero columns appended up to ``lanes`` columns."""
+    return np.hstack([rows, np.zeros((rows.shape[0], lanes - rows.shape[1]))])
+
+
 def _active_set_context(
     qp: ActiveSetTables, out: _Tables, certificate: Certificate | None
 ) -> dict[str, object]:
@@ -556,10 +566,11 @@ def _active_set_context(
     as_eps = distance_eps(qp, out.real)
     s_cols = _columns(qp.S)
     param_cols = _columns(qp.param_S)
+    lanes = -(-qp.n_normals // VECTOR_LANES) * VECTOR_LANES
     matrices = [  # (name, the C macro of the row length, rows)
         ("Kut", "NZ", out.reals(qp.Ku.T)),
-        ("Gt", "N_NORMALS", out.reals(qp.G.T)),
-        ("St", "N_NORMALS", out.reals(qp.S[:, s_cols].T)),
+        ("Gt", "N_LANES", out.reals(_padded(qp.G.T, lanes))),
+        ("St", "N_LANES", out.reals(_padded(qp.S[:, s_cols].T, lanes))),
         ("M", "NC", out.reals(qp.M)),
         ("Hi_G", "NZ", out.reals(qp.HiGt.T)),
     ]
@@ -568,6 +579,7 @@ def _active_set_context(
         "nz": qp.nz,
         "nc": qp.nc,
         "n_normals": qp.n_normals,
+        "n_lanes": lanes,
         "n_s_cols": s_cols.size,
         "n_param_rows": qp.param_w.size,
         "n_param_cols": param_cols.size,
