@@ -438,7 +438,7 @@ class _Explorer:
         """Whether the firmware stops before this node (MAX_STEPS: UNCERTIFIED, a leaf)."""
         if len(node.trace) <= self.s.t.max_steps:
             return False
-        self._leaf(node.trace, -3, node.cell, node.exact)
+        self._leaf(node.trace, FirmwareStatus.UNCERTIFIED, node.cell, node.exact)
         return True
 
     def probe(self, root: _Node, rng: np.random.Generator) -> tuple[float, int, int]:
@@ -469,7 +469,7 @@ class _Explorer:
             if cell is None:
                 continue
             if p < 0:
-                self._leaf(node.trace, 0, cell, node.exact)
+                self._leaf(node.trace, FirmwareStatus.OK, cell, node.exact)
             else:
                 children.append(node._replace(adding=p, cell=cell))
         return children
@@ -500,7 +500,7 @@ class _Explorer:
         p = node.adding
         if drops.size == 0:
             if step.dependent:  # no dual direction: the QP is infeasible (OUTSIDE)
-                self._leaf((*node.trace, p + 1), -1, node.cell, step.exact)
+                self._leaf((*node.trace, p + 1), FirmwareStatus.OUTSIDE, node.cell, step.exact)
                 return []
             return self._join(node, node.cell, step.exact)
         d = step.divisors[drops]
