@@ -46,6 +46,12 @@ class _Recording:
             def chunk_size(self, queued: int) -> int:
                 return rec.size
 
+            def room(self) -> bool:
+                return True
+
+            def wait(self, head) -> bool:
+                return True
+
             def submit(self, actives, hints):
                 rec.largest = max(rec.largest, len(actives))
                 in_flight.append(len(actives))
@@ -74,15 +80,51 @@ def test_frontier_in_bounded_chunks_gives_the_same_partition(serial, size, depth
     assert 1 < rec.most_in_flight <= size * depth or size * depth == 1
 
 
-def test_dask_local_cluster_gives_the_serial_partition(serial):
-    """Two worker processes on a LocalCluster: the same regions in the same order."""
+@pytest.mark.parametrize("owner_evaluates", [False, True])
+def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, monkeypatch):
+    """Two evaluators on a LocalCluster (two workers, or the owner and one worker), chunks
+    given to whichever is free, the adjacency's pairs split between them: the same regions in
+    the same order."""
+    from tiltgen.explicit.solver import adjacency
     from tiltgen.explicit.solver.distributed import DaskCluster
 
-    with DaskCluster(jobs=2) as cluster:
-        assert cluster.threads == 2
+    monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
+    with DaskCluster(jobs=2, owner_evaluates=owner_evaluates) as cluster:
+        assert cluster.threads == (1 if owner_evaluates else 2)
         part = solve(_problem(), progress=False, cluster=cluster)
     assert part.content_hash() == serial.content_hash()
     assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]
+
+
+class _InPieces:
+    """A cluster evaluating in this process whose adjacency pairs come in ``pieces`` parts."""
+
+    def __init__(self, pieces: int) -> None:
+        self.pieces, self.calls = pieces, []
+
+    def evaluator(self, ldp: LDPForm, tol: Tolerances):
+        rec = self
+
+        class Evaluator(SerialEvaluator):
+            pieces = rec.pieces
+
+            def map(self, fn, common, items):
+                rec.calls.append(len(items))
+                return super().map(fn, common, items)
+
+        return Evaluator(ldp, tol)
+
+
+def test_adjacency_in_pieces_gives_the_same_partition(serial, monkeypatch):
+    """The adjacency's candidate pairs dealt out in three parts: the same adjacency."""
+    from tiltgen.explicit.solver import adjacency
+
+    monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
+    rec = _InPieces(3)
+    part = solve(_problem(), progress=False, cluster=rec)
+    assert rec.calls == [3]
+    assert part.content_hash() == serial.content_hash()
+    np.testing.assert_array_equal(part.adjacency, serial.adjacency)
 
 
 def test_stop_and_resume_gives_the_uninterrupted_partition(serial, tmp_path):

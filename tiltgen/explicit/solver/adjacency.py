@@ -20,8 +20,8 @@ unit rows, as in the solver.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import NamedTuple
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -29,13 +29,24 @@ from tiltgen.explicit.checked_daqp import ClosestPoint, FallbackLP
 from tiltgen.explicit.polytope import concatenated_ranges, reverse_row_pairs
 from tiltgen.explicit.tolerances import AdjacencyTolerances, Tolerances
 
-__all__ = ["facet_adjacency"]
+__all__ = ["PairMap", "facet_adjacency"]
 
 _DEFAULT = Tolerances()
 # Speed tuning, not tolerances:
 _ENTRIES = 1 << 18  # (pair, row) entries per vectorised containment test
 _GROUPED = 1 << 21  # beyond this many (pair, row) entries containment is tested by region
 _LAW_PAIRS = 1 << 14  # candidate pairs per vectorised law comparison
+_SPLIT_PAIRS = 256  # candidate pairs below which they are tested in this process
+
+
+class PairMap(Protocol):
+    """Where the candidate pairs are tested: ``pieces`` parts of them, each
+    ``fn(*common, *item)`` for ``item`` in ``items``, the results in order (on workers, with
+    ``common`` sent to each once)."""
+
+    pieces: int
+
+    def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list: ...
 
 
 def facet_adjacency(
@@ -49,6 +60,7 @@ def facet_adjacency(
     hints: np.ndarray | None = None,
     laws: tuple[np.ndarray, np.ndarray] | None = None,
     tol: Tolerances = _DEFAULT,
+    pair_map: PairMap | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact adjacency of the regions ``A[r] theta <= b[r]`` (rows of region ``i`` in
     ``row_offsets[i]:row_offsets[i+1]``, minimal H-representations): ``(adjacency, offsets)``
@@ -59,6 +71,8 @@ def facet_adjacency(
     tried first (both rows' of a pair and their midpoint). ``laws = (K, c)`` of a continuous
     solution (an mp-QP's) rule out pairs whose laws differ on the common hyperplane (on a shared
     piece they are equal, and so on its whole hyperplane). ``tol`` is the solver's tolerances.
+    ``pair_map`` tests the pairs in parts (on workers); each pair's verdict is its own, so the
+    adjacency is the same.
     """
     row_offsets = np.asarray(row_offsets, dtype=np.int64)
     theta_lb, theta_ub = np.asarray(theta_lb, float), np.asarray(theta_ub, float)
@@ -78,7 +92,17 @@ def facet_adjacency(
         if hints is not None:
             with np.errstate(invalid="ignore"):
                 ht = ((np.asarray(hints, float) - center) / np.where(free, half, 1.0))[:, free]
-        adjacent = _shared_facets(facets, u, v, ht, tol)
+        grouped = _grouped(facets, np.concatenate((u, u, u)), np.concatenate((v, v, v)))
+        pieces = 1 if pair_map is None else min(pair_map.pieces, u.size // _SPLIT_PAIRS)
+        if pieces <= 1:
+            adjacent = _shared_facets(facets, ht, tol, u, v, grouped)
+        else:
+            # Pairs dealt out in turn: neighbouring pairs (of neighbouring regions) cost alike.
+            items = [(u[k::pieces], v[k::pieces], grouped) for k in range(pieces)]
+            parts = pair_map.map(_shared_facets, (facets, ht, tol), items)
+            adjacent = np.zeros(u.size, dtype=bool)
+            for k, part in enumerate(parts):
+                adjacent[k::pieces] = part
     neighbours: list[set[int]] = [set() for _ in range(nr)]
     for i, j in zip(region[u[adjacent]].tolist(), region[v[adjacent]].tolist(), strict=True):
         neighbours[i].add(j)
@@ -251,17 +275,25 @@ def _overlap_on_line(
 
 
 def _shared_facets(
-    facets: _FacetRows, u: np.ndarray, v: np.ndarray, ht: np.ndarray | None, tol: Tolerances
+    facets: _FacetRows,
+    ht: np.ndarray | None,
+    tol: Tolerances,
+    u: np.ndarray,
+    v: np.ndarray,
+    grouped: bool,
 ) -> np.ndarray:
     """Per pair, for three or more free parameters: whether the facets share a ball of radius
     ``lowdim``, shown at the hint points ``ht`` (rows x nf, NaN where unknown) of both rows and
-    their midpoint where that suffices, else by an LDP on the hyperplane."""
+    their midpoint where that suffices, else by an LDP on the hyperplane. ``grouped``: the
+    points' rows gathered region by region (:func:`_grouped` of all the pairs, so that the
+    arithmetic does not depend on how they are split)."""
     adjacent = np.zeros(u.size, dtype=bool)
     if ht is not None and u.size:
         # Both rows' points and their midpoint, in one pass (NaN points certify nothing).
         points = np.concatenate((ht[u], ht[v], 0.5 * (ht[u] + ht[v])))
         uuu, vvv = np.concatenate((u, u, u)), np.concatenate((v, v, v))
-        adjacent = _ball_at(facets, points, uuu, vvv, tol.lowdim).reshape(3, u.size).any(axis=0)
+        ball = _ball_at(facets, points, uuu, vvv, tol.lowdim, grouped)
+        adjacent = ball.reshape(3, u.size).any(axis=0)
     todo = (~adjacent).nonzero()[0]
     if todo.size:
         targets = None if ht is None else ht[u[todo]]
@@ -269,18 +301,29 @@ def _shared_facets(
     return adjacent
 
 
+def _grouped(facets: _FacetRows, u: np.ndarray, v: np.ndarray) -> bool:
+    """Whether :func:`_ball_at` for the pairs ``(u, v)`` takes their rows region by region
+    (too many to gather pair by pair)."""
+    sizes, region = facets.sizes, facets.region
+    return int(sizes[region[u]].sum() + sizes[region[v]].sum()) > _GROUPED
+
+
 def _ball_at(
-    facets: _FacetRows, points: np.ndarray, u: np.ndarray, v: np.ndarray, radius: float
+    facets: _FacetRows,
+    points: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    radius: float,
+    grouped: bool,
 ) -> np.ndarray:
     """Per pair: whether ``points`` (projected onto row ``u``'s hyperplane) has slack at least
     ``radius`` in every row of both facets (the rows of ``u``'s region but ``u`` and of ``v``'s
     but ``v``): then the ball of that radius about it within the hyperplane lies in both (a row's
-    part within the hyperplane is at most unit). The rows of all pairs at once, or for many
-    pairs region by region."""
+    part within the hyperplane is at most unit). The rows of all pairs at once, or
+    (``grouped``, for many pairs) region by region."""
     a = facets.At[u]
     x = points - (np.einsum("ij,ij->i", a, points) - facets.bt[u])[:, None] * a
-    sizes, region = facets.sizes, facets.region
-    if int(sizes[region[u]].sum() + sizes[region[v]].sum()) <= _GROUPED:
+    if not grouped:
         return _ball_at_pairs(facets, x, u, v, radius)
     return _ball_at_by_region(facets, x, u, v, radius)
 

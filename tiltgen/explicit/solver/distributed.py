@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import threading
 import uuid
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -22,14 +23,16 @@ from tiltgen.explicit.solver.subproblems import Subproblems
 from tiltgen.explicit.tolerances import Tolerances
 
 if TYPE_CHECKING:
-    from distributed import Client, Future
+    from distributed import Client
 
 __all__ = ["Cluster", "DaskCluster"]
 
-# Chunks in flight per worker: one running, one waiting on the worker, one on its way back.
+# Chunks out per worker thread: running, or done and waiting to be applied in queue order.
 _IN_FLIGHT = 3
 # Per worker thread: the token of the problem it holds and its subproblems (one solve at a time).
 _LOCAL = threading.local()
+# The owner's own slot among the evaluators' (DaskCluster(owner_evaluates=True)).
+_OWNER = "owner"
 
 
 class Cluster(Protocol):
@@ -43,13 +46,18 @@ class DaskCluster:
     LocalCluster of ``jobs`` worker processes with one thread each. A context manager; closing
     it stops a LocalCluster it started."""
 
-    def __init__(self, address: str | None = None, jobs: int = 1) -> None:
+    def __init__(
+        self, address: str | None = None, jobs: int = 1, owner_evaluates: bool = False
+    ) -> None:
         from distributed import Client, LocalCluster
 
         self._local = None
+        self.owner_evaluates = owner_evaluates
         if address is None:
+            # The owner as one of the ``jobs`` evaluators: a worker process fewer.
+            n_workers = max(1, jobs - 1) if owner_evaluates else jobs
             self._local = LocalCluster(
-                n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None
+                n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None
             )
             self.client: Client = Client(self._local)
         else:
@@ -62,7 +70,7 @@ class DaskCluster:
         return max(1, sum(int(w.get("nthreads", 1)) for w in workers))
 
     def evaluator(self, ldp: LDPForm, tol: Tolerances) -> Evaluator:
-        return DaskEvaluator(self.client, ldp, tol, self.threads)
+        return DaskEvaluator(self.client, ldp, tol, self.threads, self.owner_evaluates)
 
     def close(self) -> None:
         self.client.close()
@@ -77,29 +85,148 @@ class DaskCluster:
 
 
 class DaskEvaluator:
-    """:class:`~.evaluation.Evaluator` on a Dask client with ``threads`` worker threads."""
+    """:class:`~.evaluation.Evaluator` on a Dask client with ``threads`` worker threads.
 
-    def __init__(self, client: Client, ldp: LDPForm, tol: Tolerances, threads: int) -> None:
+    Each chunk goes to a worker with a free thread (the owner assigns them, ``workers=``), and
+    only then: a chunk queued behind a long one on a busy worker while another worker is idle
+    would hold up the exploration, and the scheduler places tasks that depend on the scattered
+    problem eagerly. Up to ``depth`` chunks are out, those done waiting to be applied in order.
+    """
+
+    def __init__(
+        self,
+        client: Client,
+        ldp: LDPForm,
+        tol: Tolerances,
+        threads: int,
+        owner_evaluates: bool = False,
+    ) -> None:
         self.client = client
-        self.threads = threads
-        self.depth = _IN_FLIGHT * threads
+        self.local = Subproblems(ldp, tol) if owner_evaluates else None
+        self.threads = threads + (self.local is not None)
+        self.depth = _IN_FLIGHT * self.threads
         self.batch = Subproblems(ldp, tol).batch
         self.problem = client.scatter((uuid.uuid4().hex, ldp, tol), broadcast=True)
+        workers = client.scheduler_info()["workers"]
+        # Free threads per worker; the chunks running, by the worker they were given to.
+        # (None: no worker known yet, the scheduler places the chunks.) Where the owner
+        # evaluates chunks too (_OWNER), it cannot hand out chunks meanwhile: each worker thread
+        # gets a second one to go on with.
+        per_thread = 2 if owner_evaluates else 1
+        self.nthreads: dict[str | None, int] = {
+            w: max(1, int(info.get("nthreads", 1))) for w, info in workers.items()
+        } or {None: threads}
+        self.free = {w: per_thread * n for w, n in self.nthreads.items()}
+        if owner_evaluates:
+            self.free[_OWNER] = 1
+        self.running: dict[Any, str | None] = {}
+
+    def _collect(self) -> None:
+        """Free the threads of the chunks that finished."""
+        for future in [f for f in self.running if f.done()]:
+            self.free[self.running.pop(future)] += 1
+
+    def _run_local(self) -> bool:
+        """Evaluate the owner's chunk if one waits; whether one did."""
+        for handle in self.running:
+            if isinstance(handle, _LocalChunk):
+                assert self.local is not None
+                handle.evaluate(self.local)
+                self._collect()
+                return True
+        return False
+
+    def room(self) -> bool:
+        self._collect()
+        return any(n > 0 for n in self.free.values())
 
     def chunk_size(self, queued: int) -> int:
-        # Enough chunks for every thread, each one to four stacked batches (smaller ones pay the
-        # per-call overheads of numpy and of a task for few candidates).
-        share = -(-queued // (self.depth))
-        return max(1, min(4 * self.batch, max(self.batch, share)))
+        # The queue shared out over the free threads, at most one stacked batch each (what a
+        # serial solve evaluates at once; larger ones hold up the in-order application).
+        free = max(1, sum(self.free.values()))
+        return max(1, min(self.batch, -(-queued // free)))
 
-    def submit(self, actives: list[tuple[int, ...]], hints: list[np.ndarray]) -> Future:
-        return self.client.submit(_evaluate, self.problem, actives, hints, pure=False)
+    def submit(self, actives: list[tuple[int, ...]], hints: list[np.ndarray]) -> Any:
+        worker = max(self.free, key=self.free.__getitem__)  # the first with most free threads
+        self.free[worker] -= 1
+        if worker is _OWNER:
+            local = _LocalChunk(actives, hints)
+            self.running[local] = worker
+            return local
+        future = self.client.submit(
+            _evaluate, self.problem, actives, hints, pure=False,
+            workers=None if worker is None else [worker], allow_other_workers=True,
+        )  # fmt: skip
+        self.running[future] = worker
+        return future
+
+    def wait(self, head: Any) -> bool:
+        if not head.done() and not self._run_local():
+            from distributed import wait
+
+            wait(list(self.running), return_when="FIRST_COMPLETED")
+        self._collect()
+        return head.done()
 
     def result(self, handle: Any) -> ChunkResult:
-        return handle.result()
+        # The owner's chunk first, whether it is this one or one behind it.
+        while not handle.done() and self._run_local():
+            pass
+        out = handle.result()
+        if handle in self.running:
+            self.free[self.running.pop(handle)] += 1
+        return out
+
+    @property
+    def pieces(self) -> int:
+        return self.threads
+
+    def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list:
+        """``fn(*common, *item)`` per item, the items dealt out to the worker threads in turn
+        (the owner's share last, evaluated here meanwhile), ``common`` sent once to each."""
+        mine = len(items) // self.threads if self.local is not None else 0
+        remote, local = items[: len(items) - mine], items[len(items) - mine :]
+        shared = self.client.scatter(common, broadcast=True)
+        threads = [w for w, n in self.nthreads.items() for _ in range(n)] or [None]
+        futures = [
+            self.client.submit(
+                _call, fn, shared, *item, pure=False, allow_other_workers=True,
+                workers=None if (w := threads[k % len(threads)]) is None else [w],
+            )
+            for k, item in enumerate(remote)
+        ]  # fmt: skip
+        try:
+            here = [fn(*common, *item) for item in local]
+            return [*self.client.gather(futures), *here]
+        finally:
+            self.client.cancel([shared])
 
     def close(self) -> None:
         self.client.cancel(self.problem)
+
+
+class _LocalChunk:
+    """A chunk the owner evaluates itself, when it would wait otherwise."""
+
+    def __init__(self, actives: list[tuple[int, ...]], hints: list[np.ndarray]) -> None:
+        self.actives, self.hints = actives, hints
+        self.out: ChunkResult | None = None
+
+    def evaluate(self, sub: Subproblems) -> None:
+        self.out = evaluate_chunk(sub, self.actives, self.hints)
+        self.actives, self.hints = [], []
+
+    def done(self) -> bool:
+        return self.out is not None
+
+    def result(self) -> ChunkResult:
+        assert self.out is not None
+        return self.out
+
+
+def _call(fn: Callable[..., Any], common: tuple, *item: Any) -> Any:
+    """On a worker: ``fn(*common, *item)``."""
+    return fn(*common, *item)
 
 
 def _evaluate(

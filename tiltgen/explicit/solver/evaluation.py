@@ -12,8 +12,8 @@ bounded by the chunk.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import NamedTuple, Protocol
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -93,12 +93,23 @@ def evaluate_chunk(
 
 
 class Evaluator(Protocol):
-    """Evaluates chunks of candidates, up to ``depth`` of them in flight at once."""
+    """Evaluates chunks of candidates, up to ``depth`` of them in flight at once (submitted and
+    not yet collected by :meth:`result`)."""
 
     depth: int
 
     def chunk_size(self, queued: int) -> int:
         """The number of candidates of the next chunk, with ``queued`` waiting."""
+        ...
+
+    def room(self) -> bool:
+        """Whether a chunk submitted now would start at once (a worker is free); the owner
+        submits only then, up to ``depth`` in flight."""
+        ...
+
+    def wait(self, head: object) -> bool:
+        """Wait until the chunk ``head`` is done or a chunk in flight finishes and :meth:`room`
+        opens; whether ``head`` is done."""
         ...
 
     def submit(self, actives: list[tuple[int, ...]], hints: list[np.ndarray]) -> object:
@@ -115,9 +126,11 @@ class Evaluator(Protocol):
 
 
 class SerialEvaluator:
-    """:class:`Evaluator` in this process: one chunk at a time, of the stacked batch size."""
+    """:class:`Evaluator` in this process: one chunk at a time, of the stacked batch size (and
+    an :class:`.adjacency.PairMap` of one piece)."""
 
     depth = 1
+    pieces = 1
 
     def __init__(self, ldp: LDPForm, tol: Tolerances) -> None:
         self.sub = Subproblems(ldp, tol)
@@ -125,12 +138,21 @@ class SerialEvaluator:
     def chunk_size(self, queued: int) -> int:
         return self.sub.batch
 
+    def room(self) -> bool:
+        return True
+
+    def wait(self, head: object) -> bool:
+        return True
+
     def submit(self, actives: list[tuple[int, ...]], hints: list[np.ndarray]) -> object:
         return actives, hints
 
     def result(self, handle: object) -> ChunkResult:
         actives, hints = handle  # type: ignore[misc]
         return evaluate_chunk(self.sub, actives, hints)
+
+    def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list:
+        return [fn(*common, *item) for item in items]
 
     def close(self) -> None:
         pass

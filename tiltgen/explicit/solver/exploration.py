@@ -138,14 +138,19 @@ class Explorer:
         order; what a set queues goes to the tail, so the order of regions is the one of testing
         the sets one by one, whatever the chunk sizes and however many chunks are in flight.
         """
+        ev = self.evaluator
         while self.queue or self.pending:
-            while self.queue and len(self.pending) < self.evaluator.depth:
-                size = self.evaluator.chunk_size(len(self.queue))
+            while self.queue and len(self.pending) < ev.depth and ev.room():
+                size = ev.chunk_size(len(self.queue))
                 chunk = [self.queue.popleft() for _ in range(min(size, len(self.queue)))]
-                handle = self.evaluator.submit([q.active for q in chunk], [q.hint for q in chunk])
+                handle = ev.submit([q.active for q in chunk], [q.hint for q in chunk])
                 self.pending.append((chunk, handle))
             chunk, handle = self.pending[0]
-            result = self.evaluator.result(handle)
+            # While the head chunk runs, a worker that finishes another one gets the next chunk
+            # of the queue at once (its outcomes are applied in queue order all the same).
+            if self.queue and len(self.pending) < ev.depth and not ev.wait(handle):
+                continue
+            result = ev.result(handle)
             t0 = time.perf_counter()
             self._apply(chunk, result)
             self.pending.popleft()
@@ -258,17 +263,19 @@ def solve(
         t_explore = time.perf_counter() - t_start
         cover_counts = cover.run()
         control.end(len(ex.store), 0)
+        control.close()
+        if not len(ex.store):
+            raise MPQPError(
+                "the feasible parameter set has no interior in the box (no full-dimensional region)"
+            )
+        t_total = time.perf_counter() - t_start
+        meta = _meta(ex, mpqp, (t_explore, t_total), cover_counts, reduction)
+        meta["resumed"] = state is not None
+        # The adjacency's pairs on the evaluator's workers too.
+        return _assemble(ex, ldp, mpqp, meta)
     finally:
         control.close()
         evaluator.close()
-    if not len(ex.store):
-        raise MPQPError(
-            "the feasible parameter set has no interior in the box (no full-dimensional region)"
-        )
-    t_total = time.perf_counter() - t_start
-    meta = _meta(ex, mpqp, (t_explore, t_total), cover_counts, reduction)
-    meta["resumed"] = state is not None
-    return _assemble(ex, ldp, mpqp, meta)
 
 
 def _meta(
@@ -470,6 +477,7 @@ def _adjacency(
         hints=hints,
         laws=laws,
         tol=ex.settings.tolerances,
+        pair_map=ex.evaluator if hasattr(ex.evaluator, "map") else None,
     )
 
 
