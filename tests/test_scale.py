@@ -80,7 +80,13 @@ def test_frontier_in_bounded_chunks_gives_the_same_partition(serial, size, depth
     assert 1 < rec.most_in_flight <= size * depth or size * depth == 1
 
 
-@pytest.mark.parametrize("owner_evaluates", [False, True])
+def _ldp() -> LDPForm:
+    from tiltgen.explicit.solver.ldp import to_ldp
+
+    return to_ldp(_problem(), Tolerances().ldp)
+
+
+@pytest.mark.parametrize("owner_evaluates", [False, None])
 def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, monkeypatch):
     """Two evaluators on a LocalCluster (two workers, or the owner and one worker), chunks
     given to whichever is free, the adjacency's pairs split between them: the same regions in
@@ -90,7 +96,11 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
 
     monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
     with DaskCluster(jobs=2, owner_evaluates=owner_evaluates) as cluster:
-        assert cluster.threads == (1 if owner_evaluates else 2)
+        # By default the owner is one of the two evaluators: one worker process.
+        assert cluster.threads == (2 if owner_evaluates is False else 1)
+        evaluator = cluster.evaluator(_ldp(), Tolerances())
+        assert evaluator.pieces == 2
+        evaluator.close()
         part = solve(_problem(), progress=False, cluster=cluster)
     assert part.content_hash() == serial.content_hash()
     assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]

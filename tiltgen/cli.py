@@ -407,7 +407,8 @@ def mpqp_cmd(config_path: Path | None, preset: str, out: Path) -> None:
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
 @click.option(
     "--jobs", type=click.IntRange(min=1), default=1, show_default=True,
-    help="Worker processes on this machine (a Dask LocalCluster); 1: in this process.",
+    help="Evaluators on this machine: this process and N-1 Dask worker processes (a "
+    "LocalCluster); 1: this process alone.",
 )  # fmt: skip
 @click.option("--scheduler", help="Address of a running Dask scheduler to evaluate on instead.")
 @click.option(

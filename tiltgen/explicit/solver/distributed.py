@@ -43,18 +43,26 @@ class Cluster(Protocol):
 
 class DaskCluster:
     """A Dask cluster to evaluate candidates on: ``address`` of a running scheduler, or (None) a
-    LocalCluster of ``jobs`` worker processes with one thread each. A context manager; closing
-    it stops a LocalCluster it started."""
+    LocalCluster on this machine, ``jobs`` evaluators in all. A context manager; closing it
+    stops a LocalCluster it started.
+
+    ``owner_evaluates``: the owner of the partition evaluates chunks too, whenever it would
+    wait for a worker (default: on a LocalCluster of two or more jobs, which then has
+    ``jobs - 1`` worker processes of one thread). On a 2-core machine, two workers and the owner
+    compete for the cores; the owner's bookkeeping (tens of microseconds per region) leaves it
+    free nearly all of the time. Off for a remote scheduler (the owner's machine is not the
+    workers'), and for ``jobs`` 1 (one worker process)."""
 
     def __init__(
-        self, address: str | None = None, jobs: int = 1, owner_evaluates: bool = False
+        self, address: str | None = None, jobs: int = 1, owner_evaluates: bool | None = None
     ) -> None:
         from distributed import Client, LocalCluster
 
         self._local = None
+        if owner_evaluates is None:
+            owner_evaluates = address is None and jobs >= 2
         self.owner_evaluates = owner_evaluates
         if address is None:
-            # The owner as one of the ``jobs`` evaluators: a worker process fewer.
             n_workers = max(1, jobs - 1) if owner_evaluates else jobs
             self._local = LocalCluster(
                 n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None
