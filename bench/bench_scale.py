@@ -1,11 +1,13 @@
-"""Large, unreduced mp-QPs of the tiltrotor's shape, serial against two Dask workers and against
-PPOPT, side by side in one run; then the tiltrotor with control horizon M = 2 on two workers.
+"""Large, unreduced mp-QPs of the tiltrotor's shape, serial against --jobs 2 (Dask) and against
+PPOPT, side by side in one run; then the tiltrotor with control horizon M = 2 with two jobs.
 
 The unreduced problems are the condensed QP of eq. (8)-(16) of the default configuration with
 every input and state row kept (24 states, 4 inputs, horizon 5, M = 1 and M = 2; rows on x_a
 alone and rows redundant over the box included), hard constraints. Each solve runs in its own
-process, so that its peak memory is its own: serially, then on a LocalCluster of two workers
-started before the clock (the partitions must be identical). Every partition is verified on
+process, so that its peak memory is its own: serially, then with ``--jobs 2`` (the owner and
+one LocalCluster worker, started before the clock; the partitions must be identical), then two
+serial solves at once, which shows what two processes can gain on this machine at the time
+(with the 1-minute load average before each solve). Every partition is verified on
 10^4 samples (:func:`tiltgen.explicit.verify.verify`: holes, wrong laws). PPOPT runs its
 combinatorial_graph algorithm (its fastest on the solver bench) with a time limit of ten times
 our serial time (at least 60 s): a timeout proves the ratio. Memory: the peak resident set of the
@@ -87,14 +89,38 @@ def child(mpqp_path: str, jobs: int, out: str) -> None:
     print(json.dumps(figures))
 
 
-def run_child(path: Path, jobs: int, out: Path) -> dict:
-    """:func:`child` in a subprocess."""
-    cmd = [sys.executable, "-m", "bench.bench_scale", "--child", str(path), str(jobs), str(out)]
-    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    lines = [line for line in res.stdout.splitlines() if line.startswith("{")]
-    if res.returncode or not lines:
-        raise RuntimeError(f"bench child failed: {res.stderr[-2000:]}")
+def _child_cmd(path: Path, jobs: int, out: Path) -> list[str]:
+    return [sys.executable, "-m", "bench.bench_scale", "--child", str(path), str(jobs), str(out)]
+
+
+def _figures(returncode: int, stdout: str, stderr: str) -> dict:
+    lines = [line for line in stdout.splitlines() if line.startswith("{")]
+    if returncode or not lines:
+        raise RuntimeError(f"bench child failed: {stderr[-2000:]}")
     return json.loads(lines[-1])
+
+
+def run_child(path: Path, jobs: int, out: Path) -> dict:
+    """:func:`child` in a subprocess (its ``load``: the 1-minute load average before it)."""
+    load = os.getloadavg()[0]
+    res = subprocess.run(_child_cmd(path, jobs, out), capture_output=True, text=True, check=False)
+    return {**_figures(res.returncode, res.stdout, res.stderr), "load": load}
+
+
+def concurrent_ceiling(path: Path, tmp: Path, serial_seconds: float) -> float:
+    """What two processes at once give on this machine now: two serial solves started together,
+    ``2 * serial_seconds`` over the time until both are done (2.0 on two free cores; less where
+    the cores are shared with other work)."""
+    t0 = time.perf_counter()
+    procs = [
+        subprocess.Popen(_child_cmd(path, 0, tmp / f"ceiling-{k}"), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+        for k in range(2)
+    ]  # fmt: skip
+    for proc in procs:
+        out, err = proc.communicate()
+        _figures(proc.returncode, out, err)
+    return 2.0 * serial_seconds / (time.perf_counter() - t0)
 
 
 def verdict(path: Path, out: Path) -> str:
@@ -112,6 +138,7 @@ def compare(name: str, p: MPQP, tmp: Path, have_ppopt: bool) -> None:
     save_mpqp(p, path)
     one = run_child(path, 0, tmp / f"{name}-1")
     two = run_child(path, JOBS, tmp / f"{name}-{JOBS}")
+    ceiling = concurrent_ceiling(path, tmp, one["seconds"])
     same = "same" if one["hash"] == two["hash"] else "DIFFERENT"
     timeout = max(60.0, 10.0 * one["seconds"])
     pp = run_ppopt(path, PPOPT_ALGORITHM, timeout) if have_ppopt else {"status": "n/a"}
@@ -123,13 +150,16 @@ def compare(name: str, p: MPQP, tmp: Path, have_ppopt: bool) -> None:
     per_region = one["grown"] / one["regions"]
     print(
         f"{name}: nz {p.nz}, nth {p.nth}, nc {p.nc} (kept {one['reduction']}); "
-        f"{one['regions']} regions; serial {one['seconds']:.1f} s, {JOBS} workers "
-        f"{two['seconds']:.1f} s ({same}), speed-up {one['seconds'] / two['seconds']:.2f}; "
+        f"{one['regions']} regions; serial {one['seconds']:.1f} s (load {one['load']:.1f}), "
+        f"{JOBS} jobs {two['seconds']:.1f} s (load {two['load']:.1f}; {same}), speed-up "
+        f"{one['seconds'] / two['seconds']:.2f} (two serial solves at once: {ceiling:.2f}); "
         f"peak {one['peak'] / 1e6:.0f} MB serial ({per_region / 1e3:.1f} kB/region grown), "
         f"owner {two['peak'] / 1e6:.0f} MB + workers "
         f"{', '.join(f'{w / 1e6:.0f}' for w in two['workers_peak'])} MB; owner bookkeeping "
         f"{1e6 * one['owner'] / one['regions']:.0f} us/region of "
-        f"{1e6 * one['seconds'] / one['regions']:.0f}; verify {verdict(path, tmp / f'{name}-1')}; "
+        f"{1e6 * one['seconds'] / one['regions']:.0f} serial, "
+        f"{1e6 * two['owner'] / two['regions']:.0f} us/region with {JOBS} jobs; "
+        f"verify {verdict(path, tmp / f'{name}-1')}; "
         f"PPOPT {PPOPT_ALGORITHM}: {ppopt}",
         flush=True,
     )
@@ -158,7 +188,7 @@ def main(argv: list[str] | None = None) -> None:
         two = run_child(path, JOBS, tmp / "m2")
         peak = two["peak"] + sum(two["workers_peak"])
         print(
-            f"tiltrotor M = 2 ({JOBS} workers): {two['regions']} regions in "
+            f"tiltrotor M = 2 ({JOBS} jobs): {two['regions']} regions in "
             f"{two['seconds'] / 60:.1f} min, peak {peak / 1e9:.2f} GB (owner + workers); "
             f"verify {verdict(path, tmp / 'm2')}",
             flush=True,
