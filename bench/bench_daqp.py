@@ -57,6 +57,8 @@ NEAR_STATES = 10_000
 ROUNDS = 3
 GENERATED = "DAQP generated (static workspace)"
 LIBRARY = "DAQP library (setup once)"
+COUNTED_STATES = 2000
+SOLVE_FUNCTIONS = {"empc": "empc_evaluate", "daqp": "daqp_bench_solve", "daqplib": "daqp_lib_solve"}
 BOX_O2, NEAR_O2, BOX_NATIVE = "box, -O2", "near origin, -O2", "box, -O3 -march=native"
 
 
@@ -349,6 +351,9 @@ def main(argv: list[str] | None = None) -> None:
                 )
         jobs = timing_jobs(builds, box, near, work)
         best = time_rounds(jobs, args.rounds, nu)
+        counts = {
+            key: instructions(exe, states, mode, work, mpqp.nth) for key, exe, states, mode in jobs
+        }
         steps = compile_executable(
             builds["ours"].sources,
             c_dir,
@@ -360,6 +365,7 @@ def main(argv: list[str] | None = None) -> None:
     rows["ours"]["data"]["iterations"] = counted
     report_rows(rows, X, mpqp, load, os.getloadavg(), args.rounds)
     report_conditions(best, [label for label in builds if label != LIBRARY])
+    report_instructions(counts)
     report_flash(flash, report.table_bytes)
     verdicts(rows, flash, report.table_bytes)
 
@@ -425,6 +431,46 @@ def near_origin(partition, n: int) -> np.ndarray:
     rng = np.random.default_rng(1)
     X = rng.uniform(-0.01 * half, 0.01 * half, (n, half.size))
     return np.clip(X, partition.theta_lb, partition.theta_ub).astype(np.float64)
+
+
+def instructions(exe: Path, states: Path, mode: str, work: Path, nth: int) -> float | None:
+    """Instructions per solve, the mean over the first :data:`COUNTED_STATES` of ``states``,
+    counted by valgrind (callgrind, inside the solve function alone): unlike time, the same on
+    a busy machine as on an idle one. None without valgrind."""
+    if shutil.which("valgrind") is None:
+        return None
+    head = work / f"{states.stem}_counted.f64"
+    head.write_bytes(states.read_bytes()[: COUNTED_STATES * 8 * nth])
+    n = head.stat().st_size // (8 * nth)
+    out = work / f"{exe.name}_{states.stem}.callgrind"
+    subprocess.run(
+        ["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}",
+         f"--toggle-collect={SOLVE_FUNCTIONS[mode]}", str(exe), str(head), mode, "0",
+         str(work / "counted.bin")],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    for line in out.read_text().splitlines():
+        if line.startswith("totals:") or line.startswith("summary:"):
+            return int(line.split()[1]) / n
+    return None
+
+
+def report_instructions(counts: dict[tuple[str, str], float | None]) -> None:
+    """Instructions per solve (valgrind), the machine-independent side of the timings."""
+    if not counts or None in counts.values():
+        print("\ninstructions per solve: valgrind not installed")
+        return
+    labels = list(dict.fromkeys(label for label, _ in counts))
+    conditions = list(dict.fromkeys(cond for _, cond in counts))
+    print(f"\ninstructions per solve (valgrind callgrind, mean over {COUNTED_STATES} states):")
+    print(f"{'solver':<36}" + "".join(f"{c:>24}" for c in conditions))
+    for label in labels:
+        cells = (counts.get((label, c)) for c in conditions)
+        print(f"{label:<36}" + "".join(f"{'-' if v is None else f'{v:.0f}':>24}" for v in cells))
+    gen = {c: counts.get((GENERATED, c)) for c in conditions}
+    for c in conditions:
+        if gen[c] and counts.get(("ours", c)):
+            print(f"  {c}: DAQP generated / ours = {gen[c] / counts[('ours', c)]:.2f}")
 
 
 def report_conditions(best: dict[tuple[str, str], dict[str, object]], labels: list[str]) -> None:

@@ -223,12 +223,12 @@ static void violations(const real_t z[EMPC_NZ], const real_t s[EMPC_N_LANES], re
     }
 }
 
-/* The multipliers of the set act at this parameter (its KKT system, f its factor) and
- * z = z_u - Hi_G' lam. */
-static void kkt_point(const uint8_t act[EMPC_NZ], int m, const struct factor *f, const real_t zu[EMPC_NZ], const real_t s[EMPC_N_LANES], real_t lam[EMPC_NZ], real_t z[EMPC_NZ])
+/* The multipliers of the set act at this parameter (its KKT system, f its factor; vu the
+ * violations at z_u) and z = z_u - Hi_G' lam. */
+static void kkt_point(const uint8_t act[EMPC_NZ], int m, const struct factor *f, const real_t vu[EMPC_NC], const real_t zu[EMPC_NZ], real_t lam[EMPC_NZ], real_t z[EMPC_NZ])
 {
     for (int q = 0; q < m; ++q) {
-        lam[q] = violation(act[q], zu, s);
+        lam[q] = vu[act[q]];
     }
     forward(m, f, lam);
     backward(m, f, lam);
@@ -300,6 +300,7 @@ static empc_status dual_active_set(const real_t xc[EMPC_NX], real_t eps, real_t 
 {
     real_t s[EMPC_N_LANES];
     real_t v[EMPC_NC];
+    real_t vu[EMPC_NC];
     real_t zu[EMPC_NZ];
     real_t lam[EMPC_NZ];
     real_t ratio[EMPC_NZ];
@@ -310,8 +311,7 @@ static empc_status dual_active_set(const real_t xc[EMPC_NX], real_t eps, real_t 
     int steps = 0;
     empc_status status = EMPC_OK;
     bool searching = true;
-    /* s = S x over the columns of S that are not zero, and z_u = Ku x, column by column (see
-     * violations). */
+    /* s = S x over the columns of S that are not zero, column by column (see violations). */
     for (int i = 0; i < EMPC_N_LANES; ++i) {
         s[i] = 0.0;
     }
@@ -322,21 +322,32 @@ static empc_status dual_active_set(const real_t xc[EMPC_NX], real_t eps, real_t 
         }
     }
     for (int k = 0; k < EMPC_NZ; ++k) {
-        zu[k] = 0.0;
-    }
-    for (int j = 0; j < EMPC_NX; ++j) {
-        for (int k = 0; k < EMPC_NZ; ++k) {
-            zu[k] += empc_tables.as_Kut[j][k] * xc[j];
+        /* a dot product: NZ is too short a loop to vectorise, and the sum stays in a register */
+        real_t acc = 0.0;
+        for (int j = 0; j < EMPC_NX; ++j) {
+            acc += empc_tables.as_Ku[k][j] * xc[j];
         }
+        zu[k] = acc;
     }
     for (int k = 0; k < EMPC_NZ; ++k) {
         z[k] = zu[k];
     }
+    violations(zu, s, vu);
     while (searching) {
         /* The violated constraint farthest from z in the H metric (lowest index on ties). */
         int p = -1;
         real_t best = eps;
-        violations(z, s, v);
+        /* At the KKT point of the set, G z - s - w = vu - M_A lam: NC m products instead of
+         * G z's N_NORMALS NZ. */
+        for (int i = 0; i < EMPC_NC; ++i) {
+            v[i] = vu[i];
+        }
+        for (int q = 0; q < m; ++q) {
+            const real_t l = lam[q];
+            for (int i = 0; i < EMPC_NC; ++i) {
+                v[i] -= empc_tables.as_M[act[q]][i] * l;
+            }
+        }
         for (int q = 0; q < m; ++q) {
             v[act[q]] = 0.0;
         }
@@ -415,7 +426,7 @@ static empc_status dual_active_set(const real_t xc[EMPC_NX], real_t eps, real_t 
                 f.d_inv[m] = 1.0 / curvature;
                 act[m] = (uint8_t)p;
                 ++m;
-                kkt_point(act, m, &f, zu, s, lam, z);
+                kkt_point(act, m, &f, vu, zu, lam, z);
             } else {
                 for (int q = drop; (q + 1) < m; ++q) {
                     act[q] = act[q + 1];

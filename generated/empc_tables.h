@@ -79,7 +79,7 @@ struct empc_tables {
     const empc_real *u_lb; /* [NU] */
     const empc_real *u_ub; /* [NU] */
     const empc_real (*fallback_gain)[EMPC_NU]; /* [NX]: u = K_f x outside, K_f transposed */
-    const empc_real (*as_Kut)[EMPC_NZ]; /* [NX]: z_u = Kut' x = -H^-1 F x */
+    const empc_real (*as_Ku)[EMPC_NX]; /* [NZ]: z_u = Ku x = -H^-1 F x */
     const empc_real (*as_Gt)[EMPC_N_LANES]; /* [NZ]: G of the normals, transposed, zero-padded */
     const empc_real (*as_St)[EMPC_N_LANES]; /* [N_S_COLS]: S's columns S_cols, transposed, zero-padded */
     const uint8_t *as_S_cols; /* [N_S_COLS] */

@@ -385,6 +385,7 @@ def locate(
     s = t.S @ theta
     z_u = t.Ku @ theta
     z = z_u.copy()
+    v_u = t.violations(z_u, s)
     active: list[int] = []
     lam = np.zeros(0)
     dep_rtol = DEPENDENCY_RTOL[real]
@@ -395,7 +396,9 @@ def locate(
         return Located(status, t.n_regions, None, _original(t, active), steps, tuple(trace))
 
     while True:
-        distance = t.violations(z, s)  # unit rows: the distance in the H metric
+        # Unit rows: the distance in the H metric; at the set's KKT point G z - s - w is
+        # v_u - M_A lam, as the C computes it.
+        distance = v_u - t.M[:, active] @ lam
         distance[active] = 0.0
         if distance.max(initial=0.0) <= distance_eps:
             break
@@ -428,7 +431,7 @@ def locate(
                 active.append(p)
                 # Restart from the exact KKT point of the new set: steps reach 1e8 on nearly
                 # dependent constraints, and their round-off would decide the next ones.
-                lam = _solve(t.M[np.ix_(active, active)], t.violations(z_u, s)[active])
+                lam = _solve(t.M[np.ix_(active, active)], v_u[active])
                 z = z_u - t.HiGt[:, active] @ lam
                 break
             trace.append(-(active[k] + 1))

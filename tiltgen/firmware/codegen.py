@@ -568,13 +568,13 @@ def _active_set_context(
     param_cols = _columns(qp.param_S)
     lanes = -(-qp.n_normals // VECTOR_LANES) * VECTOR_LANES
     matrices = [  # (name, the C macro of the row length, rows)
-        ("Kut", "NZ", out.reals(qp.Ku.T)),
+        ("Ku", "NX", out.reals(qp.Ku)),
         ("Gt", "N_LANES", out.reals(_padded(qp.G.T, lanes))),
         ("St", "N_LANES", out.reals(_padded(qp.S[:, s_cols].T, lanes))),
         ("M", "NC", out.reals(qp.M)),
         ("Hi_G", "NZ", out.reals(qp.HiGt.T)),
     ]
-    members = ["as_Kut", "as_Gt", "as_St", "as_S_cols", "as_w", "as_eps_growth", "as_M", "as_Hi_G"]
+    members = ["as_Ku", "as_Gt", "as_St", "as_S_cols", "as_w", "as_eps_growth", "as_M", "as_Hi_G"]
     ctx: dict[str, object] = {
         "nz": qp.nz,
         "nc": qp.nc,
