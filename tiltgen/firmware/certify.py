@@ -165,22 +165,20 @@ class Certificate:
 
 
 def operation_count(tables: ActiveSetTables, trace: tuple[int, ...]) -> int:
-    """Multiply-adds of the C's loops along ``trace``: ``S x`` and ``z_u``, then per selection
-    the violations (``N_NORMALS NZ`` plus a pass over the rows), per step ``ratio`` (forward and
-    backward, ``m^2``) and the step on ``z`` (``NZ (m + 1)``), per join the KKT point (``m^2``, its
-    violations ``m NZ`` and ``z``, ``NZ m``), per drop the factor of the rest
-    (``m^3/3``)."""
+    """Multiply-adds of the C's loops along ``trace``: ``S x``, ``z_u`` and the violations at
+    ``z_u`` (``N_NORMALS NZ``), then per selection a pass over the rows and ``NC m`` for the
+    violations at the set's KKT point, per step ``ratio`` (forward and backward, ``m^2``) and
+    the step on ``z`` (``NZ (m + 1)``), per join the KKT point (``m^2`` and ``z``, ``NZ m``), per
+    drop the factor of the rest (``m^3/3``)."""
     nz, nn, nc = tables.nz, tables.n_normals, tables.nc
     s_cols = int(np.count_nonzero(np.any(tables.S != 0, axis=0)))
-    ops = nn * s_cols + tables.nth * nz
-    select = nn * nz + nc
+    ops = nn * s_cols + tables.nth * nz + nn * nz + nc
     m = 0
-    ops += select
     for event in trace:
         ops += m * m + nz * (m + 1)
         if event > 0:
             m += 1
-            ops += m * m + 2 * m * nz + select
+            ops += m * m + m * nz + nc * m + nc
         else:
             m -= 1
             ops += (m * m * m) // 3 + m * m
