@@ -16,50 +16,32 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include <time.h>
 
-static double now_ns(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
-}
+#include "bench_timing.h"
 
-#define RETIME_MAX 100     /* runs per state of the slowest 1 %, at most ... */
-#define RETIME_BUDGET 1e9  /* ... and about this many nanoseconds over all of them */
-
-struct timed {
-    double t;
-    long i;
-};
-
-static int cmp_double(const void *a, const void *b)
-{
-    const double x = *(const double *)a, y = *(const double *)b;
-    return (x > y) - (x < y);
-}
-
-static int cmp_timed(const void *a, const void *b)
-{
-    return cmp_double(&((const struct timed *)a)->t, &((const struct timed *)b)->t);
-}
-
-/* The fastest of reps evaluations of state x, less the timer's overhead. */
 typedef empc_status (*search_fn)(const empc_real *, empc_real *, uint32_t *);
 
-static double fastest(search_fn fn, const empc_real *x, long reps,
-                      double overhead, double *checksum)
+struct run {
+    search_fn fn;
+    const empc_real *states;
+    double checksum;
+};
+
+/* The fastest of reps evaluations of state i, less the timer's overhead. */
+static double fastest(long i, long reps, double overhead, void *ctx)
 {
+    struct run *r = ctx;
+    const empc_real *x = r->states + i * EMPC_NX;
     double best = 1e300;
     long rep;
     for (rep = 0; rep < reps; ++rep) {
         empc_real u[EMPC_NU];
         const double t0 = now_ns();
         uint32_t region;
-        const empc_status status = fn(x, u, &region);
+        const empc_status status = r->fn(x, u, &region);
         const double t = now_ns() - t0 - overhead;
         best = t < best ? t : best;
-        *checksum += (double)u[0] + (double)status + (double)region;
+        r->checksum += (double)u[0] + (double)status + (double)region;
     }
     return best;
 }
@@ -68,10 +50,10 @@ int main(int argc, char **argv)
 {
     FILE *fh;
     long n, i, reps;
-    double *raw, *dt, overhead, checksum = 0;
+    double *raw, *dt, overhead, q[3];
+    struct run run = {NULL, NULL, 0.0};
     struct timed *timed;
     empc_real *states;
-    search_fn fn = NULL;
     if (argc != 3 && argc != 4) {
         fprintf(stderr, "usage: %s STATES bst|activeset|seq [REPS]\n", argv[0]);
         return 2;
@@ -80,20 +62,20 @@ int main(int argc, char **argv)
     reps = reps < 1 ? 1 : reps;
 #if EMPC_HAS_BST
     if (strcmp(argv[2], "bst") == 0) {
-        fn = empc_evaluate_tree;
+        run.fn = empc_evaluate_tree;
     }
 #endif
 #if EMPC_HAS_ACTIVE_SET
     if (strcmp(argv[2], "activeset") == 0) {
-        fn = empc_evaluate_active_set;
+        run.fn = empc_evaluate_active_set;
     }
 #endif
 #if EMPC_HAS_SEQUENTIAL
     if (strcmp(argv[2], "seq") == 0) {
-        fn = empc_evaluate_sequential;
+        run.fn = empc_evaluate_sequential;
     }
 #endif
-    if (fn == NULL) {
+    if (run.fn == NULL) {
         fprintf(stderr, "%s: search %s was not emitted\n", argv[0], argv[2]);
         return 2;
     }
@@ -118,29 +100,10 @@ int main(int argc, char **argv)
     for (i = 0; i < n * EMPC_NX; ++i) {
         states[i] = (empc_real)raw[i];
     }
-    for (i = 0; i < n; ++i) {
-        const double t0 = now_ns();
-        dt[i] = now_ns() - t0;
-    }
-    qsort(dt, (size_t)n, sizeof(double), cmp_double);
-    overhead = dt[n / 2];
-    for (i = 0; i < n; ++i) {
-        timed[i].t = fastest(fn, states + i * EMPC_NX, reps, overhead, &checksum);
-        timed[i].i = i;
-    }
-    qsort(timed, (size_t)n, sizeof(struct timed), cmp_timed);
-    for (i = n - 1 - n / 100; i < n; ++i) {
-        const double share = RETIME_BUDGET / (double)(n / 100 + 1) / (timed[i].t + 1);
-        const long runs = share < RETIME_MAX ? (long)share : RETIME_MAX;
-        const double t = fastest(fn, states + timed[i].i * EMPC_NX, runs, overhead, &checksum);
-        timed[i].t = t < timed[i].t ? t : timed[i].t;
-    }
-    for (i = 0; i < n; ++i) {
-        dt[i] = timed[i].t;
-    }
-    qsort(dt, (size_t)n, sizeof(double), cmp_double);
-    printf("%ld %.1f %.1f %.1f %.1f %.17g\n", n, dt[n / 2], dt[(long)(0.99 * (double)(n - 1))],
-           dt[n - 1], overhead, checksum);
+    overhead = timer_overhead(n, dt);
+    run.states = states;
+    time_states(n, reps, overhead, fastest, &run, timed, dt, q);
+    printf("%ld %.1f %.1f %.1f %.1f %.17g\n", n, q[0], q[1], q[2], overhead, run.checksum);
     free(raw);
     free(states);
     free(dt);

@@ -17,6 +17,8 @@
 #include <string.h>
 #include <time.h>
 
+#include "bench_timing.h"
+
 #if defined(BENCH_EMPC)
 #include "empc.h"
 #define NX EMPC_NX
@@ -52,37 +54,12 @@ static int solve(const double *x, double *u, int *iterations)
 #error "build with one of -DBENCH_EMPC, -DBENCH_DAQP, -DBENCH_DAQPLIB"
 #endif
 
-static double now_ns(void)
-{
-    struct timespec ts;
-    clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
-}
-
-#define RETIME_MAX 100     /* runs per state of the slowest 1 %, at most ... */
-#define RETIME_BUDGET 1e9  /* ... and about this many nanoseconds over all of them */
-
-struct timed {
-    double t;
-    long i;
-};
-
-static int cmp_double(const void *a, const void *b)
-{
-    const double x = *(const double *)a, y = *(const double *)b;
-    return (x > y) - (x < y);
-}
-
-static int cmp_timed(const void *a, const void *b)
-{
-    return cmp_double(&((const struct timed *)a)->t, &((const struct timed *)b)->t);
-}
-
 static volatile double sink;
 
-/* The fastest of reps solves at state x, less the timer's overhead. */
-static double fastest(const double *x, long reps, double overhead)
+/* The fastest of reps solves of state i (ctx: the states), less the timer's overhead. */
+static double fastest(long i, long reps, double overhead, void *ctx)
 {
+    const double *x = (const double *)ctx + i * NX;
     double best = 1e300, sum = 0;
     long rep;
     for (rep = 0; rep < reps; ++rep) {
@@ -127,29 +104,10 @@ int main(int argc, char **argv)
     }
     fclose(fh);
     if (reps > 0) {
-        for (i = 0; i < n; ++i) {
-            const double t0 = now_ns();
-            dt[i] = now_ns() - t0;
-        }
-        qsort(dt, (size_t)n, sizeof(double), cmp_double);
-        overhead = dt[n / 2];
-        for (i = 0; i < n; ++i) {
-            timed[i].t = fastest(states + i * NX, reps, overhead);
-            timed[i].i = i;
-        }
-        qsort(timed, (size_t)n, sizeof(struct timed), cmp_timed);
-        for (i = n - 1 - n / 100; i < n; ++i) {
-            const double share = RETIME_BUDGET / (double)(n / 100 + 1) / (timed[i].t + 1);
-            const long runs = share < RETIME_MAX ? (long)share : RETIME_MAX;
-            const double t = fastest(states + timed[i].i * NX, runs, overhead);
-            timed[i].t = t < timed[i].t ? t : timed[i].t;
-        }
-        for (i = 0; i < n; ++i) {
-            dt[i] = timed[i].t;
-        }
-        qsort(dt, (size_t)n, sizeof(double), cmp_double);
-        printf("%ld %.1f %.1f %.1f %.1f\n", n, dt[n / 2], dt[(long)(0.99 * (double)(n - 1))],
-               dt[n - 1], overhead);
+        double q[3];
+        overhead = timer_overhead(n, dt);
+        time_states(n, reps, overhead, fastest, states, timed, dt, q);
+        printf("%ld %.1f %.1f %.1f %.1f\n", n, q[0], q[1], q[2], overhead);
     } else {
         printf("%ld 0 0 0 0\n", n);
     }
