@@ -169,13 +169,18 @@ def test_resume_refuses_another_problem(tmp_path):
 
 
 def test_progress_lines_off_a_terminal():
-    """Off a terminal, one line per interval (here every chunk) and a last one at the end."""
+    """Off a terminal, one line per interval (here every chunk), one as each phase without
+    chunks begins (the coverage checks, the laws and adjacency: a long one must not look like
+    a stall), and the exploration's last count."""
     stream = io.StringIO()
     part = solve(_problem(), control=RunControl(progress_seconds=0.0, stream=stream))
     lines = stream.getvalue().splitlines()
     assert len(lines) > 3
     assert all(line.startswith("synth: ") and "MB peak" in line for line in lines)
-    assert lines[-1].startswith(f"synth: {part.n_regions} regions, frontier 0,")
+    phases = [line for line in lines if "frontier" not in line]
+    assert phases[0].startswith("synth: coverage checks (repair round 0): ")
+    assert phases[-1].startswith(f"synth: laws and exact adjacency; {part.n_regions} regions,")
+    assert lines[-2].startswith(f"synth: {part.n_regions} regions, frontier 0,")
 
 
 def test_synth_stopped_by_a_limit_leaves_only_the_checkpoint(tmp_path):

@@ -271,6 +271,7 @@ def solve(
         t_total = time.perf_counter() - t_start
         meta = _meta(ex, mpqp, (t_explore, t_total), cover_counts, reduction)
         meta["resumed"] = state is not None
+        control.phase("laws and exact adjacency", len(ex.store))
         # The adjacency's pairs on the evaluator's workers too.
         return _assemble(ex, ldp, mpqp, meta)
     finally:
@@ -363,6 +364,11 @@ class _CoverLoop:
             # Witnesses and samples outside every region seed the QP's active set there; when
             # that finds nothing new, repair rounds search around them more widely. Regions are
             # only ever added, so a covered sample stays covered.
+            ex.control.phase(
+                f"coverage checks (repair round {self.rounds}): {len(ex.probes)} witnesses, "
+                f"{self.open_samples.shape[0]} samples open",
+                len(ex.store),
+            )
             open_probes, new = coverage.resolve_probes()
             self.open_samples = coverage.uncovered(self.open_samples)
             for t in self.open_samples:

@@ -100,6 +100,20 @@ class RunControl:
         self.close()
         raise SolveStopped(reason, regions, self.checkpoint)
 
+    def phase(self, text: str, regions: int) -> None:
+        """Say that a phase without chunks begins (the coverage checks, the adjacency), so that
+        a long one does not look like a stall: a line (or the bar's description)."""
+        if not self.progress:
+            return
+        if self._bar is not None:
+            self._bar.set_description(text, refresh=True)
+            return
+        now = self.elapsed()
+        self._last_line = now
+        mb = peak_memory_bytes() / 1e6
+        self.out.write(f"synth: {text}; {regions} regions, {mb:.0f} MB peak, {now:.0f} s\n")
+        self.out.flush()
+
     def end(self, regions: int, frontier: int) -> None:
         """The last progress line."""
         self._last_line = -float("inf")
