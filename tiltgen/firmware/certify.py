@@ -597,18 +597,35 @@ def default_margin(tables: ActiveSetTables, real: str = "double") -> float:
     return 0.5 * distance_eps(tables, real)
 
 
+def _margin(tables: ActiveSetTables, options: CertifyOptions) -> float:
+    """The round-off margin of ``options`` (:func:`default_margin` if it names none)."""
+    return options.margin if options.margin is not None else default_margin(tables, options.real)
+
+
+def _explorer(
+    tables: ActiveSetTables,
+    piece: Piece,
+    margin: float,
+    options: CertifyOptions,
+    budget: int | None,
+) -> tuple[_Explorer, _Node | None]:
+    """The search of one piece within ``budget`` nodes, and its root (None if the rows on x
+    alone hold nowhere in the piece)."""
+    search = _Search(tables, piece, margin, options.real, options.constant_roundoff)
+    geometry = _Geometry(tables.nth, options.min_radius)
+    return _Explorer(search, geometry, budget), search.root(geometry)
+
+
 def certify(tables: ActiveSetTables, options: CertifyOptions = CertifyOptions()) -> Certificate:
     """The cells of the firmware's search over the pieces of ``options`` (module docstring)."""
     start = time.perf_counter()
-    margin = options.margin if options.margin is not None else default_margin(tables, options.real)
+    margin = _margin(tables, options)
     covered = pieces(tables, options.enlarge, options.real)
     cells: list[tuple[int, _Leaf, np.ndarray, bool]] = []
     counters = {"nodes": 0, "ldp": 0, "lp": 0, "open": 0, "roundoff_decisions": 0, "singular": 0}
     for index, piece in enumerate(covered):
-        search = _Search(tables, piece, margin, options.real, options.constant_roundoff)
-        geometry = _Geometry(tables.nth, options.min_radius)
-        explorer = _Explorer(search, geometry, options.max_nodes)
-        root = search.root(geometry)
+        explorer, root = _explorer(tables, piece, margin, options, options.max_nodes)
+        search, geometry = explorer.s, explorer.g
         if root is not None:
             explorer.run(root)
         centre, half = _centre_half(piece)
@@ -654,15 +671,12 @@ def estimate(
     hours."""
     if probes < 2:
         raise ValueError(f"probes must be at least 2, got {probes}")
-    margin = options.margin if options.margin is not None else default_margin(tables, options.real)
+    margin = _margin(tables, options)
     rng = np.random.default_rng(seed)
     nodes, variance, deepest, visited = 0.0, 0.0, 0, 0
     start = time.perf_counter()
     for piece in pieces(tables, options.enlarge, options.real):
-        search = _Search(tables, piece, margin, options.real, options.constant_roundoff)
-        geometry = _Geometry(tables.nth, options.min_radius)
-        explorer = _Explorer(search, geometry, None)
-        root = search.root(geometry)
+        explorer, root = _explorer(tables, piece, margin, options, None)
         if root is None:
             continue
         walks = [explorer.probe(root, rng) for _ in range(probes)]

@@ -92,7 +92,7 @@ def facet_adjacency(
         if hints is not None:
             with np.errstate(invalid="ignore"):
                 ht = ((np.asarray(hints, float) - center) / np.where(free, half, 1.0))[:, free]
-        grouped = _grouped(facets, np.concatenate((u, u, u)), np.concatenate((v, v, v)))
+        grouped = _grouped(facets, u, v)
         pieces = 1 if pair_map is None else min(pair_map.pieces, u.size // _SPLIT_PAIRS)
         if pieces <= 1:
             adjacent = _shared_facets(facets, ht, tol, u, v, grouped)
@@ -302,10 +302,10 @@ def _shared_facets(
 
 
 def _grouped(facets: _FacetRows, u: np.ndarray, v: np.ndarray) -> bool:
-    """Whether :func:`_ball_at` for the pairs ``(u, v)`` takes their rows region by region
-    (too many to gather pair by pair)."""
+    """Whether :func:`_ball_at` for the pairs ``(u, v)``, at their three points each, takes
+    their rows region by region (too many to gather pair by pair)."""
     sizes, region = facets.sizes, facets.region
-    return int(sizes[region[u]].sum() + sizes[region[v]].sum()) > _GROUPED
+    return 3 * int(sizes[region[u]].sum() + sizes[region[v]].sum()) > _GROUPED
 
 
 def _ball_at(
