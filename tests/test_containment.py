@@ -33,7 +33,8 @@ def _store(part: Partition) -> RegionStore:
     store = RegionStore(part.theta_lb.size)
     for i in range(part.n_regions):
         A, b = part.region(i)
-        store.add(Region(part.active_set(i), A, b, part.interior_points[i]))
+        box, on = np.zeros(0, dtype=np.int16), np.full_like(A, np.nan)
+        store.add(Region(part.active_set(i), A, b, box, on, part.interior_points[i]))
     return store
 
 
@@ -88,3 +89,67 @@ def test_covered_near_finds_only_containing_regions(partition: Partition) -> Non
         near = containment.covered_near(store, test, points, actives)
         assert not (near & ~plain.in_any(points)).any()
         assert near[-len(store) :].all()
+
+
+def _graph_steps(store, start: int) -> dict[int, int]:
+    """Breadth-first steps from region ``start`` along the store's graph (the definition)."""
+    indptr, indices = store.graph()
+    steps, frontier = {start: 0}, [start]
+    while frontier:
+        nxt = []
+        for j in frontier:
+            for k in indices[indptr[j] : indptr[j + 1]].tolist():
+                if k not in steps:
+                    steps[k] = steps[j] + 1
+                    nxt.append(k)
+        frontier = nxt
+    return steps
+
+
+def test_store_graph_links_the_sets_one_constraint_apart() -> None:
+    part = solve(examples.double_integrator(5), progress=False)
+    store = _store(part)
+    indptr, indices = store.graph()
+    for j, region in enumerate(store.regions):
+        expected = sorted(store.near(region.active))
+        assert sorted(indices[indptr[j] : indptr[j + 1]].tolist()) == expected
+        for k in expected:  # symmetric
+            assert j in indices[indptr[k] : indptr[k + 1]].tolist()
+
+
+def test_covered_near_rings_reach_exactly_that_many_steps() -> None:
+    """A region's interior point searched from a region s graph steps away is found with s
+    rings (the first ring is the sets one constraint apart) and not with fewer."""
+    part = solve(examples.double_integrator(5), progress=False)
+    store = _store(part)
+    points = part.interior_points
+    steps = _graph_steps(store, 0)
+    far = max(steps.values())
+    assert far >= 3
+    for rings in range(1, far + 2):
+        actives = [store.regions[0].active] * len(store)
+        found = containment.covered_near(
+            store, TunedContainment(store, TOL), points, actives, rings
+        )
+        reach = np.array([steps.get(j, far + 9) <= rings for j in range(len(store))])
+        # An interior point lies in its own region alone.
+        np.testing.assert_array_equal(found, reach, err_msg=f"{rings} rings")
+
+
+def test_a_region_without_rows_besides_the_box_contains_every_point():
+    """A single law over the whole box leaves a region with no rows of its own (its box facets
+    are kept apart): every strategy finds every point of the box in it."""
+    part = solve(examples.double_integrator(5), progress=False)
+    store = _store(part)
+    empty = np.zeros((0, part.theta_lb.size))
+    store.add(
+        Region((99,), empty, np.zeros(0), np.zeros(0, np.int16), empty, part.interior_points[0])
+    )
+    points = _points(part, 300, seed=4)
+    last = len(store) - 1
+    for strategy in (containment.any_by_region, containment.any_all_rows):
+        assert strategy(store, points, TOL).all(), strategy.__name__
+    pairs = Pairs(np.arange(points.shape[0]), np.full(points.shape[0], last))
+    for strategy in (containment.pairs_gathered, containment.pairs_by_region):
+        assert strategy(store, points, pairs, TOL).all(), strategy.__name__
+    assert PlainContainment(store, TOL).in_pairs(points, pairs).all()

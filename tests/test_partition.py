@@ -12,7 +12,7 @@ from tiltgen.explicit.mpqp import MPQP, MPQPError
 from tiltgen.explicit.partition import Partition, load_partition, save_partition
 from tiltgen.explicit.polytope import reverse_row_pairs
 from tiltgen.explicit.solver import solve
-from tiltgen.explicit.solver.adjacency import facet_adjacency
+from tiltgen.explicit.solver.adjacency import Hints, facet_adjacency
 from tiltgen.explicit.verify import verify
 
 
@@ -153,7 +153,12 @@ def _boxes(lb: list[float], ub: list[float], boxes: list[tuple[list, list]]) -> 
     )
 
 
-def _adjacency(part: Partition, hints: np.ndarray | None = None) -> list[set[int]]:
+def _adjacency(part: Partition, points: np.ndarray | None = None) -> list[set[int]]:
+    """The adjacency, with ``points`` (rows x nth, NaN where unknown) on the rows' facets."""
+    hints = None
+    if points is not None:
+        rows = np.isfinite(points).all(axis=1).nonzero()[0]
+        hints = Hints(rows, points[rows])
     flat, offsets = facet_adjacency(
         part.A, part.b, part.row_offsets, part.theta_lb, part.theta_ub, hints=hints
     )
@@ -218,7 +223,14 @@ def test_adjacency_3d(with_hints):
     assert _adjacency(part, hints) == expected
 
 
-def test_reverse_row_pairs_finds_all():
+@pytest.mark.parametrize("window", [1, 7, None])
+def test_reverse_row_pairs_finds_all(window, monkeypatch):
+    """All pairs, whatever the number of window entries compared at a time (one u at a time
+    up to all at once)."""
+    from tiltgen.explicit import polytope
+
+    if window is not None:
+        monkeypatch.setattr(polytope, "_WINDOW_ENTRIES", window)
     rng = np.random.default_rng(3)
     rows = rng.standard_normal((300, 4))
     rows[100:150] = -rows[:50] + 1e-8 * rng.standard_normal((50, 4))  # partners
@@ -229,3 +241,53 @@ def test_reverse_row_pairs_finds_all():
     expected = set(zip(*np.nonzero(gap <= 1e-6), strict=True))
     assert set(zip(u.tolist(), v.tolist(), strict=True)) == expected
     assert len(expected) == 2 * (50 + 10)  # both orders, near misses excluded
+    # With a key: the pairs whose keys are close, in the same order, including rows taken in
+    # both orientations (projections near zero along the orienting direction).
+    from tiltgen.explicit.polytope import _key_directions
+
+    d = _key_directions(4)[:, 0]
+    rows[170] -= (rows[170] @ d) * d  # on the orienting direction's zero
+    rows[171] = -rows[170]
+    u, v = reverse_row_pairs(rows, 1e-6)
+    assert len(u) == len(expected) + 2
+    key = rng.standard_normal(300)
+    key[171] = key[170]
+    key[100:150] = key[:50] + 1e-3 * rng.standard_normal(50)
+    for key_tol in (1e-4, 1e-3, 10.0):
+        ku, kv = reverse_row_pairs(rows, 1e-6, key, key_tol)
+        wanted = np.abs(key[u] - key[v]) <= key_tol
+        np.testing.assert_array_equal(ku, u[wanted])
+        np.testing.assert_array_equal(kv, v[wanted])
+        group = np.arange(300) // 7  # each pair once, ordered by group (rows 0-6 share one)
+        once = wanted & (group[u] < group[v])
+        for with_key in (key, None):
+            ou, ov = reverse_row_pairs(rows, 1e-6, with_key, key_tol, once_by=group)
+            if with_key is None:
+                once = group[u] < group[v]
+            np.testing.assert_array_equal(ou, u[once])
+            np.testing.assert_array_equal(ov, v[once])
+        assert (170, 171) in set(zip(ku.tolist(), kv.tolist(), strict=True))
+    assert 0 < np.count_nonzero(np.abs(key[u] - key[v]) <= 1e-3) < u.size
+
+
+@pytest.mark.parametrize("max_entries", [256, 256 * 7, 256 * 40, 10**9])
+def test_contains_matrix_in_blocks_of_regions(max_entries):
+    """Regions in blocks of rows (one region per block up to all at once), regions without rows
+    (the box) among them: the containment of all at once."""
+    from tiltgen.explicit.polytope import _contains_block, contains_matrix
+
+    rng = np.random.default_rng(5)
+    sizes = rng.integers(0, 9, size=60)
+    sizes[[0, 17, 59]] = 0
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    A = rng.standard_normal((offsets[-1], 3))
+    b = rng.uniform(0.2, 1.5, size=offsets[-1])
+    thetas = rng.uniform(-1.0, 1.0, size=(500, 3))
+    whole = _contains_block(A, b, offsets, thetas, 1e-9, 10**9)
+    assert whole.any() and not whole.all()
+    for i in range(sizes.size):  # the definition (an empty region at the end cut the last one)
+        lo, hi = offsets[i], offsets[i + 1]
+        inside = (A[lo:hi] @ thetas.T - b[lo:hi, None] <= 1e-9).all(axis=0)
+        np.testing.assert_array_equal(whole[i], inside, err_msg=f"region {i}")
+    blocked = contains_matrix(A, b, offsets, thetas, 1e-9, max_entries=max_entries)
+    np.testing.assert_array_equal(blocked, whole)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from tiltgen.artifacts import load_npz
 from tiltgen.cli import main
 from tiltgen.explicit import examples
 from tiltgen.explicit.mpqp import save_mpqp
@@ -155,6 +156,39 @@ def test_stop_and_resume_gives_the_uninterrupted_partition(serial, tmp_path):
             stops += 1
     assert stops > 5
     assert part.content_hash() == serial.content_hash()
+    assert part.meta["resumed"]
+
+
+class _StopAfterCoverageRound(RunControl):
+    """Stops at the first time check outside the exploration's chunks: after a coverage round."""
+
+    in_chunk = False
+
+    def after_chunk(self, regions, frontier, save):
+        self.in_chunk = True
+        try:
+            super().after_chunk(regions, frontier, save)
+        finally:
+            self.in_chunk = False
+
+    def check_time(self, regions, save):
+        if not self.in_chunk:
+            self.stop("after a coverage round", regions, save)
+
+
+def test_time_limit_stops_after_a_coverage_round_and_resumes(tmp_path):
+    """The time limit is also checked after each coverage round (a large problem's coverage
+    checks took minutes between two chunks); resumed from there: the uninterrupted partition.
+    The primal degenerate example's witnesses queue new sets in a coverage round."""
+    uninterrupted = solve(examples.primal_degenerate(), progress=False)
+    checkpoint = tmp_path / "checkpoint.npz"
+    control = _StopAfterCoverageRound(checkpoint=checkpoint, progress=False)
+    with pytest.raises(SolveStopped, match="after a coverage round"):
+        solve(examples.primal_degenerate(), control=control)
+    assert load_npz(checkpoint, None, "a checkpoint", Exception)[1]["cover"] is not None
+    resume = RunControl(checkpoint=checkpoint, resume=True, progress=False)
+    part = solve(examples.primal_degenerate(), control=resume)
+    assert part.content_hash() == uninterrupted.content_hash()
     assert part.meta["resumed"]
 
 

@@ -495,3 +495,39 @@ def test_region_limit_stops_the_solve():
     with pytest.raises(MPQPError, match="more than 20 regions"):
         solve(examples.double_integrator(5), progress=False, settings=settings)
     assert solve(examples.hand_2d(), progress=False, settings=settings).n_regions == 6
+
+
+def test_witnesses_recomputed_from_the_store_are_the_evaluations(monkeypatch):
+    """The exploration keeps per facet its row and the point on it, not the witness, and the box
+    facets as indices: recomputed, both are exactly what the evaluation found."""
+    from tiltgen.explicit.solver import exploration
+    from tiltgen.explicit.solver.coverage import witness_points
+    from tiltgen.explicit.solver.region_rows import BOX
+
+    found, seen = [], {}
+    add = exploration.Explorer._add_region
+
+    def recording(self, active, region_facets):
+        found.append(region_facets)
+        seen["ex"] = self
+        add(self, active, region_facets)
+
+    release = exploration.Explorer.release
+
+    def keeping(self):  # what the exploration ended with, before the adjacency releases it
+        seen["state"] = (self.store, self.probes + self.infeasible_probes)
+        release(self)
+
+    monkeypatch.setattr(exploration.Explorer, "_add_region", recording)
+    monkeypatch.setattr(exploration.Explorer, "release", keeping)
+    solve(examples.double_integrator(5), progress=False)
+    (store, probes), step = seen["state"], seen["ex"].settings.tolerances.witness
+    assert len(found) == len(store) and probes
+    for j, (region, evaluated) in enumerate(zip(store.regions, found, strict=True)):
+        A, b = region.all_facets(store.nf)
+        np.testing.assert_array_equal(A, evaluated.A)
+        np.testing.assert_array_equal(b, evaluated.b)
+        assert region.box.size == np.count_nonzero(evaluated.kinds == BOX)
+        mine = [p for p in probes if p.source == j]
+        expected = evaluated.witnesses[[p.facet for p in mine]]
+        np.testing.assert_array_equal(witness_points(store, mine, step), expected)

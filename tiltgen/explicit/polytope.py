@@ -4,10 +4,15 @@ rows of several regions gathered, and pairs of opposite rows (shared facets)."""
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterator
 
 import numpy as np
 
 __all__ = ["concatenated_ranges", "contains_matrix", "reverse_row_pairs"]
+
+
+# contains_matrix multiplies blocks of rows by at least this many points at a time.
+_MIN_COLUMNS = 256
 
 
 def contains_matrix(
@@ -23,9 +28,37 @@ def contains_matrix(
     ``A theta <= b``) contains point j within ``tol``.
 
     Vectorised over all rows at once, in chunks of points of at most ``max_entries`` (row,
-    point) pairs, to bound memory (or to keep each product on one BLAS thread).
+    point) pairs, to bound memory (or to keep each product on one BLAS thread). Beyond
+    ``max_entries / _MIN_COLUMNS`` rows the regions go in blocks of that many rows: each
+    product then has that many points or more (a partition of millions of rows is read once per
+    chunk of points, not once per few of them).
     """
     thetas = np.atleast_2d(thetas)
+    nr = row_offsets.shape[0] - 1
+    cap = max(1, max_entries // _MIN_COLUMNS)
+    if A.shape[0] <= cap:
+        return _contains_block(A, b, row_offsets, thetas, tol, max_entries)
+    out = np.zeros((nr, thetas.shape[0]), dtype=bool)
+    first = 0
+    while first < nr:
+        lo = int(row_offsets[first])
+        last = max(first + 1, int(np.searchsorted(row_offsets, lo + cap, side="right")) - 1)
+        hi = int(row_offsets[last])
+        block = row_offsets[first : last + 1] - lo
+        out[first:last] = _contains_block(A[lo:hi], b[lo:hi], block, thetas, tol, max_entries)
+        first = last
+    return out
+
+
+def _contains_block(
+    A: np.ndarray,
+    b: np.ndarray,
+    row_offsets: np.ndarray,
+    thetas: np.ndarray,
+    tol: float,
+    max_entries: int,
+) -> np.ndarray:
+    """:func:`contains_matrix` for all rows at once."""
     nr = row_offsets.shape[0] - 1
     out = np.zeros((nr, thetas.shape[0]), dtype=bool)
     if nr == 0:
@@ -34,14 +67,14 @@ def contains_matrix(
         out[:] = True
         return out
     chunk = max(1, int(max_entries // A.shape[0]))
-    starts = np.minimum(row_offsets[:-1], A.shape[0] - 1)
-    empty = row_offsets[1:] == row_offsets[:-1]
+    # A region without rows is the box. reduceat over the other regions' starts only: an empty
+    # range would give a row, and an empty region at the end would cut its predecessor's short.
+    rows = row_offsets[1:] > row_offsets[:-1]
+    starts = row_offsets[:-1][rows]
+    out[~rows] = True
     for j in range(0, thetas.shape[0], chunk):
         viol = (A @ thetas[j : j + chunk].T - b[:, None] > tol).astype(np.int32)
-        counts = np.add.reduceat(viol, starts, axis=0)
-        # reduceat gives the row itself for an empty range; a region without rows is the box.
-        counts[empty] = 0
-        out[:, j : j + chunk] = counts == 0
+        out[rows, j : j + chunk] = np.add.reduceat(viol, starts, axis=0) == 0
     return out
 
 
@@ -52,34 +85,131 @@ def concatenated_ranges(starts: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarr
     return np.repeat(starts - begins, sizes) + np.arange(int(sizes.sum())), begins
 
 
-def reverse_row_pairs(rows: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """All index pairs ``(u, v)`` with ``|rows[u] + rows[v]| <= tol`` (Euclidean), both orders.
+# Speed tuning: the window searches compare at most about this many entries at a time
+# (bounded memory).
+_WINDOW_ENTRIES = 1 << 22
+
+
+def reverse_row_pairs(
+    rows: np.ndarray,
+    tol: float,
+    key: np.ndarray | None = None,
+    key_tol: float = 0.0,
+    once_by: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """All index pairs ``(u, v)`` with ``|rows[u] + rows[v]| <= tol`` (Euclidean), both orders,
+    ordered by ``u``, then by ``v``'s place along a fixed direction; with ``key`` (one number per
+    row), only those with ``|key[u] - key[v]| <= key_tol``; with ``once_by`` (one number per
+    row), only those with ``once_by[u] < once_by[v]``.
 
     Rows are sorted along one fixed direction ``w`` (unit): ``|rows[u] + rows[v]| <= tol``
     implies ``|rows[u] @ w + rows[v] @ w| <= tol``, so the partners of ``u`` lie in one window of
     the sorted projections. A second direction discards most of the window, and only the rest
-    is compared in full.
+    is compared in full. With a key, the pairs are searched along a coordinate that combines it
+    with the rows (:func:`_keyed_coordinates`), which skips the rows of one hyperplane whose keys
+    differ instead of enumerating them.
     """
     n = rows.shape[0]
     if n == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
     proj = rows @ _sort_directions(rows.shape[1])
-    order = np.argsort(proj[:, 0], kind="stable")
-    sorted_proj = proj[order, 0]
-    lo = np.searchsorted(sorted_proj, -proj[:, 0] - tol, side="left")
-    hi = np.searchsorted(sorted_proj, -proj[:, 0] + tol, side="right")
+    if key is None:
+        at, width = proj[:, 0], tol
+        queries = targets = np.arange(n)
+        query_at, target_at = -at, at
+    else:
+        queries, targets, query_at, target_at = _keyed_coordinates(rows, tol, key, key_tol)
+        width = 2.0
+    found_u, found_v = [], []
+    for u, v in window_pairs(query_at, target_at, width):
+        u, v = queries[u], targets[v]
+        near = np.abs(proj[u, 1] + proj[v, 1]) <= tol
+        if key is not None:
+            near &= np.abs(key[u] - key[v]) <= key_tol
+        u, v = u[near], v[near]
+        close = np.zeros(u.size, dtype=bool)
+        step = 1 << 16
+        for k in range(0, u.size, step):
+            gap = rows[u[k : k + step]] + rows[v[k : k + step]]
+            close[k : k + step] = np.einsum("ij,ij->i", gap, gap) <= tol * tol
+        found_u.append(u[close])
+        found_v.append(v[close])
+    u, v = np.concatenate(found_u), np.concatenate(found_v)
+    if key is None:
+        if once_by is None:
+            return u, v
+        once = once_by[u] < once_by[v]
+        return u[once], v[once]
+    if once_by is None:
+        u, v = np.concatenate((u, v)), np.concatenate((v, u))  # both orders
+    else:
+        swap = once_by[u] > once_by[v]
+        u, v = np.where(swap, v, u), np.where(swap, u, v)
+        once = once_by[u] < once_by[v]
+        u, v = u[once], v[once]
+    # In the order without a key (by u, then v's rank along the first direction), as one sorted
+    # code per pair; rows taken in both orientations meet twice.
+    by_rank = np.argsort(proj[:, 0], kind="stable")
+    rank = np.empty(n, dtype=np.int64)
+    rank[by_rank] = np.arange(n)
+    code = u * np.int64(n) + rank[v]
+    del u, v
+    code = np.unique(code)
+    return code // n, by_rank[code % n]
+
+
+def _keyed_coordinates(
+    rows: np.ndarray, tol: float, key: np.ndarray, key_tol: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Query and target rows with their coordinates for :func:`reverse_row_pairs` with a key:
+    every wanted pair has its query within 2 of its target.
+
+    Rows are oriented by the sign of their projection on a third fixed direction ``d`` (a pair's
+    rows have opposite signs; rows within ``tol`` of zero are taken in both orientations); the
+    positive ones query the negative ones along ``sign * (rows d') / tol + key / key_tol``
+    (``d'`` a second direction), on which a pair's rows differ by at most 1 + 1.
+    """
+    n = rows.shape[0]
+    proj = rows @ _key_directions(rows.shape[1])
+    both = np.abs(proj[:, 0]) <= tol
+    index = np.concatenate((np.arange(n), both.nonzero()[0]))
+    sign = np.where(proj[:, 0] >= 0.0, 1.0, -1.0)
+    sign = np.concatenate((sign, -sign[both]))
+    coordinate = sign * proj[index, 1] / tol + key[index] / key_tol
+    positive = sign > 0.0
+    return index[positive], index[~positive], coordinate[positive], coordinate[~positive]
+
+
+def window_pairs(
+    query_at: np.ndarray, target_at: np.ndarray, width: float
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """All pairs ``(q, t)`` with ``|query_at[q] - target_at[t]| <= width``, by consecutive ``q``,
+    ``t`` in increasing ``target_at``, in blocks of about ``_WINDOW_ENTRIES`` pairs."""
+    order = np.argsort(target_at, kind="stable")
+    sorted_at = target_at[order]
+    lo = np.searchsorted(sorted_at, query_at - width, side="left")
+    hi = np.searchsorted(sorted_at, query_at + width, side="right")
     counts = np.maximum(hi - lo, 0)
-    u = np.repeat(np.arange(n), counts)
-    within = np.arange(u.size) - np.repeat(np.cumsum(counts) - counts, counts)
-    v = order[np.repeat(lo, counts) + within]
-    near = np.abs(proj[u, 1] + proj[v, 1]) <= tol
-    u, v = u[near], v[near]
-    close = np.zeros(u.size, dtype=bool)
-    step = 1 << 16
-    for k in range(0, u.size, step):
-        gap = rows[u[k : k + step]] + rows[v[k : k + step]]
-        close[k : k + step] = np.einsum("ij,ij->i", gap, gap) <= tol * tol
-    return u[close], v[close]
+    ends = np.cumsum(counts)
+    first, n = 0, query_at.size
+    while first < n:
+        done = int(ends[first - 1]) if first else 0
+        last = max(first + 1, int(np.searchsorted(ends, done + _WINDOW_ENTRIES, side="right")))
+        c = counts[first:last]
+        q = np.repeat(np.arange(first, last), c)
+        within = np.arange(q.size) - np.repeat(np.cumsum(c) - c, c)
+        yield q, order[np.repeat(lo[first:last], c) + within]
+        first = last
+
+
+@functools.cache
+def _key_directions(dim: int) -> np.ndarray:
+    """The orienting and the second direction of :func:`_keyed_coordinates` (as
+    :func:`_sort_directions`, another seed)."""
+    w = np.random.default_rng(12346).standard_normal((dim, 2))
+    w /= np.linalg.norm(w, axis=0)
+    w.flags.writeable = False
+    return w
 
 
 @functools.cache

@@ -29,7 +29,7 @@ from tiltgen.explicit.checked_daqp import ClosestPoint, FallbackLP
 from tiltgen.explicit.polytope import concatenated_ranges, reverse_row_pairs
 from tiltgen.explicit.tolerances import AdjacencyTolerances, Tolerances
 
-__all__ = ["PairMap", "facet_adjacency"]
+__all__ = ["Hints", "PairMap", "facet_adjacency"]
 
 _DEFAULT = Tolerances()
 # Speed tuning, not tolerances:
@@ -37,6 +37,7 @@ _ENTRIES = 1 << 18  # (pair, row) entries per vectorised containment test
 _GROUPED = 1 << 21  # beyond this many (pair, row) entries containment is tested by region
 _LAW_PAIRS = 1 << 14  # candidate pairs per vectorised law comparison
 _SPLIT_PAIRS = 256  # candidate pairs below which they are tested in this process
+_BALL_PAIRS = 1 << 17  # candidate pairs per containment test at the hint points
 
 
 class PairMap(Protocol):
@@ -49,6 +50,13 @@ class PairMap(Protocol):
     def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list: ...
 
 
+class Hints(NamedTuple):
+    """Points ``points[k]`` (in ``theta``) on the facet of row ``rows[k]``."""
+
+    rows: np.ndarray
+    points: np.ndarray
+
+
 def facet_adjacency(
     A: np.ndarray,
     b: np.ndarray,
@@ -57,7 +65,7 @@ def facet_adjacency(
     theta_ub: np.ndarray,
     *,
     candidates: np.ndarray | None = None,
-    hints: np.ndarray | None = None,
+    hints: Hints | None = None,
     laws: tuple[np.ndarray, np.ndarray] | None = None,
     tol: Tolerances = _DEFAULT,
     pair_map: PairMap | None = None,
@@ -67,8 +75,8 @@ def facet_adjacency(
     in the convention of :class:`~tiltgen.explicit.partition.Partition` (sorted, symmetric).
 
     ``candidates`` (a mask of rows) restricts the rows that may be shared (default: all rows but
-    the box faces). ``hints`` (rows x nth, NaN where unknown) are points on each row's facet,
-    tried first (both rows' of a pair and their midpoint). ``laws = (K, c)`` of a continuous
+    the box faces). ``hints`` are points on some rows' facets, tried first (both rows' of a pair
+    and their midpoint). ``laws = (K, c)`` of a continuous
     solution (an mp-QP's) rule out pairs whose laws differ on the common hyperplane (on a shared
     piece they are equal, and so on its whole hyperplane). ``tol`` is the solver's tolerances.
     ``pair_map`` tests the pairs in parts (on workers); each pair's verdict is its own, so the
@@ -80,26 +88,29 @@ def facet_adjacency(
     region = np.repeat(np.arange(nr), np.diff(row_offsets))
     At, bt, center, half, free = _normalised_rows(np.asarray(A, float), np.asarray(b, float),
                                                   theta_lb, theta_ub)  # fmt: skip
-    u, v = _candidate_pairs(At, bt, region, candidates, tol.adjacency)
-    if laws is not None and u.size:
-        keep = _laws_agree(u, region[u], region[v], At, bt, laws, center, half, free, tol.adjacency)
+    law_keys = None if laws is None else _LawKeys(laws, center, half, free, tol.adjacency)
+    u, v = _candidate_pairs(At, bt, region, candidates, tol.adjacency, law_keys)
+    if law_keys is not None and u.size:
+        keep = law_keys.agree(u, region[u], region[v], At, bt)
         u, v = u[keep], v[keep]
     facets = _FacetRows(At, bt, region, row_offsets)
     if At.shape[1] <= 2:
         adjacent = _overlap_on_line(facets, u, v, tol)
     else:
-        ht = None
-        if hints is not None:
-            with np.errstate(invalid="ignore"):
-                ht = ((np.asarray(hints, float) - center) / np.where(free, half, 1.0))[:, free]
+        hu = hv = None
+        if hints is not None:  # normalised, for the rows of the pairs only (NaN where none)
+            hu, hv = (_hint_points(hints, b.size, rows, center, half, free) for rows in (u, v))
         grouped = _grouped(facets, u, v)
         pieces = 1 if pair_map is None else min(pair_map.pieces, u.size // _SPLIT_PAIRS)
         if pieces <= 1:
-            adjacent = _shared_facets(facets, ht, tol, u, v, grouped)
+            adjacent = _shared_facets(facets, tol, u, v, hu, hv, grouped)
         else:
             # Pairs dealt out in turn: neighbouring pairs (of neighbouring regions) cost alike.
-            items = [(u[k::pieces], v[k::pieces], grouped) for k in range(pieces)]
-            parts = pair_map.map(_shared_facets, (facets, ht, tol), items)
+            items = [
+                (u[k::pieces], v[k::pieces], _part(hu, k, pieces), _part(hv, k, pieces), grouped)
+                for k in range(pieces)
+            ]
+            parts = pair_map.map(_shared_facets, (facets, tol), items)
             adjacent = np.zeros(u.size, dtype=bool)
             for k, part in enumerate(parts):
                 adjacent[k::pieces] = part
@@ -111,6 +122,28 @@ def facet_adjacency(
     offsets[1:] = np.cumsum([len(n) for n in neighbours])
     flat = np.array([j for n in neighbours for j in sorted(n)], dtype=np.int64)
     return flat, offsets
+
+
+def _hint_points(
+    hints: Hints,
+    n_rows: int,
+    rows: np.ndarray,
+    center: np.ndarray,
+    half: np.ndarray,
+    free: np.ndarray,
+) -> np.ndarray:
+    """The hints on ``rows`` (NaN where a row has none) in the normalised free parameters."""
+    where = np.full(n_rows, -1, dtype=np.intp)
+    where[np.asarray(hints.rows, dtype=np.intp)] = np.arange(len(hints.rows))
+    k = where[rows]
+    points = np.full((rows.size, center.size), np.nan)
+    points[k >= 0] = np.asarray(hints.points, float)[k[k >= 0]]
+    with np.errstate(invalid="ignore"):
+        return ((points - center) / np.where(free, half, 1.0))[:, free]
+
+
+def _part(points: np.ndarray | None, k: int, pieces: int) -> np.ndarray | None:
+    return None if points is None else points[k::pieces]
 
 
 class _Normalised(NamedTuple):
@@ -131,11 +164,13 @@ def _normalised_rows(
     free = theta_ub > theta_lb
     center = np.where(free, 0.5 * (theta_lb + theta_ub), theta_lb)
     half = np.where(free, 0.5 * (theta_ub - theta_lb), 0.0)
-    At = (A * half)[:, free]
+    At = A[:, free]  # a copy, scaled in place (the rows of a large partition fill GBs)
+    At *= half[free]
     bt = b - A @ center
     norms = np.sqrt(np.einsum("ij,ij->i", At, At))
     scale = np.where(norms > 0.0, norms, 1.0)
-    return _Normalised(At / scale[:, None], bt / scale, center, half, free)
+    At /= scale[:, None]
+    return _Normalised(At, bt / scale, center, half, free)
 
 
 def _candidate_pairs(
@@ -144,55 +179,103 @@ def _candidate_pairs(
     region: np.ndarray,
     candidates: np.ndarray | None,
     tol: AdjacencyTolerances,
+    law_keys: _LawKeys | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The pairs of opposite rows ``(u, v)`` (within ``tol.match``) of two regions, each pair
-    once with ``region[u] < region[v]``; box faces and ``candidates``' complement left out."""
+    once with ``region[u] < region[v]``; box faces and ``candidates``' complement left out.
+    With ``law_keys``, pairs whose laws cannot agree (see :meth:`_LawKeys.agree`) may be left
+    out too (a large partition has many regions on either side of one hyperplane: 279 million
+    opposite pairs on the M = 2 tiltrotor's, whose laws tell them apart)."""
     rows = np.einsum("ij,ij->i", At, At) > 0.5  # rows on fixed parameters only have a = 0
-    box_face = (np.abs(At).max(axis=1, initial=0.0) >= 1.0 - tol.box_normal) & (
-        np.abs(bt - 1.0) <= tol.box_offset
-    )
+    largest = np.maximum(At.max(axis=1, initial=0.0), -At.min(axis=1, initial=0.0))
+    box_face = (largest >= 1.0 - tol.box_normal) & (np.abs(bt - 1.0) <= tol.box_offset)
     rows &= ~box_face
     if candidates is not None:
         rows &= np.asarray(candidates, dtype=bool)
     idx = rows.nonzero()[0]
-    u, v = reverse_row_pairs(np.hstack([At[idx], bt[idx, None]]), tol.match)
-    u, v = idx[u], idx[v]
-    once = region[u] < region[v]  # each pair once, and never a region with itself
-    return u[once], v[once]
+    x = np.hstack([At[idx], bt[idx, None]])
+    # Each pair once, and never a region with itself.
+    if law_keys is None:
+        u, v = reverse_row_pairs(x, tol.match, once_by=region[idx])
+    else:
+        key = law_keys.project(region[idx], x[:, :-1], x[:, -1])
+        slack = law_keys.slack(x[:, -1], tol.match)
+        u, v = reverse_row_pairs(x, tol.match, key, slack, once_by=region[idx])
+    return idx[u], idx[v]
 
 
-def _laws_agree(
-    u: np.ndarray,
-    i: np.ndarray,
-    j: np.ndarray,
-    At: np.ndarray,
-    bt: np.ndarray,
-    laws: tuple[np.ndarray, np.ndarray],
-    center: np.ndarray,
-    half: np.ndarray,
-    free: np.ndarray,
-    tol: AdjacencyTolerances,
-) -> np.ndarray:
-    """Per candidate pair (row ``u`` of region ``i``, a row of region ``j``): whether the laws
-    agree on row ``u``'s hyperplane ``a't = b`` within ``tol.law_rtol``. In ``t``,
-    ``z = Kt t + ct``; with ``D = Kt_i - Kt_j`` and ``d = ct_i - ct_j`` the difference on the
-    hyperplane is ``(D - (D a) a') t + (D a) b + d``, bounded over the box by the row sums of the
-    first term plus the second."""
-    K, c = (np.asarray(x, dtype=float) for x in laws)
-    Kt = (K * half)[:, :, free]
-    ct = c + K @ center
-    scale = np.abs(ct).max(axis=1, initial=0.0) + np.abs(Kt).sum(axis=2).max(axis=1, initial=0.0)
-    bound = tol.law_rtol * max(1.0, float(scale.max(initial=0.0)))
-    keep = np.zeros(u.size, dtype=bool)
-    for lo in range(0, u.size, _LAW_PAIRS):
-        uu, ii, jj = (x[lo : lo + _LAW_PAIRS] for x in (u, i, j))
-        D, d = Kt[ii] - Kt[jj], ct[ii] - ct[jj]
-        a = At[uu]
-        Da = np.einsum("pzf,pf->pz", D, a)
-        rest = D - Da[:, :, None] * a[:, None, :]
-        gap = np.abs(rest).sum(axis=2) + np.abs(Da * bt[uu][:, None] + d)
-        keep[lo : lo + uu.size] = gap.max(axis=1, initial=0.0) <= bound
-    return keep
+class _LawKeys:
+    """The laws ``z = K theta + c`` of the regions of a continuous solution, in the normalised
+    free parameters ``t`` (``z = Kt t + ct``), restricted to the hyperplanes of facets.
+
+    On the hyperplane ``a't = b`` (``a`` unit) of a facet of region ``r``, its law is
+    ``R = [Kt_r - (Kt_r a) a' | (Kt_r a) b + ct_r]`` (the same for ``(-a, -b)``); the laws of
+    two regions sharing a piece of it are equal there. :meth:`project` is one fixed random
+    projection of ``R`` (unit), so that candidate pairs can be searched by it.
+    """
+
+    def __init__(
+        self,
+        laws: tuple[np.ndarray, np.ndarray],
+        center: np.ndarray,
+        half: np.ndarray,
+        free: np.ndarray,
+        tol: AdjacencyTolerances,
+    ) -> None:
+        K, c = (np.asarray(x, dtype=float) for x in laws)
+        self.Kt = (K * half)[:, :, free]
+        self.ct = c + K @ center
+        self.tol = tol
+        sums = np.abs(self.Kt).sum(axis=2).max(axis=1, initial=0.0)
+        scale = np.abs(self.ct).max(axis=1, initial=0.0) + sums
+        self.bound = tol.law_rtol * max(1.0, float(scale.max(initial=0.0)))
+        nz, nf = self.ct.shape[1], self.Kt.shape[2]
+        L = np.random.default_rng(54321).standard_normal(nz * (nf + 1))
+        L /= np.linalg.norm(L)
+        self.L_K, self.L_c = L[: nz * nf].reshape(nz, nf), L[nz * nf :]
+        self.K_norm = float(np.sqrt((self.Kt**2).sum(axis=(1, 2))).max(initial=0.0))
+
+    def project(self, r: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``<R, L>`` of the rows ``a't = b`` of regions ``r``:
+        ``<Kt_r, L_K> + ct_r L_c + (Kt_r a) (b L_c - L_K a)``."""
+        per_region = np.einsum("rzf,zf->r", self.Kt, self.L_K) + self.ct @ self.L_c
+        out = per_region[r]
+        for lo in range(0, r.size, _LAW_PAIRS):
+            rr, aa = r[lo : lo + _LAW_PAIRS], a[lo : lo + _LAW_PAIRS]
+            Ka = np.einsum("pzf,pf->pz", self.Kt[rr], aa)
+            w = b[lo : lo + _LAW_PAIRS, None] * self.L_c - aa @ self.L_K.T
+            out[lo : lo + rr.size] += np.einsum("pz,pz->p", Ka, w)
+        return out
+
+    def slack(self, b: np.ndarray, match: float) -> float:
+        """A bound on ``|project(u) - project(v)|`` for every pair of rows within ``match`` of
+        each other's negative whose laws :meth:`agree`: ``|R_u - R_v| <= sqrt(nz) bound`` on
+        ``u``'s hyperplane (each component's difference is at most ``bound`` in l1), plus
+        what ``v``'s row being off ``u``'s by ``match`` moves ``R_v``
+        (``|Kt| (4 + max |b|) match``), with room for round-off."""
+        nz = self.ct.shape[1]
+        b_max = float(np.abs(b).max(initial=0.0))
+        exact = np.sqrt(nz) * self.bound + self.K_norm * (4.0 + b_max) * match
+        return 1.01 * exact + 1e-12 * max(1.0, self.K_norm * (1.0 + b_max))
+
+    def agree(
+        self, u: np.ndarray, i: np.ndarray, j: np.ndarray, At: np.ndarray, bt: np.ndarray
+    ) -> np.ndarray:
+        """Per candidate pair (row ``u`` of region ``i``, a row of region ``j``): whether the
+        laws agree on row ``u``'s hyperplane ``a't = b`` within ``tol.law_rtol``. With
+        ``D = Kt_i - Kt_j`` and ``d = ct_i - ct_j`` the difference on the hyperplane is
+        ``(D - (D a) a') t + (D a) b + d``, bounded over the box by the row sums of the first
+        term plus the second."""
+        keep = np.zeros(u.size, dtype=bool)
+        for lo in range(0, u.size, _LAW_PAIRS):
+            uu, ii, jj = (x[lo : lo + _LAW_PAIRS] for x in (u, i, j))
+            D, d = self.Kt[ii] - self.Kt[jj], self.ct[ii] - self.ct[jj]
+            a = At[uu]
+            Da = np.einsum("pzf,pf->pz", D, a)
+            rest = D - Da[:, :, None] * a[:, None, :]
+            gap = np.abs(rest).sum(axis=2) + np.abs(Da * bt[uu][:, None] + d)
+            keep[lo : lo + uu.size] = gap.max(axis=1, initial=0.0) <= self.bound
+        return keep
 
 
 class _PairRows(NamedTuple):
@@ -276,27 +359,33 @@ def _overlap_on_line(
 
 def _shared_facets(
     facets: _FacetRows,
-    ht: np.ndarray | None,
     tol: Tolerances,
     u: np.ndarray,
     v: np.ndarray,
+    hu: np.ndarray | None,
+    hv: np.ndarray | None,
     grouped: bool,
 ) -> np.ndarray:
     """Per pair, for three or more free parameters: whether the facets share a ball of radius
-    ``lowdim``, shown at the hint points ``ht`` (rows x nf, NaN where unknown) of both rows and
-    their midpoint where that suffices, else by an LDP on the hyperplane. ``grouped``: the
-    points' rows gathered region by region (:func:`_grouped` of all the pairs, so that the
-    arithmetic does not depend on how they are split)."""
+    ``lowdim``, shown at the hint points ``hu``, ``hv`` (per pair, on row ``u``'s and row
+    ``v``'s facet, normalised; NaN where unknown) and their midpoint where that suffices, else
+    by an LDP on the hyperplane. ``grouped``: the points' rows gathered region by region
+    (:func:`_grouped` of all the pairs, so that the arithmetic does not depend on how they are
+    split)."""
     adjacent = np.zeros(u.size, dtype=bool)
-    if ht is not None and u.size:
-        # Both rows' points and their midpoint, in one pass (NaN points certify nothing).
-        points = np.concatenate((ht[u], ht[v], 0.5 * (ht[u] + ht[v])))
-        uuu, vvv = np.concatenate((u, u, u)), np.concatenate((v, v, v))
-        ball = _ball_at(facets, points, uuu, vvv, tol.lowdim, grouped)
-        adjacent = ball.reshape(3, u.size).any(axis=0)
+    if hu is not None and hv is not None:
+        # Both rows' points and their midpoint, in one pass per block of pairs (NaN points
+        # certify nothing; blocks as the pieces on workers: each pair's verdict is its own).
+        for lo in range(0, u.size, _BALL_PAIRS):
+            part = slice(lo, lo + _BALL_PAIRS)
+            hu_, hv_, u_, v_ = hu[part], hv[part], u[part], v[part]
+            points = np.concatenate((hu_, hv_, 0.5 * (hu_ + hv_)))
+            uuu, vvv = np.concatenate((u_, u_, u_)), np.concatenate((v_, v_, v_))
+            ball = _ball_at(facets, points, uuu, vvv, tol.lowdim, grouped)
+            adjacent[part] = ball.reshape(3, u_.size).any(axis=0)
     todo = (~adjacent).nonzero()[0]
     if todo.size:
-        targets = None if ht is None else ht[u[todo]]
+        targets = None if hu is None else hu[todo]
         adjacent[todo] = _HyperplaneLDP(facets, tol).shared(u[todo], v[todo], targets)
     return adjacent
 

@@ -2,14 +2,14 @@
 a stopped or interrupted solve resumes to the partition an uninterrupted one gives.
 
 The file (``OUT/checkpoint.npz`` for ``tiltgen synth``) holds arrays and a JSON ``meta``
-(format ``tiltgen-checkpoint/1``): the mp-QP's hash and the solver settings it belongs to, the
+(format ``tiltgen-checkpoint/2``): the mp-QP's hash and the solver settings it belongs to, the
 counters, and the coverage loop's scalars (repair rounds, the random generator's state). Ragged
 lists are stored flat with offsets, as in the partition: the regions (active sets in LDP rows,
-facet rows ``[A | -b]`` in the normalised parameters, central points), the queue (chunks that
-were in flight first, then the queue; active sets, hints, the LICQ expansion flag), the sets
-already queued (bit masks, one row of bytes each), the witnesses (source region, facet, point,
-point on the facet, the set searched, solved and covered flags; those found infeasible apart),
-and the coverage samples still open and the cuts.
+facet rows ``[A | -b]`` in the normalised parameters and per row the point its witness was
+taken from, box facets, central points), the queue (chunks that were in flight first, then the
+queue; active sets, hints, the LICQ expansion flag), the sets already queued (bit masks, one row
+of bytes each), the witnesses (source region, facet, the set searched, solved and covered flags;
+those found infeasible apart), and the coverage samples still open and the cuts.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from tiltgen.explicit.solver.region_store import Region
 if TYPE_CHECKING:
     from tiltgen.explicit.solver.exploration import Explorer
 
-FORMAT = "tiltgen-checkpoint/1"
+FORMAT = "tiltgen-checkpoint/2"
 CHECKPOINT_FILE = "checkpoint.npz"  # its name in a synth output
 _CUTS = tuple(f"cuts_{name}" for name in Cuts._fields)
 
@@ -63,13 +63,15 @@ def save_checkpoint(path: Path | None, ex: Explorer, cover: CoverState | None) -
     arrays: dict[str, np.ndarray] = {
         **_ragged("region_active", [r.active for r in regions]),
         **_ragged("region_rows", [np.hstack([r.A, -r.b[:, None]]) for r in regions], nf + 1),
+        **_ragged("region_box", [r.box for r in regions]),
+        "region_on": np.vstack([r.on for r in regions]) if regions else np.zeros((0, nf)),
         "region_center": np.array([r.center for r in regions]).reshape(-1, nf),
         **_ragged("queue_active", [q.active for q in queued]),
         "queue_hint": np.array([q.hint for q in queued]).reshape(-1, nf),
         "queue_expand": np.array([q.expand for q in queued], dtype=bool),
         "seen": _masks(ex.seen, m),
-        **_probes("probe", ex.probes, nf),
-        **_probes("infeasible", ex.infeasible_probes, nf),
+        **_probes("probe", ex.probes),
+        **_probes("infeasible", ex.infeasible_probes),
     }
     meta: dict[str, Any] = {
         "format": FORMAT,
@@ -101,11 +103,15 @@ def load_checkpoint(path: Path | None, ex: Explorer) -> CheckpointState:
     for key, value in ex.key.items():
         if meta.get(key) != value:
             raise MPQPError(f"{path}: the checkpoint is for another mp-QP or settings ({key})")
-    for active, rows, center in zip(
+    on = arrays["region_on"]
+    for active, rows, box, center, lo, hi in zip(
         _unragged(arrays, "region_active", tuple), _unragged(arrays, "region_rows", np.asarray),
-        arrays["region_center"], strict=True,
+        _unragged(arrays, "region_box", np.asarray), arrays["region_center"],
+        arrays["region_rows_offsets"][:-1].tolist(), arrays["region_rows_offsets"][1:].tolist(),
+        strict=True,
     ):  # fmt: skip
-        ex.store.add(Region(active, rows[:, :-1].copy(), -rows[:, -1], center))
+        A, b, box = rows[:, :-1].copy(), -rows[:, -1], box.astype(np.int16)
+        ex.store.add(Region(active, A, b, box, on[lo:hi].copy(), center))
     for active, hint, expand in zip(
         _unragged(arrays, "queue_active", tuple), arrays["queue_hint"], arrays["queue_expand"],
         strict=True,
@@ -132,7 +138,8 @@ def _ragged(name: str, items: list, width: int | None = None) -> dict[str, np.nd
     offsets = np.zeros(len(items) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum(sizes)
     if width is None:
-        flat = np.array([i for x in items for i in x], dtype=np.int64)
+        flat = np.concatenate([np.asarray(x, dtype=np.int64) for x in items] or [np.zeros(0)])
+        flat = flat.astype(np.int64, copy=False)
     else:
         flat = np.vstack(items) if items else np.zeros((0, width))
     return {name: flat, f"{name}_offsets": offsets}
@@ -154,13 +161,11 @@ def _masks(seen: set[int], m: int) -> np.ndarray:
     return np.frombuffer(data, dtype=np.uint8).reshape(len(seen), width)
 
 
-def _probes(name: str, probes: list[Probe], nf: int) -> dict[str, np.ndarray]:
+def _probes(name: str, probes: list[Probe]) -> dict[str, np.ndarray]:
     """The witnesses' fields as arrays."""
     return {
         f"{name}_source": np.array([p.source for p in probes], dtype=np.int64),
         f"{name}_facet": np.array([p.facet for p in probes], dtype=np.int64),
-        f"{name}_point": np.array([p.point for p in probes]).reshape(-1, nf),
-        f"{name}_on": np.array([p.on for p in probes]).reshape(-1, nf),
         f"{name}_solved": np.array([p.solved for p in probes], dtype=bool),
         f"{name}_covered": np.array([p.covered for p in probes], dtype=bool),
         **_ragged(f"{name}_near", [p.near for p in probes]),
@@ -170,9 +175,8 @@ def _probes(name: str, probes: list[Probe], nf: int) -> dict[str, np.ndarray]:
 def _unprobes(name: str, arrays: dict[str, np.ndarray]) -> list[Probe]:
     """The witnesses of :func:`_probes`."""
     fields = zip(
-        arrays[f"{name}_source"].tolist(), arrays[f"{name}_point"],
-        _unragged(arrays, f"{name}_near", tuple), arrays[f"{name}_facet"].tolist(),
-        arrays[f"{name}_on"], arrays[f"{name}_solved"].tolist(),
+        arrays[f"{name}_source"].tolist(), _unragged(arrays, f"{name}_near", tuple),
+        arrays[f"{name}_facet"].tolist(), arrays[f"{name}_solved"].tolist(),
         arrays[f"{name}_covered"].tolist(), strict=True,
     )  # fmt: skip
     return [Probe(*f) for f in fields]

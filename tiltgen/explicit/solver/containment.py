@@ -28,6 +28,9 @@ _REGION_BY_REGION = 64
 _PAIRS_BATCHED = 8
 # Batched pairs go in chunks of at most this many gathered rows (bounded copies).
 _GATHERED_ROWS = 1 << 16
+# The graph search of covered_near goes through the points in blocks of this many (bounded
+# pair arrays: a point meets a few hundred regions within three steps).
+_RING_POINTS = 2048
 # Beyond this many gathered row entries per region, batched pairs are tested region by region
 # (one product per region costs about as much as gathering 8000 entries).
 _GATHER_PER_REGION = 8000
@@ -68,7 +71,7 @@ class PlainContainment:
 
     def _inside(self, t: np.ndarray, j: int) -> bool:
         region = self.store.regions[j]
-        return bool((region.A @ t - region.b).max() <= self.tol)
+        return bool((region.A @ t - region.b).max(initial=-np.inf) <= self.tol)
 
 
 class TunedContainment(PlainContainment):
@@ -101,19 +104,23 @@ def covered_near(
     containment: Containment,
     points: np.ndarray,
     actives: Sequence[tuple[int, ...]],
+    rings: int = 1,
 ) -> np.ndarray:
     """Per point (rows): whether a region contains it among those of its active set
-    ``actives[k]`` (the QP's, or the set across a facet) and of the sets differing from it by
-    one constraint (:meth:`RegionStore.near`).
+    ``actives[k]`` (the QP's, or the set across a facet), of the sets differing from it by
+    one constraint (:meth:`RegionStore.near`) and, for ``rings`` > 1, of the regions up to
+    ``rings - 1`` further steps away along :meth:`RegionStore.graph`.
 
     Witnesses and samples nearly always lie there, which saves scanning every region: the region
-    of the set itself is tried for all points at once, then the others for the points still open.
+    of the set itself is tried for all points at once, then the others ring by ring for the
+    points still open. The work is the pairs tried, whatever the number of regions.
     """
     out = np.zeros(points.shape[0], dtype=bool)
     own = [store.by_active.get(active, -1) for active in actives]
     index = [k for k, j in enumerate(own) if j >= 0]
+    tried_index, tried_regions = list(index), [own[k] for k in index]
     if index:
-        _mark(out, containment, points, index, [own[k] for k in index])
+        _mark(out, containment, points, index, tried_regions)
     index, regions = [], []
     for k, (active, hit) in enumerate(zip(actives, out.tolist(), strict=True)):
         if not hit:
@@ -122,7 +129,46 @@ def covered_near(
             regions.extend(near)
     if index:
         _mark(out, containment, points, index, regions)
+    if rings > 1:
+        tried = Pairs(
+            np.array(tried_index + index, dtype=np.intp),
+            np.array(tried_regions + regions, dtype=np.intp),
+        )
+        _search_rings(out, store, containment, points, tried, rings - 1)
     return out
+
+
+def _search_rings(
+    out: np.ndarray,
+    store: RegionStore,
+    containment: Containment,
+    points: np.ndarray,
+    tried: Pairs,
+    rings: int,
+) -> None:
+    """Set ``out[k]`` where a region ``rings`` or fewer graph steps from the regions ``tried``
+    for point ``k`` contains it (points already covered skipped), in blocks of points."""
+    indptr, indices = store.graph()
+    nr = np.intp(len(store))
+    open_points = np.unique(tried.index[~out[tried.index]])
+    for lo in range(0, open_points.size, _RING_POINTS):
+        block = open_points[lo : lo + _RING_POINTS]
+        mask = np.isin(tried.index, block)
+        k, j = tried.index[mask], tried.regions[mask]
+        seen = np.unique(k * nr + j)
+        for _ in range(rings):
+            degree = indptr[j + 1] - indptr[j]
+            step, _starts = concatenated_ranges(indptr[j], degree)
+            key = np.unique(np.repeat(k, degree) * nr + indices[step])
+            key = key[~np.isin(key, seen, assume_unique=True)]
+            if not key.size:
+                break
+            seen = np.union1d(seen, key)
+            k, j = key // nr, key % nr
+            hit = containment.in_pairs(points, Pairs(k, j))
+            out[k[hit]] = True
+            still = ~out[k]
+            k, j = k[still], j[still]
 
 
 def _mark(
@@ -146,7 +192,7 @@ def any_by_region(store: RegionStore, points: np.ndarray, tol: float) -> np.ndar
         return np.zeros(n, dtype=bool)
     rest, lifted_T = np.arange(n), np.hstack((points, np.ones((n, 1)))).T.copy()  # (t; 1)
     for lo, hi in zip(offsets[:-1].tolist(), offsets[1:].tolist(), strict=True):
-        outside = (rows[lo:hi] @ lifted_T).max(axis=0) > tol
+        outside = (rows[lo:hi] @ lifted_T).max(axis=0, initial=-np.inf) > tol
         if not outside.all():
             rest, lifted_T = rest.compress(outside), lifted_T.compress(outside, axis=1)
             if not rest.size:
@@ -181,14 +227,18 @@ def pairs_gathered(store: RegionStore, points: np.ndarray, pairs: Pairs, tol: fl
     index_, regions_ = pairs
     region_sizes = np.diff(offsets)
     lifted = np.hstack((points, np.ones((points.shape[0], 1))))  # (t; 1)
-    out = np.zeros(index_.size, dtype=bool)
-    step = max(1, _GATHERED_ROWS // int(region_sizes[regions_].max()))
+    # A region without rows (besides the box's) contains every point of the box.
+    out = region_sizes[regions_] == 0
+    step = max(1, _GATHERED_ROWS // max(1, int(region_sizes[regions_].max(initial=0))))
     for lo in range(0, index_.size, step):
         k, j = index_[lo : lo + step], regions_[lo : lo + step]
-        sizes = region_sizes[j]
+        some = region_sizes[j] > 0
+        k, j, sizes = k[some], j[some], region_sizes[j[some]]
+        if not k.size:
+            continue
         row, starts = concatenated_ranges(offsets[j], sizes)
         excess = np.einsum("ij,ij->i", rows[row], lifted[np.repeat(k, sizes)])
-        out[lo : lo + k.size] = np.maximum.reduceat(excess, starts) <= tol
+        out[lo : lo + step][some] = np.maximum.reduceat(excess, starts) <= tol
     return out
 
 
@@ -204,9 +254,9 @@ def pairs_by_region(store: RegionStore, points: np.ndarray, pairs: Pairs, tol: f
     for lo, hi in zip(first, [*first[1:], regions_.size], strict=True):
         j = int(regions_[lo])
         block = rows[offsets[j] : offsets[j + 1]]
-        step = max(1, _BLAS_SERIAL_FLOPS // block.size)
+        step = max(1, _BLAS_SERIAL_FLOPS // max(1, block.size))
         for k in range(lo, hi, step):
             points_k = index_[k : min(hi, k + step)]
-            inside = (block @ lifted[points_k].T).max(axis=0) <= tol
+            inside = (block @ lifted[points_k].T).max(axis=0, initial=-np.inf) <= tol
             out[order[k : k + points_k.size]] = inside
     return out

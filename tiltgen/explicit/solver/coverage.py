@@ -8,6 +8,7 @@ A sample outside every region that a witness beyond the feasible set shows infea
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -15,6 +16,7 @@ import numpy as np
 
 from tiltgen.explicit.solver.containment import TunedContainment, covered_near
 from tiltgen.explicit.solver.cuts import Cuts, InfeasibleCuts
+from tiltgen.explicit.solver.region_store import RegionStore
 
 if TYPE_CHECKING:
     from tiltgen.explicit.solver.exploration import Explorer
@@ -24,23 +26,44 @@ if TYPE_CHECKING:
 _CONTAINMENT_ROWS = 5000
 # The repair rounds search around an uncovered point at these distances, four directions each.
 _REPAIR_RADII = (1e-6, 1e-5, 1e-4, 1e-3)
+# Graph steps searched around the QP's region of a witness or sample before all regions are: on
+# the tiltrotor's M = 2 partition (78,821 regions) 13 % of the witnesses that miss the region
+# across their facet also miss the QP's region and its neighbours; three steps further leave
+# 0.6 % of them to the scan over all regions.
+_RINGS = 4
+# Witnesses are searched in blocks of this many (their points are recomputed, not kept).
+_PROBE_BLOCK = 1 << 15
 
 
 @dataclass(slots=True)
 class Probe:
-    """A witness point beyond a facet of region ``source``.
+    """The witness beyond facet ``facet`` (a row of its ``A``) of region ``source``.
 
     ``near`` is the active set whose region and neighbours are searched for the point: the set
-    across the facet, and once the QP has been solved there (``solved``), its active set.
+    across the facet, and once the QP has been solved there (``solved``), its active set. The
+    points are not kept (a million witnesses in the tiltrotor's M = 2 solve) but recomputed
+    from the region (:func:`on_facets`, :func:`witness_points`).
     """
 
     source: int
-    point: np.ndarray
     near: tuple[int, ...]
-    facet: int = -1  # the facet's row in the source region
-    on: np.ndarray | None = None  # the point the witness was taken from (on the facet)
+    facet: int
     solved: bool = False
     covered: bool = False  # a region contains the point
+
+
+def on_facets(store: RegionStore, probes: list[Probe]) -> np.ndarray:
+    """The points on the facets the witnesses of ``probes`` were taken from (rows)."""
+    regions = store.regions
+    return np.array([regions[p.source].on[p.facet] for p in probes]).reshape(-1, store.nf)
+
+
+def witness_points(store: RegionStore, probes: list[Probe], step: float) -> np.ndarray:
+    """The witnesses of ``probes`` (rows): ``step`` beyond the facet along its unit normal,
+    clipped to the box, as :mod:`.facets` took them."""
+    regions = store.regions
+    normals = np.array([regions[p.source].A[p.facet] for p in probes]).reshape(-1, store.nf)
+    return np.clip(on_facets(store, probes) + step * normals, -1.0, 1.0)
 
 
 class Coverage:
@@ -67,26 +90,26 @@ class Coverage:
     def resolve_probes(self) -> tuple[list[Probe], bool]:
         """Match witnesses to the regions containing them.
 
-        A witness outside the region across its facet (degenerate facets, thin regions jumped
-        over) gets the QP solved there: it is dropped if the QP is infeasible (the facet bounds
-        the feasible set), else the QP's active set is queued and searched. Returns the feasible
-        witnesses that no region contains and whose set was not just queued, and whether a
-        set was queued.
+        A witness outside the region across its facet and its neighbours (degenerate facets,
+        thin regions jumped over) gets the QP solved there: it is dropped if the QP is
+        infeasible (the facet bounds the feasible set), else the QP's active set is queued and
+        its region searched, with the regions up to ``_RINGS`` steps from it; only what is still
+        open is tested against all regions. Returns the feasible witnesses that no region
+        contains and whose set was not just queued, and whether a set was queued.
         """
         ex = self.ex
-        # Regions change only in Explorer.run, so the containment tests are batched: first near
-        # the sets across the facets (or the QP's, found in an earlier call), then near the QP's
-        # active sets found here, then among all regions.
-        self._search_near([p for p in ex.probes if not p.covered])
+        self._search_near([p for p in ex.probes if not p.covered], rings=1)
+        points = self._each_point([p for p in ex.probes if not p.covered and not p.solved])
         kept, open_probes, solved, new = [], [], [], False
         for probe in ex.probes:
             if not probe.covered and not probe.solved:
-                active = ex.sub.active_set_at(probe.point)
+                point = next(points)
+                active = ex.sub.active_set_at(point)
                 if active is None:
                     ex.infeasible_probes.append(probe)
                     continue
                 probe.near, probe.solved = active, True
-                if ex.push(active, probe.point):
+                if ex.push(active, point):
                     new = True
                     kept.append(probe)
                     continue
@@ -94,19 +117,31 @@ class Coverage:
             kept.append(probe)
             open_probes.append(probe)
         ex.probes = kept
-        self._search_near(solved)
+        self._search_near(solved, rings=_RINGS)
         open_probes = [p for p in open_probes if not p.covered]
-        points = np.array([p.point for p in open_probes]).reshape(-1, ex.ldp.nf)
-        for probe, hit in zip(open_probes, self.containment.in_any(points).tolist(), strict=True):
+        hits = self.containment.in_any(self.points(open_probes))
+        for probe, hit in zip(open_probes, hits.tolist(), strict=True):
             probe.covered = hit
         return [p for p in open_probes if not p.covered], new
 
-    def _search_near(self, probes: list[Probe]) -> None:
-        """Mark the ``probes`` that a region of their ``near`` set or its neighbours contains."""
-        points = np.array([p.point for p in probes]).reshape(-1, self.ex.ldp.nf)
-        hits = covered_near(self.ex.store, self.containment, points, [p.near for p in probes])
-        for probe, hit in zip(probes, hits.tolist(), strict=True):
-            probe.covered = hit
+    def points(self, probes: list[Probe]) -> np.ndarray:
+        """The witnesses' points (rows)."""
+        return witness_points(self.ex.store, probes, self.ex.settings.tolerances.witness)
+
+    def _each_point(self, probes: list[Probe]) -> Iterator[np.ndarray]:
+        """The witnesses' points one by one (computed in blocks)."""
+        for lo in range(0, len(probes), _PROBE_BLOCK):
+            yield from self.points(probes[lo : lo + _PROBE_BLOCK])
+
+    def _search_near(self, probes: list[Probe], rings: int) -> None:
+        """Mark the ``probes`` that a region of their ``near`` set or its neighbours (``rings``
+        of them, see :func:`.containment.covered_near`) contains, in blocks."""
+        for lo in range(0, len(probes), _PROBE_BLOCK):
+            block = probes[lo : lo + _PROBE_BLOCK]
+            near = [p.near for p in block]
+            hits = covered_near(self.ex.store, self.containment, self.points(block), near, rings)
+            for probe, hit in zip(block, hits.tolist(), strict=True):
+                probe.covered = hit
 
     def uncovered(self, points: np.ndarray) -> np.ndarray:
         """The points (rows) that no region contains and where the QP is feasible.
@@ -126,7 +161,8 @@ class Coverage:
         actives = [ex.sub.active_set_at(t) for t in points]
         feasible = [i for i, a in enumerate(actives) if a is not None]
         rest = points[feasible]
-        rest = rest[~covered_near(ex.store, containment, rest, [actives[i] for i in feasible])]
+        near = [actives[i] for i in feasible]
+        rest = rest[~covered_near(ex.store, containment, rest, near, _RINGS)]
         return rest[~containment.in_any(rest)]
 
     def infeasible_beyond(self, points: np.ndarray) -> np.ndarray:
@@ -141,8 +177,8 @@ class Coverage:
                 offsets,
                 np.array([q.source for q in new]),
                 np.array([q.facet for q in new]),
-                np.array([q.on for q in new]),
-                np.array([q.point for q in new]),
+                on_facets(self.ex.store, new),
+                self.points(new),
             )
         return self.cuts.beyond(points)
 
@@ -150,14 +186,15 @@ class Coverage:
         """Seed exploration around uncovered points: QPs at nearby points, all +-1 sets of the
         region the point was probed from; whether anything new was queued."""
         ex, new = self.ex, False
-        for probe in probes:
+        witnesses = self.points(probes)
+        for probe, point in zip(probes, witnesses, strict=True):
             active = ex.store.regions[probe.source].active
             for i in range(ex.ldp.m):
                 if i in active:
-                    new |= ex.push(tuple(x for x in active if x != i), probe.point)
+                    new |= ex.push(tuple(x for x in active if x != i), point)
                 else:
-                    new |= ex.push(tuple(sorted((*active, i))), probe.point)
-        for t in [p.point for p in probes] + list(points):
+                    new |= ex.push(tuple(sorted((*active, i))), point)
+        for t in [*witnesses, *points]:
             for radius in _REPAIR_RADII:
                 for d in rng.standard_normal((4, ex.ldp.nf)):
                     new |= self.seed_point(np.clip(t + radius * d / np.linalg.norm(d), -1.0, 1.0))

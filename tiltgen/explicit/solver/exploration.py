@@ -36,14 +36,14 @@ import numpy as np
 from tiltgen.explicit.checked_daqp import INF, ClosestPoint, FallbackLP
 from tiltgen.explicit.mpqp import MPQP, MPQPError
 from tiltgen.explicit.partition import Partition
-from tiltgen.explicit.solver.adjacency import facet_adjacency
+from tiltgen.explicit.solver.adjacency import Hints, facet_adjacency
 from tiltgen.explicit.solver.checkpoint import (
     CheckpointState,
     CoverState,
     load_checkpoint,
     save_checkpoint,
 )
-from tiltgen.explicit.solver.coverage import Coverage, Probe
+from tiltgen.explicit.solver.coverage import Coverage, Probe, on_facets
 from tiltgen.explicit.solver.evaluation import (
     ChunkResult,
     Evaluator,
@@ -55,7 +55,7 @@ from tiltgen.explicit.solver.evaluation import (
 from tiltgen.explicit.solver.laws import region_laws
 from tiltgen.explicit.solver.ldp import LDPForm, to_ldp
 from tiltgen.explicit.solver.reduction import RowReduction, reduce_rows
-from tiltgen.explicit.solver.region_rows import DUAL, PRIMAL
+from tiltgen.explicit.solver.region_rows import BOX, DUAL, PRIMAL
 from tiltgen.explicit.solver.region_store import Region, RegionStore
 from tiltgen.explicit.solver.run_control import RunControl
 from tiltgen.explicit.solver.subproblems import Status, Subproblems
@@ -64,6 +64,8 @@ from tiltgen.explicit.tolerances import Tolerances
 if TYPE_CHECKING:
     from tiltgen.explicit.solver.distributed import Cluster
 
+# Regions mapped to theta at a time when the partition is assembled (bounded temporaries).
+_ASSEMBLY_REGIONS = 4096
 # Where DAQP cannot find a start point, HiGHS decides; if it fails too, no claim is made.
 _START_LP = FallbackLP(strict=True)
 
@@ -163,6 +165,13 @@ class Explorer:
         """Candidates queued or in flight."""
         return len(self.queue) + sum(len(chunk) for chunk, _ in self.pending)
 
+    def release(self) -> None:
+        """Drop the regions, witnesses and sets seen, once the partition's arrays hold what is
+        needed of them (a large partition's exploration state is GBs)."""
+        self.store = RegionStore(self.ldp.nf)
+        self.probes, self.infeasible_probes, self.seen = [], [], set()
+        self.checkpoint_extra = lambda: None
+
     def save_checkpoint(self) -> None:
         """Write the state to the control's checkpoint file (chunks in flight queued again)."""
         save_checkpoint(self.control.checkpoint, self, self.checkpoint_extra())
@@ -199,10 +208,16 @@ class Explorer:
 
     def _add_region(self, active: tuple[int, ...], facets: RegionFacets) -> None:
         """Record a region (``active`` with its facets) and queue the sets across its facets."""
-        index = self.store.add(Region(active, facets.A, facets.b, facets.center))
+        n = int(np.count_nonzero(facets.kinds != BOX))  # the box facets come last
+        # Copies, not views: a view would keep the evaluation's whole arrays alive.
+        region = Region(
+            active, facets.A[:n].copy(), facets.b[:n].copy(), facets.index[n:].astype(np.int16),
+            facets.on[:n].copy(), facets.center.copy(),
+        )  # fmt: skip
+        index = self.store.add(region)
         # Beyond each facet the set differing by the facet's constraint; the witness is checked
         # against it later, and only where it is not inside that region is the QP solved there.
-        kinds, indices = facets.kinds.tolist(), facets.index.tolist()
+        kinds, indices = facets.kinds[:n].tolist(), facets.index[:n].tolist()
         for facet, (kind, i) in enumerate(zip(kinds, indices, strict=True)):
             if kind == PRIMAL:
                 neighbour = tuple(sorted((*active, i)))
@@ -210,9 +225,8 @@ class Explorer:
                 neighbour = tuple(x for x in active if x != i)
             else:
                 continue
-            witness = facets.witnesses[facet]
-            self.probes.append(Probe(index, witness, neighbour, facet=facet, on=facets.on[facet]))
-            self.push(neighbour, witness)
+            self.probes.append(Probe(index, neighbour, facet))
+            self.push(neighbour, facets.witnesses[facet])
 
 
 def solve(
@@ -272,6 +286,7 @@ def solve(
         meta = _meta(ex, mpqp, (t_explore, t_total), cover_counts, reduction)
         meta["resumed"] = state is not None
         control.phase("laws and exact adjacency", len(ex.store))
+        del cover  # its containment tests hold the store, which _assemble releases
         # The adjacency's pairs on the evaluator's workers too.
         return _assemble(ex, ldp, mpqp, meta)
     finally:
@@ -379,6 +394,8 @@ class _CoverLoop:
                     new = coverage.repair(open_probes, self.open_samples, self.rng)
             if not new:
                 return self.rounds, len(open_probes), int(self.open_samples.shape[0])
+            # A resume continues from here: the exploration of what the round queued.
+            ex.control.check_time(len(ex.store), ex.save_checkpoint)
             ex.run()
 
 
@@ -415,12 +432,10 @@ def _assemble(ex: Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
     regions = ex.store.regions
     nr = len(regions)
     nth, nz = mpqp.nth, mpqp.nz
-    row_offsets = _offsets([r.b.size for r in regions])
+    row_offsets = _offsets([r.b.size + r.box.size for r in regions])
     active_offsets = _offsets([len(r.active) for r in regions])
     if nr:
-        A_ldp = np.vstack([r.A for r in regions])
-        b_ldp = np.concatenate([r.b for r in regions])
-        A, b = ldp.halfspaces_to_theta(A_ldp, b_ldp, row_offsets)
+        A, b = _theta_rows(regions, ldp, row_offsets)
         rows = ldp.rows[np.concatenate([r.active for r in regions]).astype(np.intp)]
         actives = rows.astype(np.int64)
         K, c = region_laws(mpqp, actives, active_offsets, ldp.free)
@@ -428,10 +443,14 @@ def _assemble(ex: Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
         A, b = np.zeros((0, nth)), np.zeros(0)
         K, c = np.zeros((0, nz, nth)), np.zeros((0, nz))
         actives = np.zeros(0, np.int64)
+    interior = ldp.theta(np.array([r.center for r in regions]).reshape(nr, ldp.nf))
+    del regions  # released with the explorer's state
     t0 = time.perf_counter()
     adjacency, adjacency_offsets = np.zeros(0, dtype=np.int64), np.zeros(nr + 1, dtype=np.int64)
     if ex.settings.adjacency and nr:
         adjacency, adjacency_offsets = _adjacency(ex, ldp, mpqp, A, b, row_offsets, (K, c))
+    else:
+        ex.release()
     meta["seconds_adjacency"] = time.perf_counter() - t0
     meta["seconds_total"] += time.perf_counter() - t_start
     return Partition(
@@ -447,9 +466,28 @@ def _assemble(ex: Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
         active_set_offsets=active_offsets,
         adjacency=adjacency,
         adjacency_offsets=adjacency_offsets,
-        interior_points=ldp.theta(np.array([r.center for r in regions]).reshape(nr, ldp.nf)),
+        interior_points=interior,
         meta=meta,
     ).sealed()
+
+
+def _theta_rows(
+    regions: list[Region], ldp: LDPForm, row_offsets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """All regions' facets (the box's included) in ``theta``, ``_ASSEMBLY_REGIONS`` regions at a
+    time (the mapping works row by row and region by region: the same rows as all at once, and
+    temporaries of bounded size)."""
+    A, b = np.empty((int(row_offsets[-1]), ldp.center.size)), np.empty(int(row_offsets[-1]))
+    for lo in range(0, len(regions), _ASSEMBLY_REGIONS):
+        hi = min(lo + _ASSEMBLY_REGIONS, len(regions))
+        facets = [r.all_facets(ldp.nf) for r in regions[lo:hi]]
+        rows = slice(row_offsets[lo], row_offsets[hi])
+        A[rows], b[rows] = ldp.halfspaces_to_theta(
+            np.vstack([A for A, _ in facets]),
+            np.concatenate([b for _, b in facets]),
+            row_offsets[lo : hi + 1] - row_offsets[lo],
+        )
+    return A, b
 
 
 def _adjacency(
@@ -464,15 +502,16 @@ def _adjacency(
     """The exact adjacency of the regions ``A theta <= b`` (:func:`.adjacency.facet_adjacency`).
 
     The facets of constraints (primal and dual rows) may be shared, each with any number of
-    regions; the points the facet witnesses were taken from certify most pairs.
+    regions; the points the facet witnesses were taken from certify most pairs. The explorer's
+    state is released first (the partition's arrays hold what is needed of it).
     """
     probes = ex.probes + ex.infeasible_probes
     shared = np.array([row_offsets[p.source] + p.facet for p in probes], dtype=np.intp)
     candidates = np.zeros(b.size, dtype=bool)
     candidates[shared] = True
-    hints = np.full((b.size, mpqp.nth), np.nan)
-    if probes:
-        hints[shared] = ldp.theta(np.array([p.on for p in probes]))
+    hints = Hints(shared, ldp.theta(on_facets(ex.store, probes)))
+    del probes
+    ex.release()
     return facet_adjacency(
         A,
         b,

@@ -1,4 +1,10 @@
-"""The regions the exploration has found, indexed by active set, with all their rows stacked."""
+"""The regions the exploration has found, indexed by active set, with all their rows stacked.
+
+A region's facets on the parameter box are kept as indices, not rows: most facets of a region
+of a many-parameter problem are box facets (71 % of the rows of the tiltrotor's M = 2
+partition), and no point the exploration tests lies outside the box, so containment never
+needs them.
+"""
 
 from __future__ import annotations
 
@@ -9,19 +15,37 @@ import numpy as np
 
 @dataclass(eq=False, slots=True)
 class Region:
-    """A critical region in the normalised parameters ``t``."""
+    """A critical region in the normalised parameters ``t``: ``A t <= b`` and the box facets
+    ``box`` (indices into the box rows ``[I; -I] t <= 1``), in the order of its facets (the box
+    facets last). ``on`` holds per row of ``A`` the point on that facet its witness was taken
+    from (see :mod:`.facets`)."""
 
     active: tuple[int, ...]  # LDP rows
-    A: np.ndarray  # facets: A t <= b
+    A: np.ndarray
     b: np.ndarray
+    box: np.ndarray
+    on: np.ndarray
     center: np.ndarray
+
+    def all_facets(self, nf: int) -> tuple[np.ndarray, np.ndarray]:
+        """All its facets ``A t <= b``, the box facets included (last)."""
+        A_box, b_box = box_rows(self.box, nf)
+        return np.vstack((self.A, A_box)), np.concatenate((self.b, b_box))
+
+
+def box_rows(box: np.ndarray, nf: int) -> tuple[np.ndarray, np.ndarray]:
+    """The rows ``A t <= b`` of the box facets ``box`` (indices into ``[I; -I] t <= 1``)."""
+    eye = np.eye(nf)
+    return np.vstack((eye, -eye))[box], np.ones(box.size)  # as .region_rows makes them
 
 
 class RegionStore:
     """The regions in the order found, by active set and by the subsets one constraint smaller,
-    and all their rows ``[A | -b]`` (``[A | -b] (t; 1) <= 0`` inside) stacked in region order."""
+    and all their rows ``[A | -b]`` (``[A | -b] (t; 1) <= 0`` inside; box facets left out, so
+    only for points in the box) stacked in region order."""
 
     def __init__(self, nf: int) -> None:
+        self.nf = nf
         self.regions: list[Region] = []
         self.by_active: dict[tuple[int, ...], int] = {}
         # Regions whose active set is the key plus one constraint: (that constraint, region).
@@ -29,6 +53,11 @@ class RegionStore:
         # The first _offsets[-1] rows of a buffer that grows geometrically, and their offsets.
         self._rows = np.zeros((0, nf + 1))
         self._offsets = np.zeros(1, dtype=np.intp)
+        # The pairs of regions whose active sets differ by one constraint (both orders), for the
+        # regions up to _linked, and their adjacency lists (CSR) once asked for.
+        self._links = (np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
+        self._linked = 0
+        self._graph = (np.zeros(1, dtype=np.intp), np.zeros(0, dtype=np.intp))
 
     def __len__(self) -> int:
         return len(self.regions)
@@ -55,8 +84,8 @@ class RegionStore:
         return near
 
     def rows(self) -> tuple[np.ndarray, np.ndarray]:
-        """All regions' rows as ``[A | -b]``, stacked in region order, and their offsets; regions
-        added since the last call are appended."""
+        """All regions' rows as ``[A | -b]`` (box facets left out), stacked in region order,
+        and their offsets; regions added since the last call are appended."""
         done, lo = self._offsets.size - 1, int(self._offsets[-1])
         if done < len(self.regions):
             new = self.regions[done:]
@@ -70,3 +99,24 @@ class RegionStore:
             np.negative(np.concatenate([r.b for r in new]), out=self._rows[lo:hi, -1])
             self._offsets = np.concatenate((self._offsets, ends))
         return self._rows[: self._offsets[-1]], self._offsets
+
+    def graph(self) -> tuple[np.ndarray, np.ndarray]:
+        """The regions' :meth:`near` relation as adjacency lists: region ``j``'s neighbours are
+        ``indices[indptr[j] : indptr[j + 1]]``; regions added since the last call are linked."""
+        done = self._linked
+        if done < len(self.regions):
+            first, second = [], []
+            for j in range(done, len(self.regions)):
+                for k in self.near(self.regions[j].active):
+                    first.append(j)
+                    second.append(k)
+                    if k < done:  # a new region's old neighbour (new ones link themselves)
+                        first.append(k)
+                        second.append(j)
+            source = np.concatenate((self._links[0], np.array(first, dtype=np.intp)))
+            target = np.concatenate((self._links[1], np.array(second, dtype=np.intp)))
+            self._links, self._linked = (source, target), len(self.regions)
+            indptr = np.zeros(len(self.regions) + 1, dtype=np.intp)
+            np.cumsum(np.bincount(source, minlength=len(self.regions)), out=indptr[1:])
+            self._graph = (indptr, target[np.argsort(source, kind="stable")])
+        return self._graph

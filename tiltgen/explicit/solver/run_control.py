@@ -41,8 +41,9 @@ def peak_memory_bytes() -> int:
 class RunControl:
     """Limits, checkpoints and progress of one solve.
 
-    ``max_regions`` and ``time_limit`` (seconds) stop the exploration between chunks with
-    :class:`SolveStopped`, after writing the checkpoint. A checkpoint goes to ``checkpoint``
+    ``max_regions`` and ``time_limit`` (seconds) stop the exploration between chunks (the time
+    limit also after each coverage round) with :class:`SolveStopped`, after writing the
+    checkpoint. A checkpoint goes to ``checkpoint``
     (None: none) every ``checkpoint_regions`` new regions or ``checkpoint_seconds``, whichever
     comes first. With ``progress``, a bar if ``stream`` (default stderr) is a terminal, else a
     line every ``progress_seconds`` and one at the end. ``resume`` starts from the checkpoint.
@@ -85,13 +86,18 @@ class RunControl:
         the time limit (raises :class:`SolveStopped` after saving)."""
         now = self.elapsed()
         self._show(regions, frontier, now)
-        if self.time_limit is not None and now > self.time_limit:
-            self.stop(f"time limit {self.time_limit:g} s", regions, save)
+        self.check_time(regions, save)
         done, when = self._last_checkpoint
         due = regions - done >= self.checkpoint_regions or now - when >= self.checkpoint_seconds
         if self.checkpoint is not None and due:
             save()
             self._last_checkpoint = (regions, now)
+
+    def check_time(self, regions: int, save: Callable[[], None]) -> None:
+        """Stop (see :meth:`stop`) if the time limit has passed: between chunks and after each
+        coverage round."""
+        if self.time_limit is not None and self.elapsed() > self.time_limit:
+            self.stop(f"time limit {self.time_limit:g} s", regions, save)
 
     def stop(self, reason: str, regions: int, save: Callable[[], None]) -> None:
         """Write the checkpoint (if asked for) and raise :class:`SolveStopped`."""
