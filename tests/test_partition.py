@@ -243,9 +243,9 @@ def test_reverse_row_pairs_finds_all(window, monkeypatch):
     assert len(expected) == 2 * (50 + 10)  # both orders, near misses excluded
     # With a key: the pairs whose keys are close, in the same order, including rows taken in
     # both orientations (projections near zero along the orienting direction).
-    from tiltgen.explicit.polytope import _key_directions
+    from tiltgen.explicit.polytope import _KEY_SEED, _directions
 
-    d = _key_directions(4)[:, 0]
+    d = _directions(4, _KEY_SEED)[:, 0]
     rows[170] -= (rows[170] @ d) * d  # on the orienting direction's zero
     rows[171] = -rows[170]
     u, v = reverse_row_pairs(rows, 1e-6)

@@ -112,7 +112,7 @@ def reverse_row_pairs(
     n = rows.shape[0]
     if n == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
-    proj = rows @ _sort_directions(rows.shape[1])
+    proj = rows @ _directions(rows.shape[1], _SORT_SEED)
     if key is None:
         at, width = proj[:, 0], tol
         queries = targets = np.arange(n)
@@ -170,7 +170,7 @@ def _keyed_coordinates(
     (``d'`` a second direction), on which a pair's rows differ by at most 1 + 1.
     """
     n = rows.shape[0]
-    proj = rows @ _key_directions(rows.shape[1])
+    proj = rows @ _directions(rows.shape[1], _KEY_SEED)
     both = np.abs(proj[:, 0]) <= tol
     index = np.concatenate((np.arange(n), both.nonzero()[0]))
     sign = np.where(proj[:, 0] >= 0.0, 1.0, -1.0)
@@ -202,21 +202,16 @@ def window_pairs(
         first = last
 
 
-@functools.cache
-def _key_directions(dim: int) -> np.ndarray:
-    """The orienting and the second direction of :func:`_keyed_coordinates` (as
-    :func:`_sort_directions`, another seed)."""
-    w = np.random.default_rng(12346).standard_normal((dim, 2))
-    w /= np.linalg.norm(w, axis=0)
-    w.flags.writeable = False
-    return w
+# The seeds of the fixed directions: reverse_row_pairs' sorting pair, and the orienting pair of
+# its search with a key (_keyed_coordinates).
+_SORT_SEED, _KEY_SEED = 12345, 12346
 
 
 @functools.cache
-def _sort_directions(dim: int) -> np.ndarray:
-    """The two fixed (seeded) unit directions of :func:`reverse_row_pairs` in ``dim`` dimensions,
-    as columns (read-only: shared between calls)."""
-    w = np.random.default_rng(12345).standard_normal((dim, 2))
+def _directions(dim: int, seed: int) -> np.ndarray:
+    """Two fixed (seeded) unit directions in ``dim`` dimensions, as columns (read-only: shared
+    between calls)."""
+    w = np.random.default_rng(seed).standard_normal((dim, 2))
     w /= np.linalg.norm(w, axis=0)
     w.flags.writeable = False
     return w

@@ -99,7 +99,9 @@ def facet_adjacency(
     else:
         hu = hv = None
         if hints is not None:  # normalised, for the rows of the pairs only (NaN where none)
-            hu, hv = (_hint_points(hints, b.size, rows, center, half, free) for rows in (u, v))
+            where = np.full(b.size, -1, dtype=np.intp)
+            where[np.asarray(hints.rows, dtype=np.intp)] = np.arange(len(hints.rows))
+            hu, hv = (_hint_points(hints, where[rows], center, half, free) for rows in (u, v))
         grouped = _grouped(facets, u, v)
         pieces = 1 if pair_map is None else min(pair_map.pieces, u.size // _SPLIT_PAIRS)
         if pieces <= 1:
@@ -125,18 +127,10 @@ def facet_adjacency(
 
 
 def _hint_points(
-    hints: Hints,
-    n_rows: int,
-    rows: np.ndarray,
-    center: np.ndarray,
-    half: np.ndarray,
-    free: np.ndarray,
+    hints: Hints, k: np.ndarray, center: np.ndarray, half: np.ndarray, free: np.ndarray
 ) -> np.ndarray:
-    """The hints on ``rows`` (NaN where a row has none) in the normalised free parameters."""
-    where = np.full(n_rows, -1, dtype=np.intp)
-    where[np.asarray(hints.rows, dtype=np.intp)] = np.arange(len(hints.rows))
-    k = where[rows]
-    points = np.full((rows.size, center.size), np.nan)
+    """The hints ``k`` (-1: none, then NaN) in the normalised free parameters."""
+    points = np.full((k.size, center.size), np.nan)
     points[k >= 0] = np.asarray(hints.points, float)[k[k >= 0]]
     with np.errstate(invalid="ignore"):
         return ((points - center) / np.where(free, half, 1.0))[:, free]

@@ -138,8 +138,8 @@ def _ragged(name: str, items: list, width: int | None = None) -> dict[str, np.nd
     offsets = np.zeros(len(items) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum(sizes)
     if width is None:
-        flat = np.concatenate([np.asarray(x, dtype=np.int64) for x in items] or [np.zeros(0)])
-        flat = flat.astype(np.int64, copy=False)
+        empty = [np.zeros(0, dtype=np.int64)]
+        flat = np.concatenate([np.asarray(x, dtype=np.int64) for x in items] or empty)
     else:
         flat = np.vstack(items) if items else np.zeros((0, width))
     return {name: flat, f"{name}_offsets": offsets}

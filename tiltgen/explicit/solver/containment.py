@@ -150,11 +150,15 @@ def _search_rings(
     for point ``k`` contains it (points already covered skipped), in blocks of points."""
     indptr, indices = store.graph()
     nr = np.intp(len(store))
-    open_points = np.unique(tried.index[~out[tried.index]])
-    for lo in range(0, open_points.size, _RING_POINTS):
-        block = open_points[lo : lo + _RING_POINTS]
-        mask = np.isin(tried.index, block)
-        k, j = tried.index[mask], tried.regions[mask]
+    open_ = ~out[tried.index]
+    if not open_.any():
+        return
+    order = np.argsort(tried.index[open_], kind="stable")
+    by_point, regions = tried.index[open_][order], tried.regions[open_][order]
+    # Blocks of _RING_POINTS open points, each a slice of the pairs sorted by point.
+    first = np.flatnonzero(np.diff(by_point, prepend=-1))[::_RING_POINTS]
+    for lo, hi in zip(first.tolist(), [*first[1:].tolist(), by_point.size], strict=True):
+        k, j = by_point[lo:hi], regions[lo:hi]
         seen = np.unique(k * nr + j)
         for _ in range(rings):
             degree = indptr[j + 1] - indptr[j]
