@@ -189,6 +189,52 @@ static void backward(int m, const struct factor *f, real_t b[EMPC_NZ])
     }
 }
 
+/* acc[0..3] += col[0..3] y. */
+static inline void add_four(real_t acc[4], const real_t col[4], real_t y)
+{
+    for (int l = 0; l < 4; ++l) {
+        acc[l] += col[l] * y;
+    }
+}
+
+/* out = start + sum_j cols[j] y_j (N_LANES is a multiple of 4), eight lanes at a time, then
+ * four: their sums stay in registers over all j, in independent chains on a host's two-lane
+ * vectors (lane by lane over the whole array, every product would store and reload its lane's
+ * sum). The same additions in the same order as lane by lane. */
+static void lane_sums(int n, const real_t (*cols)[EMPC_N_LANES], const real_t y[], const real_t start[EMPC_N_LANES], real_t out[EMPC_N_LANES])
+{
+    int i = 0;
+    for (; (i + 8) <= EMPC_N_LANES; i += 8) {
+        /* two arrays of four, not one of eight: GCC keeps these in registers */
+        real_t lo[4];
+        real_t hi[4];
+        for (int l = 0; l < 4; ++l) {
+            lo[l] = start[i + l];
+            hi[l] = start[i + 4 + l];
+        }
+        for (int j = 0; j < n; ++j) {
+            add_four(lo, &cols[j][i], y[j]);
+            add_four(hi, &cols[j][i + 4], y[j]);
+        }
+        for (int l = 0; l < 4; ++l) {
+            out[i + l] = lo[l];
+            out[i + 4 + l] = hi[l];
+        }
+    }
+    if (i < EMPC_N_LANES) {
+        real_t acc[4];
+        for (int l = 0; l < 4; ++l) {
+            acc[l] = start[i + l];
+        }
+        for (int j = 0; j < n; ++j) {
+            add_four(acc, &cols[j][i], y[j]);
+        }
+        for (int l = 0; l < 4; ++l) {
+            out[i + l] = acc[l];
+        }
+    }
+}
+
 /* Row i's violation, its distance from z in the H metric (unit rows): g_i - w_i for a normal,
  * -g_n - w_i for the negation of normal n = i - N_NORMALS, with g = G z - s and s = S x. */
 static real_t violation(int i, const real_t z[EMPC_NZ], const real_t s[EMPC_N_LANES])
@@ -201,20 +247,15 @@ static real_t violation(int i, const real_t z[EMPC_NZ], const real_t s[EMPC_N_LA
     return ((i < EMPC_N_NORMALS) ? g : -g) - empc_tables.as_w[i];
 }
 
-/* v = every row's violation. g column by column (the tables hold G transposed): the inner loop
- * carries no dependency, so it pipelines (and vectorises on a host); a pair of rows shares its
- * g. */
+/* v = every row's violation; a pair of rows shares its g = G z - s (see lane_sums). */
 static void violations(const real_t z[EMPC_NZ], const real_t s[EMPC_N_LANES], real_t v[EMPC_NC])
 {
     real_t g[EMPC_N_LANES];
+    real_t minus_s[EMPC_N_LANES];
     for (int i = 0; i < EMPC_N_LANES; ++i) {
-        g[i] = -s[i];
+        minus_s[i] = -s[i];
     }
-    for (int k = 0; k < EMPC_NZ; ++k) {
-        for (int i = 0; i < EMPC_N_LANES; ++i) {
-            g[i] += empc_tables.as_Gt[k][i] * z[k];
-        }
-    }
+    lane_sums(EMPC_NZ, empc_tables.as_Gt, z, minus_s, g);
     for (int i = 0; i < EMPC_N_NORMALS; ++i) {
         v[i] = g[i] - empc_tables.as_w[i];
     }
@@ -311,16 +352,16 @@ static empc_status dual_active_set(const real_t xc[EMPC_NX], real_t eps, real_t 
     int steps = 0;
     empc_status status = EMPC_OK;
     bool searching = true;
-    /* s = S x over the columns of S that are not zero, column by column (see violations). */
-    for (int i = 0; i < EMPC_N_LANES; ++i) {
-        s[i] = 0.0;
-    }
+    /* s = S x over the columns of S that are not zero. */
+    real_t xs[EMPC_N_S_COLS];
+    real_t zeros[EMPC_N_LANES];
     for (int j = 0; j < EMPC_N_S_COLS; ++j) {
-        const real_t xj = xc[empc_tables.as_S_cols[j]];
-        for (int i = 0; i < EMPC_N_LANES; ++i) {
-            s[i] += empc_tables.as_St[j][i] * xj;
-        }
+        xs[j] = xc[empc_tables.as_S_cols[j]];
     }
+    for (int i = 0; i < EMPC_N_LANES; ++i) {
+        zeros[i] = 0.0;
+    }
+    lane_sums(EMPC_N_S_COLS, empc_tables.as_St, xs, zeros, s);
     for (int k = 0; k < EMPC_NZ; ++k) {
         /* a dot product: NZ is too short a loop to vectorise, and the sum stays in a register */
         real_t acc = 0.0;
