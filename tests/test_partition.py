@@ -268,6 +268,11 @@ def test_reverse_row_pairs_finds_all(window, monkeypatch):
             np.testing.assert_array_equal(ov, v[once])
         assert (170, 171) in set(zip(ku.tolist(), kv.tolist(), strict=True))
     assert 0 < np.count_nonzero(np.abs(key[u] - key[v]) <= 1e-3) < u.size
+    # A single row on the negative side of the orienting direction: no query row at all.
+    lone = rows[:1] * (-1.0 if rows[0] @ d > 0 else 1.0)
+    for lone_key in (None, key[:1]):
+        eu, ev = reverse_row_pairs(lone, 1e-6, lone_key, 1e-3, once_by=group[:1])
+        assert eu.size == ev.size == 0
 
 
 @pytest.mark.parametrize("max_entries", [256, 256 * 7, 256 * 40, 10**9])

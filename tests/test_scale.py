@@ -4,6 +4,9 @@ limit with a checkpoint and resumes from it, and the progress line off a termina
 from __future__ import annotations
 
 import io
+import os
+import platform
+import sys
 
 import numpy as np
 import pytest
@@ -16,7 +19,7 @@ from tiltgen.explicit.mpqp import save_mpqp
 from tiltgen.explicit.solver import solve
 from tiltgen.explicit.solver.evaluation import SerialEvaluator
 from tiltgen.explicit.solver.ldp import LDPForm
-from tiltgen.explicit.solver.run_control import RunControl, SolveStopped
+from tiltgen.explicit.solver.run_control import RunControl, SolveStopped, return_freed_memory
 from tiltgen.explicit.tolerances import Tolerances
 
 
@@ -92,10 +95,14 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
     """Two evaluators on a LocalCluster (two workers, or the owner and one worker), chunks
     given to whichever is free, the adjacency's pairs split between them: the same regions in
     the same order."""
+    import dask
+    import distributed  # noqa: F401  (its configuration's defaults)
+
     from tiltgen.explicit.solver import adjacency
     from tiltgen.explicit.solver.distributed import DaskCluster
 
     monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
+    log_length = dask.config.get("distributed.admin.low-level-log-length")
     with DaskCluster(jobs=2, owner_evaluates=owner_evaluates) as cluster:
         # By default the owner is one of the two evaluators: one worker process.
         assert cluster.threads == (2 if owner_evaluates is False else 1)
@@ -103,6 +110,9 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
         assert evaluator.pieces == 2
         evaluator.close()
         part = solve(_problem(), progress=False, cluster=cluster)
+        # Messages sent are not kept for debugging (they held the chunks' data).
+        assert len(cluster.client.scheduler_comm.recent_message_log) == 0
+    assert dask.config.get("distributed.admin.low-level-log-length") == log_length
     assert part.content_hash() == serial.content_hash()
     assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]
 
@@ -236,3 +246,24 @@ def test_synth_stopped_by_a_limit_leaves_only_the_checkpoint(tmp_path):
     assert resumed.exit_code == 0, resumed.output
     assert sorted(p.name for p in out.iterdir()) == ["mpqp.npz", "partition.npz"]
     assert np.array_equal(np.load(out / "partition.npz")["b"], first)
+
+
+def _resident_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
+    reason="glibc's malloc_trim",
+)
+def test_freed_small_blocks_go_back_to_the_system():
+    """Small blocks freed between survivors stay resident until :func:`return_freed_memory`
+    (what the explorer's release relies on before the exact adjacency)."""
+    blocks = [np.ones(512) for _ in range(60_000)]  # 4 kB each, from malloc's heap
+    survivors = blocks[::50]
+    del blocks
+    before = _resident_bytes()
+    return_freed_memory()
+    assert before - _resident_bytes() > 100e6  # of the 240 MB freed
+    assert all(s.sum() == 512 for s in survivors)

@@ -87,7 +87,7 @@ def concatenated_ranges(starts: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarr
 
 # Speed tuning: the window searches compare at most about this many entries at a time
 # (bounded memory).
-_WINDOW_ENTRIES = 1 << 22
+_WINDOW_ENTRIES = 1 << 20
 
 
 def reverse_row_pairs(
@@ -120,7 +120,13 @@ def reverse_row_pairs(
     else:
         queries, targets, query_at, target_at = _keyed_coordinates(rows, tol, key, key_tol)
         width = 2.0
-    found_u, found_v = [], []
+        # Found in the order without a key (by u, then v's rank along the first direction), as
+        # one sorted code per pair, gathered block by block (10^7 pairs on a large partition).
+        by_rank = np.argsort(proj[:, 0], kind="stable")
+        rank = np.empty(n, dtype=np.int64)
+        rank[by_rank] = np.arange(n)
+    none = np.zeros(0, dtype=np.intp)
+    found_u, found_v, codes = [none], [none], [none.astype(np.int64)]
     for u, v in window_pairs(query_at, target_at, width):
         u, v = queries[u], targets[v]
         near = np.abs(proj[u, 1] + proj[v, 1]) <= tol
@@ -132,30 +138,44 @@ def reverse_row_pairs(
         for k in range(0, u.size, step):
             gap = rows[u[k : k + step]] + rows[v[k : k + step]]
             close[k : k + step] = np.einsum("ij,ij->i", gap, gap) <= tol * tol
-        found_u.append(u[close])
-        found_v.append(v[close])
-    u, v = np.concatenate(found_u), np.concatenate(found_v)
+        u, v = u[close], v[close]
+        if key is None:
+            if once_by is not None:
+                once = once_by[u] < once_by[v]
+                u, v = u[once], v[once]
+            found_u.append(u)
+            found_v.append(v)
+        else:
+            codes.append(np.unique(_pair_codes(u, v, once_by, rank)))
     if key is None:
-        if once_by is None:
-            return u, v
-        once = once_by[u] < once_by[v]
-        return u[once], v[once]
+        return np.concatenate(found_u), np.concatenate(found_v)
+    # Rows taken in both orientations meet twice (np.unique would hold three copies).
+    code = np.concatenate(codes)
+    del codes
+    code.sort()
+    first = np.empty(code.size, dtype=bool)
+    first[:1] = True
+    np.not_equal(code[1:], code[:-1], out=first[1:])
+    code = code[first]
+    del first
+    u = code // n
+    code %= n  # in place: its rank of v (the codes are the bulk of the memory here)
+    return u, by_rank[code]
+
+
+def _pair_codes(
+    u: np.ndarray, v: np.ndarray, once_by: np.ndarray | None, rank: np.ndarray
+) -> np.ndarray:
+    """``u * n + rank[v]`` per pair (``n`` rows), both orders of each; with ``once_by``, only
+    the order with ``once_by[u] < once_by[v]`` (none within one group)."""
     if once_by is None:
-        u, v = np.concatenate((u, v)), np.concatenate((v, u))  # both orders
+        u, v = np.concatenate((u, v)), np.concatenate((v, u))
     else:
         swap = once_by[u] > once_by[v]
         u, v = np.where(swap, v, u), np.where(swap, u, v)
         once = once_by[u] < once_by[v]
         u, v = u[once], v[once]
-    # In the order without a key (by u, then v's rank along the first direction), as one sorted
-    # code per pair; rows taken in both orientations meet twice.
-    by_rank = np.argsort(proj[:, 0], kind="stable")
-    rank = np.empty(n, dtype=np.int64)
-    rank[by_rank] = np.arange(n)
-    code = u * np.int64(n) + rank[v]
-    del u, v
-    code = np.unique(code)
-    return code // n, by_rank[code % n]
+    return u * np.int64(rank.size) + rank[v]
 
 
 def _keyed_coordinates(

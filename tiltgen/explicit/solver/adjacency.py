@@ -93,6 +93,7 @@ def facet_adjacency(
     if law_keys is not None and u.size:
         keep = law_keys.agree(u, region[u], region[v], At, bt)
         u, v = u[keep], v[keep]
+    del law_keys  # the laws in the normalised parameters: a copy of K
     facets = _FacetRows(At, bt, region, row_offsets)
     if At.shape[1] <= 2:
         adjacent = _overlap_on_line(facets, u, v, tol)

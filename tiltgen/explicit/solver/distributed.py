@@ -56,8 +56,14 @@ class DaskCluster:
     def __init__(
         self, address: str | None = None, jobs: int = 1, owner_evaluates: bool | None = None
     ) -> None:
+        import dask
         from distributed import Client, LocalCluster
 
+        # Every connection's sender keeps its last messages under 1 MB for debugging (1000 by
+        # default): here the chunks' candidates and their hints, which pinned about a GB of the
+        # owner's memory on the M = 2 tiltrotor (the LocalCluster's scheduler runs in it too).
+        # Restored on close.
+        self._config = dask.config.set({"distributed.admin.low-level-log-length": 0})
         self._local = None
         if owner_evaluates is None:
             owner_evaluates = address is None and jobs >= 2
@@ -84,6 +90,7 @@ class DaskCluster:
         self.client.close()
         if self._local is not None:
             self._local.close()
+        self._config.__exit__(None, None, None)
 
     def __enter__(self) -> DaskCluster:
         return self

@@ -57,7 +57,7 @@ from tiltgen.explicit.solver.ldp import LDPForm, to_ldp
 from tiltgen.explicit.solver.reduction import RowReduction, reduce_rows
 from tiltgen.explicit.solver.region_rows import BOX, DUAL, PRIMAL
 from tiltgen.explicit.solver.region_store import Region, RegionStore
-from tiltgen.explicit.solver.run_control import RunControl
+from tiltgen.explicit.solver.run_control import RunControl, return_freed_memory
 from tiltgen.explicit.solver.subproblems import Status, Subproblems
 from tiltgen.explicit.tolerances import Tolerances
 
@@ -171,6 +171,7 @@ class Explorer:
         self.store = RegionStore(self.ldp.nf)
         self.probes, self.infeasible_probes, self.seen = [], [], set()
         self.checkpoint_extra = lambda: None
+        return_freed_memory()
 
     def save_checkpoint(self) -> None:
         """Write the state to the control's checkpoint file (chunks in flight queued again)."""

@@ -9,6 +9,8 @@ checkpoint, see :mod:`.checkpoint`).
 
 from __future__ import annotations
 
+import ctypes
+import gc
 import resource
 import sys
 import time
@@ -19,7 +21,7 @@ from typing import TextIO
 
 from tqdm import tqdm
 
-__all__ = ["RunControl", "SolveStopped"]
+__all__ = ["RunControl", "SolveStopped", "return_freed_memory"]
 
 
 class SolveStopped(Exception):
@@ -35,6 +37,21 @@ def peak_memory_bytes() -> int:
     """The peak resident memory of this process (Linux reports kB, macOS bytes)."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return int(peak if sys.platform == "darwin" else peak * 1024)
+
+
+def return_freed_memory() -> None:
+    """Hand the memory freed so far back to the system: glibc keeps the blocks of freed small
+    objects for reuse (a large partition's exploration state is millions of them), and the
+    exact adjacency's arrays, too large for those blocks, would come on top. Elsewhere than on
+    glibc, only a garbage collection."""
+    gc.collect()
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        trim = ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):  # not glibc (musl has no malloc_trim)
+        return
+    trim(0)
 
 
 @dataclass
