@@ -267,3 +267,17 @@ def test_freed_small_blocks_go_back_to_the_system():
     return_freed_memory()
     assert before - _resident_bytes() > 100e6  # of the 240 MB freed
     assert all(s.sum() == 512 for s in survivors)
+
+
+def test_dask_cluster_that_does_not_come_up_restores_the_configuration():
+    """No scheduler at the address: the error, and the message log's length as it was."""
+    import dask
+    import distributed  # noqa: F401  (its configuration's defaults)
+
+    from tiltgen.explicit.solver.distributed import DaskCluster
+
+    log_length = dask.config.get("distributed.admin.low-level-log-length")
+    with dask.config.set({"distributed.comm.timeouts.connect": "0.5s"}):
+        with pytest.raises(OSError):
+            DaskCluster(address="tcp://127.0.0.1:9")
+    assert dask.config.get("distributed.admin.low-level-log-length") == log_length

@@ -62,20 +62,27 @@ class DaskCluster:
         # Every connection's sender keeps its last messages under 1 MB for debugging (1000 by
         # default): here the chunks' candidates and their hints, which pinned about a GB of the
         # owner's memory on the M = 2 tiltrotor (the LocalCluster's scheduler runs in it too).
-        # Restored on close.
+        # Restored on close (or if no cluster comes up).
         self._config = dask.config.set({"distributed.admin.low-level-log-length": 0})
         self._local = None
         if owner_evaluates is None:
             owner_evaluates = address is None and jobs >= 2
         self.owner_evaluates = owner_evaluates
-        if address is None:
-            n_workers = max(1, jobs - 1) if owner_evaluates else jobs
-            self._local = LocalCluster(
-                n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None
-            )
-            self.client: Client = Client(self._local)
-        else:
-            self.client = Client(address)
+        try:
+            if address is None:
+                n_workers = max(1, jobs - 1) if owner_evaluates else jobs
+                self._local = LocalCluster(
+                    n_workers=n_workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                )
+                self.client: Client = Client(self._local)
+            else:
+                self.client = Client(address)
+        except BaseException:
+            self._config.__exit__(None, None, None)
+            raise
 
     @property
     def threads(self) -> int:
