@@ -322,6 +322,50 @@ def test_daqp_false_empty_verdict_is_rechecked(monkeypatch):
     assert sub.n_fallback == 1
 
 
+def test_farkas_certificate_spares_the_lp_only_where_it_would_say_empty(monkeypatch):
+    """FallbackLP: a set empty by more than twice the accepted violation is shown so by a
+    Farkas certificate without the LP; thin non-empty sets, and sets empty by less, still go to
+    the LP; over random thin sets the verdicts are the LP's alone."""
+    lp_calls = []
+    real = scipy.optimize.linprog
+
+    def counted(*args, **kwargs):
+        lp_calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(checked_daqp.scipy.optimize, "linprog", counted)
+    lp = checked_daqp.FallbackLP(bounds=(-2.0, 2.0))
+    rng = np.random.default_rng(5)
+    a = rng.standard_normal(3)
+    a /= np.linalg.norm(a)
+    loose = np.hstack([rng.standard_normal((6, 3)), np.full((6, 1), 5.0)])
+
+    def point(low: float, high: float):  # {low <= a'x <= high} and loose rows
+        A = np.vstack([a, -a, loose[:, :3]])
+        upper = np.concatenate([[high, -low], loose[:, 3]])
+        lp_calls.clear()
+        return lp.point(A, upper, np.full(8, -checked_daqp.INF), 1e-9, 1e-10), len(lp_calls)
+
+    assert point(0.1, -0.1) == (None, 0)  # empty by 0.1: certified
+    thin = ((0.0, 1e-12, False), (0.6e-9, -0.6e-9, False), (1.5e-9, -1.5e-9, True))
+    for low, high, empty in thin:
+        x, calls = point(low, high)
+        assert calls == 1 and (x is None) == empty, (low, high)
+    # Random thin sets around a point, some shifted to empty: the LP's verdicts.
+    verdicts, certified = [], 0
+    for _ in range(150):
+        A = rng.standard_normal((12, 4))
+        upper = A @ rng.uniform(-1, 1, 4) + rng.choice([-1e-3, -1e-8, -1e-9, 0.0, 1e-6], 12)
+        args = (A, upper, np.full(12, -checked_daqp.INF), 1e-9, 1e-10)
+        lp_calls.clear()
+        verdicts.append(lp.point(*args) is None)
+        certified += verdicts[-1] and not lp_calls
+        with monkeypatch.context() as m:
+            m.setattr(checked_daqp, "_farkas_empty", lambda *a: False)
+            assert (lp.point(*args) is None) == verdicts[-1]
+    assert 0 < certified <= sum(verdicts) < len(verdicts)
+
+
 def _brute_force_adjacency(part: Partition) -> list[set[int]]:
     """Reference adjacency: for every pair of regions whose bounding boxes meet, and every row
     ``k`` of the first, the largest ball within row ``k``'s hyperplane inside both closures (an

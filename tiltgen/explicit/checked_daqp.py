@@ -92,6 +92,8 @@ class FallbackLP:
         has_upper, has_lower = upper[ms:] < INF, lower[ms:] > -INF
         rows = np.vstack([A[has_upper], -A[has_lower]])
         rhs = np.concatenate([upper[ms:][has_upper], -lower[ms:][has_lower]])
+        if not self.margin and _farkas_empty(rows, rhs, lo, hi, accept):
+            return None  # the LP's value would exceed accept: the LP is spared
         sign = 1.0 if self.margin else -1.0
         extra = (-np.inf, 1.0) if self.margin else (0.0, np.inf)
         options: dict[str, object] = {} if self.presolve else {"presolve": False}
@@ -115,6 +117,36 @@ class FallbackLP:
         x = np.asarray(res.x[:-1])
         value = violation(A, upper, lower, x) if self.recheck else res.fun
         return x if value <= accept else None
+
+
+def _farkas_empty(
+    R: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, accept: float
+) -> bool:
+    """Whether every ``x`` in the box ``[lo, hi]`` violates some row of ``R x <= d`` by more
+    than twice ``accept``, shown by a Farkas certificate: for ``y >= 0``,
+    ``max_i (R x - d)_i >= y'(R x - d) / sum(y) >= (min_box (R'y)'x - d'y) / sum(y)``.
+
+    ``y`` comes from the non-negative least squares ``R'y = 0``, ``d'y = -1`` (Lawson-Hanson,
+    a fraction of the LP's cost); the bound is taken less its round-off. Where it holds, the
+    feasibility LP's value (its largest violation, within HiGHS's tolerance far below
+    ``accept``) exceeds ``accept`` too, so the verdict is the LP's; elsewhere (a set thin but
+    not empty, a certificate too weak) the LP decides. The thin sets of unreduced mp-QPs
+    (nearly all of their LPs) are shown empty this way.
+    """
+    if not d.size or not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        return False
+    n = R.shape[1]
+    target = np.zeros(n + 1)
+    target[-1] = -1.0
+    y, _ = scipy.optimize.nnls(np.vstack([R.T, d[None, :]]), target)
+    total = float(y.sum())
+    if total <= 0.0:
+        return False
+    g = R.T @ y
+    lowest = float(np.minimum(g * lo, g * hi).sum())  # min over the box of g'x
+    bound = lowest - float(d @ y)
+    size = float(np.abs(d) @ y + (np.abs(R).T @ y) @ np.maximum(np.abs(lo), np.abs(hi)))
+    return bound - 4.0 * (n + d.size) * np.finfo(float).eps * size > 2.0 * accept * total
 
 
 def violation(
