@@ -189,12 +189,24 @@ static void backward(int m, const struct factor *f, real_t b[EMPC_NZ])
     }
 }
 
-/* acc[0..3] += col[0..3] y. */
+/* acc[0..3] += col[0..3] y, written out: as a loop it stays one on a Cortex-M (no vector unit
+ * to turn it into), and the sums then live in memory, not registers (a median call on the
+ * Cortex-M7 took 8,585 instructions so, 5,577 written out). */
 static inline void add_four(real_t acc[4], const real_t col[4], real_t y)
 {
-    for (int l = 0; l < 4; ++l) {
-        acc[l] += col[l] * y;
-    }
+    acc[0] += col[0] * y;
+    acc[1] += col[1] * y;
+    acc[2] += col[2] * y;
+    acc[3] += col[3] * y;
+}
+
+/* to[0..3] = from[0..3], written out as add_four. */
+static inline void copy_four(real_t to[4], const real_t from[4])
+{
+    to[0] = from[0];
+    to[1] = from[1];
+    to[2] = from[2];
+    to[3] = from[3];
 }
 
 /* out = start + sum_j cols[j] y_j (N_LANES is a multiple of 4), eight lanes at a time, then
@@ -208,30 +220,22 @@ static void lane_sums(int n, const real_t (*cols)[EMPC_N_LANES], const real_t y[
         /* two arrays of four, not one of eight: GCC keeps these in registers */
         real_t lo[4];
         real_t hi[4];
-        for (int l = 0; l < 4; ++l) {
-            lo[l] = start[i + l];
-            hi[l] = start[i + 4 + l];
-        }
+        copy_four(lo, &start[i]);
+        copy_four(hi, &start[i + 4]);
         for (int j = 0; j < n; ++j) {
             add_four(lo, &cols[j][i], y[j]);
             add_four(hi, &cols[j][i + 4], y[j]);
         }
-        for (int l = 0; l < 4; ++l) {
-            out[i + l] = lo[l];
-            out[i + 4 + l] = hi[l];
-        }
+        copy_four(&out[i], lo);
+        copy_four(&out[i + 4], hi);
     }
     if (i < EMPC_N_LANES) {
         real_t acc[4];
-        for (int l = 0; l < 4; ++l) {
-            acc[l] = start[i + l];
-        }
+        copy_four(acc, &start[i]);
         for (int j = 0; j < n; ++j) {
             add_four(acc, &cols[j][i], y[j]);
         }
-        for (int l = 0; l < 4; ++l) {
-            out[i + l] = acc[l];
-        }
+        copy_four(&out[i], acc);
     }
 }
 
