@@ -90,10 +90,10 @@ _INDEX_COUNTS = {
 }
 _IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 _PER_LINE = 16  # integers per line in the tables
-# The loops over the normals (S x, G z) run over a multiple of this many rows, the tables padded
-# with zero rows: an AVX vector of doubles. GCC's -O2 vectorises a loop only if no remainder is
-# left (its "very cheap" cost model); this halves the host's time at -O2 and costs a Cortex-M,
-# which has no vector unit for double, at most three multiply-adds per column.
+# The sums over the normals (S x, G z: the C's lane_sums) take four lanes at a time, eight where
+# they can, in registers; the tables are padded with zero rows to a multiple of this. A
+# Cortex-M, which has no vector unit for double, pays at most three zero multiply-adds per
+# column.
 VECTOR_LANES = 4
 
 
