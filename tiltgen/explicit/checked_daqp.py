@@ -133,8 +133,8 @@ def _farkas_empty(
     not empty, a certificate too weak) the LP decides. The thin sets of unreduced mp-QPs
     (nearly all of their LPs) are shown empty this way.
     """
-    if not d.size or not (np.isfinite(lo).all() and np.isfinite(hi).all()):
-        return False
+    if not d.size or not (np.isfinite(lo).all() and np.isfinite(hi).all()) or (lo > hi).any():
+        return False  # (an empty box is the LP's to report)
     n = R.shape[1]
     target = np.zeros(n + 1)
     target[-1] = -1.0
