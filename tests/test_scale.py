@@ -95,14 +95,11 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
     """Two evaluators on a LocalCluster (two workers, or the owner and one worker), chunks
     given to whichever is free, the adjacency's pairs split between them: the same regions in
     the same order."""
-    import dask
-    import distributed  # noqa: F401  (its configuration's defaults)
-
     from tiltgen.explicit.solver import adjacency
     from tiltgen.explicit.solver.distributed import DaskCluster
 
     monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
-    log_length = dask.config.get("distributed.admin.low-level-log-length")
+    log_length = _message_log_length()
     with DaskCluster(jobs=2, owner_evaluates=owner_evaluates) as cluster:
         # By default the owner is one of the two evaluators: one worker process.
         assert cluster.threads == (2 if owner_evaluates is False else 1)
@@ -112,7 +109,7 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
         part = solve(_problem(), progress=False, cluster=cluster)
         # Messages sent are not kept for debugging (they held the chunks' data).
         assert len(cluster.client.scheduler_comm.recent_message_log) == 0
-    assert dask.config.get("distributed.admin.low-level-log-length") == log_length
+    assert _message_log_length() == log_length
     assert part.content_hash() == serial.content_hash()
     assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]
 
@@ -272,12 +269,20 @@ def test_freed_small_blocks_go_back_to_the_system():
 def test_dask_cluster_that_does_not_come_up_restores_the_configuration():
     """No scheduler at the address: the error, and the message log's length as it was."""
     import dask
-    import distributed  # noqa: F401  (its configuration's defaults)
 
     from tiltgen.explicit.solver.distributed import DaskCluster
 
-    log_length = dask.config.get("distributed.admin.low-level-log-length")
+    log_length = _message_log_length()
     with dask.config.set({"distributed.comm.timeouts.connect": "0.5s"}):
         with pytest.raises(OSError):
             DaskCluster(address="tcp://127.0.0.1:9")
-    assert dask.config.get("distributed.admin.low-level-log-length") == log_length
+    assert _message_log_length() == log_length
+
+
+def _message_log_length() -> int:
+    """Dask's setting that DaskCluster changes while it is open (distributed imported first:
+    it registers the default)."""
+    import dask
+    import distributed  # noqa: F401
+
+    return dask.config.get("distributed.admin.low-level-log-length")

@@ -146,6 +146,7 @@ def reverse_row_pairs(
             found_u.append(u)
             found_v.append(v)
         else:
+            # unique per block too: 0.05 GB less at the peak of the M = 2 tiltrotor's search
             codes.append(np.unique(_pair_codes(u, v, once_by, rank)))
     if key is None:
         return np.concatenate(found_u), np.concatenate(found_v)
