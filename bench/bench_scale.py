@@ -26,6 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench.bench_solver import PPOPTLaw, ensure_ppopt, ppopt_checks, run_ppopt
 from tiltgen.explicit.mpqp import MPQP, load_mpqp, save_mpqp
 from tiltgen.explicit.partition import load_partition, save_partition
 from tiltgen.explicit.verify import verify
@@ -132,7 +133,6 @@ def verdict(path: Path, out: Path) -> str:
 
 def compare(name: str, p: MPQP, tmp: Path, have_ppopt: bool) -> None:
     """One bench row: serial, two workers, PPOPT."""
-    from bench.bench_solver import run_ppopt
 
     path = tmp / f"{name}.npz"
     save_mpqp(p, path)
@@ -141,10 +141,13 @@ def compare(name: str, p: MPQP, tmp: Path, have_ppopt: bool) -> None:
     ceiling = concurrent_ceiling(path, tmp, one["seconds"])
     same = "same" if one["hash"] == two["hash"] else "DIFFERENT"
     timeout = max(60.0, 10.0 * one["seconds"])
-    pp = run_ppopt(path, PPOPT_ALGORITHM, timeout) if have_ppopt else {"status": "n/a"}
+    law_path = tmp / f"{name}-ppopt.npz"
+    pp = run_ppopt(path, PPOPT_ALGORITHM, timeout, law_path) if have_ppopt else {"status": "n/a"}
     if pp["status"] == "ok":
         ratio = pp["seconds"] / one["seconds"]
-        ppopt = f"{pp['regions']} regions {pp['seconds']:.1f} s, ratio {ratio:.1f}"
+        ours = load_partition(tmp / f"{name}-1")
+        checks = ppopt_checks(PPOPTLaw.load(law_path), p, ours, SAMPLES)
+        ppopt = f"{pp['regions']} regions {pp['seconds']:.1f} s, ratio {ratio:.1f}; {checks}"
     else:
         ppopt = f"{pp['status']}, ratio > {timeout / one['seconds']:.1f}"
     per_region = one["grown"] / one["regions"]
@@ -174,8 +177,6 @@ def main(argv: list[str] | None = None) -> None:
     if args.child:
         child(args.child[0], int(args.child[1]), args.child[2])
         return
-    from bench.bench_solver import ensure_ppopt
-
     have_ppopt = ensure_ppopt()
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)

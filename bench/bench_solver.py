@@ -28,13 +28,16 @@ import time
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from tiltgen.explicit import examples
 from tiltgen.explicit.mpqp import MPQP, load_mpqp, save_mpqp
+from tiltgen.explicit.partition import Partition
+from tiltgen.explicit.polytope import contains_matrix
 from tiltgen.explicit.solver import solve
-from tiltgen.explicit.verify import verify
+from tiltgen.explicit.verify import check_samples, verify
 
 ALGORITHMS = ("geometric", "graph", "combinatorial_graph")
 REPEATS = 20
@@ -63,8 +66,40 @@ def ensure_ppopt() -> bool:
     return importlib.util.find_spec("ppopt") is not None
 
 
-def ppopt_child(mpqp_path: str, algorithm: str) -> None:
-    """Subprocess entry: solve with one PPOPT algorithm, print regions and seconds as JSON."""
+class PPOPTLaw(NamedTuple):
+    """A PPOPT solution as the arrays :func:`tiltgen.explicit.verify.check_samples` referees:
+    each critical region's ``E theta <= f`` with unit rows, and its law ``x = A theta + b``."""
+
+    A: np.ndarray
+    b: np.ndarray
+    row_offsets: np.ndarray
+    K: np.ndarray
+    c: np.ndarray
+
+    @classmethod
+    def load(cls, path: Path) -> PPOPTLaw:
+        with np.load(path) as data:
+            return cls(**{name: data[name] for name in cls._fields})
+
+    @classmethod
+    def of(cls, solution: object, nz: int, nth: int) -> PPOPTLaw:
+        regions = solution.critical_regions  # type: ignore[attr-defined]
+        E = np.vstack([np.reshape(cr.E, (-1, nth)) for cr in regions] or [np.zeros((0, nth))])
+        f = np.concatenate([np.ravel(cr.f) for cr in regions] or [np.zeros(0)])
+        norms = np.linalg.norm(E, axis=1)
+        sizes = [np.reshape(cr.E, (-1, nth)).shape[0] for cr in regions]
+        return cls(
+            A=E / norms[:, None],
+            b=f / norms,
+            row_offsets=np.concatenate(([0], np.cumsum(sizes))).astype(np.int64),
+            K=np.array([np.reshape(cr.A, (nz, nth)) for cr in regions]).reshape(-1, nz, nth),
+            c=np.array([np.ravel(cr.b) for cr in regions]).reshape(-1, nz),
+        )
+
+
+def ppopt_child(mpqp_path: str, algorithm: str, law_path: str | None = None) -> None:
+    """Subprocess entry: solve with one PPOPT algorithm, print regions and seconds as JSON; with
+    ``law_path``, save the solution there as a :class:`PPOPTLaw` (for the checks, untimed)."""
     from ppopt.mp_solvers.solve_mpqp import mpqp_algorithm, solve_mpqp
     from ppopt.mpqp_program import MPQP_Program
 
@@ -84,8 +119,27 @@ def ppopt_child(mpqp_path: str, algorithm: str) -> None:
     algo = getattr(mpqp_algorithm, algorithm)
     solve_mpqp(program(WARM_UP()), algo)
     p = load_mpqp(mpqp_path)
-    result = fastest(lambda: len(solve_mpqp(program(p), algo).critical_regions))
-    print(json.dumps({"regions": result[0], "seconds": result[1]}))
+    solution, seconds = fastest(lambda: solve_mpqp(program(p), algo))
+    if law_path:
+        np.savez(law_path, **PPOPTLaw.of(solution, p.nz, p.nth)._asdict())
+    print(json.dumps({"regions": len(solution.critical_regions), "seconds": seconds}))
+
+
+def probe(law: PPOPTLaw, ours: Partition) -> dict:
+    """Another solver's ``law`` at the interior points of our (verified) partition ``ours``,
+    where our law is KKT-certified: points no region of ``law`` holds within 1e-6 (holes the
+    size of our smallest regions, which uniform samples rarely meet), and points it holds within
+    1e-9 with a law more than 1e-6 (relative) from ours."""
+    points = ours.interior_points
+    uncovered = ~contains_matrix(law.A, law.b, law.row_offsets, points, 1e-6).any(axis=0)
+    inside = contains_matrix(law.A, law.b, law.row_offsets, points, 1e-9)
+    wrong = 0
+    for j in np.flatnonzero(inside.any(axis=0)):
+        regions = np.flatnonzero(inside[:, j])
+        theirs = law.K[regions] @ points[j] + law.c[regions]
+        exact = ours.K[j] @ points[j] + ours.c[j]
+        wrong += int(np.abs(theirs - exact).max() > 1e-6 * max(1.0, np.abs(exact).max()))
+    return {"points": int(points.shape[0]), "uncovered": int(uncovered.sum()), "wrong": wrong}
 
 
 def fastest(run: Callable[[], object]) -> tuple[object, float]:
@@ -102,9 +156,13 @@ def fastest(run: Callable[[], object]) -> tuple[object, float]:
     return best
 
 
-def run_ppopt(mpqp_path: Path, algorithm: str, timeout: float) -> dict:
-    """One PPOPT algorithm in a subprocess: regions and seconds, or a status on failure."""
+def run_ppopt(
+    mpqp_path: Path, algorithm: str, timeout: float, law_path: Path | None = None
+) -> dict:
+    """One PPOPT algorithm in a subprocess: regions and seconds, or a status on failure; with
+    ``law_path``, its solution saved there (:meth:`PPOPTLaw.load`)."""
     cmd = [sys.executable, "-m", "bench.bench_solver", "--ppopt-child", str(mpqp_path), algorithm]
+    cmd += ["--ppopt-law", str(law_path)] if law_path else []
     try:
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
     except subprocess.TimeoutExpired:
@@ -128,10 +186,11 @@ def main(argv: list[str] | None = None) -> None:
         help="also an mp-QP file (repeatable; default: $TILTGEN_BENCH_MPQP, ':'-separated)",
     )
     parser.add_argument("--ppopt-child", nargs=2, metavar=("MPQP", "ALGO"), help=argparse.SUPPRESS)
+    parser.add_argument("--ppopt-law", help=argparse.SUPPRESS)
     # Run from ``python -m bench`` (argv None), the command line belongs to the runner.
     args = parser.parse_args([] if argv is None and __name__ != "__main__" else argv)
     if args.ppopt_child:
-        ppopt_child(*args.ppopt_child)
+        ppopt_child(*args.ppopt_child, args.ppopt_law)
         return
     have_ppopt = ensure_ppopt()
     head = f"{'problem':24} {'nz':>3} {'nth':>3} {'nc':>4} | {'ours':>6} {'s':>8} {'verify':>8}"
@@ -147,8 +206,11 @@ def main(argv: list[str] | None = None) -> None:
             save_mpqp(p, path)
             part, ours = fastest(partial(solve, p, progress=False))
             report = verify(part, p, samples=args.verify_samples)
+            laws = {algo: Path(tmp) / f"{name}-{algo}.npz" for algo in ALGORITHMS}
             results = {
-                algo: run_ppopt(path, algo, args.timeout) if have_ppopt else {"status": "n/a"}
+                algo: run_ppopt(path, algo, args.timeout, laws[algo])
+                if have_ppopt
+                else {"status": "n/a"}
                 for algo in ALGORITHMS
             }
             same = {
@@ -171,10 +233,33 @@ def main(argv: list[str] | None = None) -> None:
                     row += f" | {res['status']:>12} {'':>8}"
             row += f" | {ours / min(same.values()):.3f}" if same else " |   -"
             print(row, flush=True)
+            solved = {a: r for a, r in results.items() if r["status"] == "ok"}
+            if solved and not same:
+                algo = min(solved, key=lambda a: solved[a]["seconds"])
+                checks = ppopt_checks(PPOPTLaw.load(laws[algo]), p, part, args.verify_samples)
+                print(
+                    f"  {name}: PPOPT's fastest, {algo} ({solved[algo]['regions']} regions), "
+                    f"ratio {ours / solved[algo]['seconds']:.3f}; {checks}",
+                    flush=True,
+                )
     print(
         "ratio: our seconds / fastest PPOPT algorithm with the same region count (each the "
         f"fastest of up to {REPEATS} runs within {REPEAT_BUDGET:g} s, after a warm-up solve; "
-        f"under {REPEAT_BUDGET:g} s on both sides, the faster of two such timings minutes apart)"
+        f"under {REPEAT_BUDGET:g} s on both sides, the faster of two such timings minutes apart); "
+        "where none has our count, the fastest, checked as ours is and at our regions' interior "
+        "points"
+    )
+
+
+def ppopt_checks(law: PPOPTLaw, p: MPQP, ours: Partition, samples: int) -> str:
+    """PPOPT's solution refereed as ours is (``samples`` samples) and at our regions' interior
+    points (:func:`probe`)."""
+    check = check_samples(law, p, samples)
+    at = probe(law, ours)
+    return (
+        f"its verify {'ok' if check.passed else 'FAIL'} ({check.holes} holes, "
+        f"{check.overlaps_with_different_laws} wrong), at our {at['points']} regions' interior "
+        f"points {at['uncovered']} uncovered, {at['wrong']} wrong"
     )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from tiltgen.explicit.partition import Partition, load_partition, save_partition
 from tiltgen.explicit.polytope import reverse_row_pairs
 from tiltgen.explicit.solver import solve
 from tiltgen.explicit.solver.adjacency import Hints, facet_adjacency
-from tiltgen.explicit.verify import verify
+from tiltgen.explicit.verify import check_samples, verify
 
 
 @pytest.fixture(scope="module")
@@ -98,6 +99,39 @@ def test_verify_counts_overlaps_and_infeasible_claims():
     assert report.infeasible_but_claimed > 100
     assert report.overlaps_with_different_laws > 100
     assert not report.passed
+
+
+def test_check_samples_referees_a_law_from_elsewhere(hand_1d):
+    """check_samples takes any piecewise-affine law in arrays (another tool's solution): the
+    partition's own arrays pass; without a region's rows it has holes, with a law moved it
+    fails by that much."""
+    p, part = hand_1d
+
+    class Law(NamedTuple):
+        A: np.ndarray
+        b: np.ndarray
+        row_offsets: np.ndarray
+        K: np.ndarray
+        c: np.ndarray
+
+    law = Law(part.A, part.b, part.row_offsets, part.K, part.c)
+    assert check_samples(law, p, 400).passed
+    keep = [i for i in range(part.n_regions) if part.active_set(i) != (0,)]
+    rows = [np.arange(part.row_offsets[i], part.row_offsets[i + 1]) for i in keep]
+    holes = check_samples(
+        Law(
+            part.A[np.concatenate(rows)],
+            part.b[np.concatenate(rows)],
+            np.concatenate(([0], np.cumsum([r.size for r in rows]))),
+            part.K[keep],
+            part.c[keep],
+        ),
+        p,
+        400,
+    )
+    assert holes.holes > 0 and not holes.passed
+    moved = check_samples(law._replace(c=part.c + 1e-3), p, 400)
+    assert moved.max_abs_error == pytest.approx(1e-3) and not moved.passed
 
 
 def test_verify_size_mismatch(hand_1d):

@@ -214,13 +214,43 @@ class _FaultyDAQP:
         self.calls = 0
 
     def solve(self, *args, **kwargs):
+        return self.inject(*daqp.solve(*args, **kwargs))
+
+    def Model(self) -> _FaultyModel:  # DAQP's name
+        return _FaultyModel(self)
+
+    def inject(self, x, fval, flag, info):
+        """The answer of one call, faulty if its turn has come."""
         self.calls += 1
-        x, fval, flag, info = daqp.solve(*args, **kwargs)
         if self.calls % self.period == 0:
             return x, fval, -2, info
         if self.calls % self.period == self.period // 2 and flag == 1:
             return np.asarray(x) + 0.5, fval, 1, info
         return x, fval, flag, info
+
+
+class _FaultyModel:
+    """A DAQP workspace whose answers share the faults of :class:`_FaultyDAQP`."""
+
+    def __init__(self, faults: _FaultyDAQP) -> None:
+        self.faults, self.model = faults, daqp.Model()
+
+    @property
+    def settings(self):
+        return self.model.settings
+
+    @settings.setter
+    def settings(self, value) -> None:
+        self.model.settings = value
+
+    def setup(self, *args, **kwargs):
+        return self.model.setup(*args, **kwargs)
+
+    def update(self, **kwargs):
+        return self.model.update(**kwargs)
+
+    def solve(self):
+        return self.faults.inject(*self.model.solve())
 
 
 def _assert_well_formed(part: Partition) -> None:
@@ -287,7 +317,7 @@ def test_projection_witnesses_agree_with_the_facet_ldp():
     A /= np.linalg.norm(A, axis=1)[:, None]
     b = rng.uniform(0.5, 1.5, size=40)
     t = np.zeros(3)
-    certified, points = facets._projection_witnesses(A, b, t, 1e-9)
+    certified, points, _ = facets._projection_witnesses(A, b, t, 1e-9)
     assert 0 < certified.sum() < 40
     for r in np.flatnonzero(certified):
         others = np.delete(np.arange(40), r)
@@ -298,6 +328,41 @@ def test_projection_witnesses_agree_with_the_facet_ldp():
         assert flag == 1
         np.testing.assert_allclose(points[r], x, atol=1e-9)
         assert np.all(A[others] @ points[r] <= b[others])
+
+
+def test_small_active_set_witnesses_are_the_facet_ldps_answers():
+    """The closed-form facet LDPs (up to four active rows): every row they certify is a facet
+    and its point is the facet LDP's answer; they certify rows the projection does not (two or
+    more active rows), and none of the rows the LDP finds redundant."""
+    rng = np.random.default_rng(7)
+    k, n, m = 20, 6, 30
+    A = rng.standard_normal((k, m, n))
+    A /= np.linalg.norm(A, axis=2)[:, :, None]
+    b = rng.uniform(0.3, 1.2, size=(k, m))
+    t = np.zeros((k, n))
+    projected, _, n_violated = facets._projection_witnesses(A, b, t, 1e-9)
+    todo = ~projected
+    found = facets._small_active_set_witnesses(A, b, b.copy(), t, todo, 1e-9, 1e-9)
+    sizes = []
+    for i, r, x in found:
+        assert todo[i, r]
+        beyond = np.arange(m) == r
+        ldp, _, flag, _ = daqp.solve(
+            np.eye(n), -t[i], A[i], np.where(beyond, 1e30, b[i]),
+            np.where(beyond, b[i] + 1e-9, -1e30), np.zeros(m, dtype=np.int32),
+            primal_tol=1e-11,
+        )  # fmt: skip
+        assert flag == 1
+        np.testing.assert_allclose(x, ldp, atol=1e-9)
+        sizes.append(int(n_violated[i, r]))
+    assert len(found) > 10 and max(sizes) >= 2
+    for i, r in zip(*todo.nonzero(), strict=True):
+        beyond = np.arange(m) == r
+        flag = daqp.solve(
+            np.eye(n), -t[i], A[i], np.where(beyond, 1e30, b[i]),
+            np.where(beyond, b[i] + 1e-9, -1e30), np.zeros(m, dtype=np.int32),
+        )[2]  # fmt: skip
+        assert flag == 1 or (i, r) not in {(f[0], f[1]) for f in found}
 
 
 def test_daqp_false_empty_verdict_is_rechecked(monkeypatch):
@@ -364,6 +429,50 @@ def test_farkas_certificate_spares_the_lp_only_where_it_would_say_empty(monkeypa
             m.setattr(checked_daqp, "_farkas_empty", lambda *a: False)
             assert (lp.point(*args) is None) == verdicts[-1]
     assert 0 < certified <= sum(verdicts) < len(verdicts)
+
+
+def test_same_rows_workspace_answers_as_one_shot_calls(monkeypatch):
+    """ClosestPoint.on (one DAQP workspace, bounds changed per call, as the facet LDPs use it):
+    the verdicts of one-shot calls, points within the check's tolerance, on random sets with a
+    box and one row turned around at a time (feasible and empty ones), without a one-shot call
+    of its own; bounds that cross get the one-shot verdict."""
+    one_shots = []
+    real = daqp.solve
+
+    def counted(*args, **kwargs):
+        one_shots.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(checked_daqp.daqp, "solve", counted)
+    tol = checked_daqp.CheckTolerances()
+    points = checked_daqp.ClosestPoint(5, tol, checked_daqp.FallbackLP(bounds=(-2.0, 2.0)))
+    rng = np.random.default_rng(11)
+    INF = checked_daqp.INF
+    box = np.vstack([np.eye(5), -np.eye(5)])
+    verdicts = []
+    for _ in range(20):
+        A = rng.standard_normal((14, 5))
+        A /= np.linalg.norm(A, axis=1)[:, None]
+        A = np.vstack([A, box, box[:1]])  # a duplicate of a box row stays a row
+        upper = np.concatenate([A[:14] @ rng.uniform(-0.5, 0.5, 5) + rng.uniform(0.05, 1.0, 14),
+                                rng.uniform(0.6, 1.0, 11)])  # fmt: skip
+        target = rng.uniform(-0.5, 0.5, 5)
+        region = points.on(target, A)
+        for r in range(upper.size):
+            up, low = upper.copy(), np.full(upper.size, -INF)
+            up[r], low[r] = INF, upper[r] + rng.choice([1e-3, 0.5, 3.0])
+            one_shots.clear()
+            reused = region.closest(up, low, lower_rows=(r,))
+            assert not one_shots
+            one_shot = points.closest(target, A, up, low, lower_rows=(r,))
+            assert (reused is None) == (one_shot is None)
+            if one_shot is not None:
+                assert np.abs(reused - one_shot).max() < 1e-8
+            verdicts.append(one_shot is None)
+    assert 0 < sum(verdicts) < len(verdicts)
+    crossed = np.full(upper.size, -INF)
+    crossed[0] = upper[0] + 1.0
+    assert points.on(target, A).closest(upper, crossed, lower_rows=(0,)) is None
 
 
 def _brute_force_adjacency(part: Partition) -> list[set[int]]:

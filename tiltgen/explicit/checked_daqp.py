@@ -30,7 +30,16 @@ from tiltgen.explicit.tolerances import CheckTolerances
 if TYPE_CHECKING:
     from tiltgen.explicit.qp import ReferenceQP
 
-__all__ = ["INF", "SOLVED", "CheckedQP", "ClosestPoint", "DAQPExit", "FallbackLP", "QPSolution"]
+__all__ = [
+    "INF",
+    "SOLVED",
+    "CheckedQP",
+    "ClosestPoint",
+    "DAQPExit",
+    "FallbackLP",
+    "QPSolution",
+    "SameRows",
+]
 
 INF = 1e30  # DAQP's "no bound" (its DAQP_INF); also the empty bound of the solver's reductions
 
@@ -211,6 +220,22 @@ class ClosestPoint:
         x, _, flag, _ = daqp.solve(
             self.eye, -target, A, upper, lower, self._sense(upper.size), **self._settings
         )
+        return self._checked(x, flag, A, upper, lower, lower_rows)
+
+    def on(self, target: np.ndarray, A: np.ndarray) -> SameRows:
+        """:meth:`closest` for one ``target`` and ``A`` and many bounds, in one workspace."""
+        return SameRows(self, target, A)
+
+    def _checked(
+        self,
+        x: np.ndarray,
+        flag: int,
+        A: np.ndarray,
+        upper: np.ndarray,
+        lower: np.ndarray,
+        lower_rows: Sequence[int] | None,
+    ) -> np.ndarray | None:
+        """DAQP's answer ``x`` (exit ``flag``) to :meth:`closest`, checked."""
         if flag == DAQPExit.INFEASIBLE:
             return None
         if flag in SOLVED:
@@ -278,6 +303,37 @@ class ClosestPoint:
         if sense is None:
             sense = self._senses[m] = np.zeros(m, dtype=np.int32)
         return sense
+
+
+class SameRows:
+    """:meth:`ClosestPoint.closest` for one target and one ``A`` under changing bounds: the
+    facet LDPs of a region differ only in the bounds of one row, and a reused DAQP workspace
+    spares each of them the setup (a quarter of the call on 76 rows in 24 dimensions). Every
+    call starts cold, so that an answer does not depend on the calls before it."""
+
+    def __init__(self, points: ClosestPoint, target: np.ndarray, A: np.ndarray) -> None:
+        self._points, self._target, self._A = points, target, A
+        self._model: daqp.Model | None = None
+
+    def closest(
+        self, upper: np.ndarray, lower: np.ndarray, *, lower_rows: Sequence[int] | None = None
+    ) -> np.ndarray | None:
+        """:meth:`ClosestPoint.closest` of this target and ``A`` with these bounds."""
+        points, A = self._points, self._A
+        sense = points._sense(upper.size)
+        if self._model is None:
+            model = daqp.Model()
+            model.settings = points._settings
+            # DAQP declines a setup whose bounds cross; the one-shot call reports them
+            if model.setup(points.eye, -self._target, A, upper, lower, sense)[0] >= 0:
+                self._model = model
+        elif self._model.update(bupper=upper, blower=lower, sense=sense) < 0:
+            return points.closest(self._target, A, upper, lower, lower_rows=lower_rows)
+        if self._model is None:
+            return points.closest(self._target, A, upper, lower, lower_rows=lower_rows)
+        points.n_daqp += 1
+        x, _, flag, _ = self._model.solve()
+        return points._checked(x, flag, A, upper, lower, lower_rows)
 
 
 class QPSolution(NamedTuple):

@@ -21,6 +21,7 @@ first two layers, one line naming the first failure.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -32,10 +33,13 @@ from tiltgen.explicit.qp import ReferenceQP
 
 __all__ = [
     "PartitionRefused",
+    "PiecewiseAffine",
     "RegionCheck",
+    "SampleCheck",
     "VerifyReport",
     "check_artifact",
     "check_regions",
+    "check_samples",
     "require_sound",
     "verify",
 ]
@@ -69,6 +73,34 @@ class RegionCheck:
     @property
     def passed(self) -> bool:
         return self.n_failed == 0
+
+
+class PiecewiseAffine(Protocol):
+    """What :func:`check_samples` referees: regions ``A[lo:hi] theta <= b[lo:hi]`` (``lo, hi``
+    consecutive ``row_offsets``; unit rows, as the tolerances are distances) with the laws
+    ``z = K[i] theta + c[i]``. A :class:`~tiltgen.explicit.partition.Partition` is one; so is
+    another tool's solution in these arrays."""
+
+    A: np.ndarray
+    b: np.ndarray
+    row_offsets: np.ndarray
+    K: np.ndarray
+    c: np.ndarray
+
+
+@dataclass(frozen=True)
+class SampleCheck:
+    """What :func:`check_samples` found on uniform random parameters (fields as in
+    :class:`VerifyReport`)."""
+
+    samples: int
+    feasible: int
+    max_abs_error: float
+    holes: int
+    overlaps_with_different_laws: int
+    infeasible_but_claimed: int
+    unpolished: int
+    passed: bool
 
 
 @dataclass(frozen=True)
@@ -317,10 +349,11 @@ def verify(
     regions = (
         check_regions(partition, mpqp, tol) if checkable else RegionCheck(0, 0, float("nan"), ())
     )
-    counts = _sample(partition, mpqp, samples, seed, tol, locate_tol) if checkable else None
-    no_samples = (0, float("nan"), 0, 0, 0, 0, False)
-    feasible, max_err, holes, overlaps, claimed, unpolished, samples_ok = counts or no_samples
-    passed = not artifact and regions.passed and samples_ok
+    counts = (
+        check_samples(partition, mpqp, samples, seed, tol, locate_tol)
+        if checkable
+        else SampleCheck(samples, 0, float("nan"), 0, 0, 0, 0, False)
+    )
     return VerifyReport(
         artifact=artifact,
         regions_checked=regions.regions,
@@ -328,21 +361,27 @@ def verify(
         max_region_law_error=regions.max_law_error,
         failures=regions.failures,
         samples=samples,
-        feasible=feasible,
-        max_abs_error=max_err,
-        holes=holes,
-        overlaps_with_different_laws=overlaps,
-        infeasible_but_claimed=claimed,
-        unpolished=unpolished,
-        passed=passed,
+        feasible=counts.feasible,
+        max_abs_error=counts.max_abs_error,
+        holes=counts.holes,
+        overlaps_with_different_laws=counts.overlaps_with_different_laws,
+        infeasible_but_claimed=counts.infeasible_but_claimed,
+        unpolished=counts.unpolished,
+        passed=not artifact and regions.passed and counts.passed,
     )
 
 
-def _sample(
-    partition: Partition, mpqp: MPQP, samples: int, seed: int, tol: float, locate_tol: float
-) -> tuple[int, float, int, int, int, int, bool]:
-    """The random-sample part of :func:`verify`: (feasible, max error, holes, overlaps,
-    infeasible claimed, unpolished, whether all passed)."""
+def check_samples(
+    partition: PiecewiseAffine,
+    mpqp: MPQP,
+    samples: int = 10000,
+    seed: int = 0,
+    tol: float = 1e-6,
+    locate_tol: float = 1e-9,
+) -> SampleCheck:
+    """The random-sample part of :func:`verify` (see there) for any piecewise-affine law over
+    ``mpqp``'s box: holes, points in two regions whose laws differ, infeasible points claimed,
+    and the largest law error."""
     rng = np.random.default_rng(seed)
     thetas = rng.uniform(mpqp.theta_lb, mpqp.theta_ub, size=(samples, mpqp.nth))
     offsets = partition.row_offsets
@@ -378,4 +417,4 @@ def _sample(
         max_err = max(max_err, err)
         passed_err &= err <= tol * max(1.0, float(np.max(np.abs(ref.z))))
     ok = passed_err and holes == 0 and overlaps == 0 and claimed == 0
-    return feasible, max_err, holes, overlaps, claimed, unpolished, ok
+    return SampleCheck(samples, feasible, max_err, holes, overlaps, claimed, unpolished, ok)

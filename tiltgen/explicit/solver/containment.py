@@ -159,15 +159,19 @@ def _search_rings(
     first = np.flatnonzero(np.diff(by_point, prepend=-1))[::_RING_POINTS]
     for lo, hi in zip(first.tolist(), [*first[1:].tolist(), by_point.size], strict=True):
         k, j = by_point[lo:hi], regions[lo:hi]
-        seen = np.unique(k * nr + j)
-        for _ in range(rings):
+        seen = np.unique(k * nr + j)  # sorted pair keys, kept sorted by merging
+        for ring in range(rings):
             degree = indptr[j + 1] - indptr[j]
             step, _starts = concatenated_ranges(indptr[j], degree)
             key = np.unique(np.repeat(k, degree) * nr + indices[step])
-            key = key[~np.isin(key, seen, assume_unique=True)]
+            # Binary searches in the sorted keys seen, not np.isin and np.union1d: those sort
+            # everything seen again at every ring (60 % of the search on the default problem).
+            at = np.searchsorted(seen, key)
+            key = key[seen[np.minimum(at, seen.size - 1)] != key]
             if not key.size:
                 break
-            seen = np.union1d(seen, key)
+            if ring + 1 < rings:
+                seen = np.insert(seen, np.searchsorted(seen, key), key)
             k, j = key // nr, key % nr
             hit = containment.in_pairs(points, Pairs(k, j))
             out[k[hit]] = True

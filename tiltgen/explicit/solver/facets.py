@@ -26,6 +26,10 @@ BATCH_ENTRIES = 1 << 20  # entries of the largest (candidates x rows x rows) arr
 # Regions with more (open row, facet, breakpoint, coordinate) combinations than this are left to
 # the LDPs: with many parameters the dual bound is weak there and costly.
 _BOUND_WORK = 20_000
+# The facet LDPs whose answer has at most this many active rows are solved in closed form.
+_KKT_ROWS = 4
+_KKT_GRAM = 1e-8  # least pivot of the active rows' Gram matrix (unit rows) to solve with
+_KKT_MU = 1e3  # largest multiplier of a closed-form answer (its round-off stays below 1e-11)
 
 
 class Facets(NamedTuple):
@@ -62,15 +66,24 @@ def _stack_facets(
     can_bind = l1 > b
     can_bind[:, -n_box:] = True
     t0 = _center(np.stack([c.t0 for c in chunk]), A, b)
-    is_facet, on = _projection_witnesses(A, b, t0, tol.facet)
+    is_facet, on, n_violated = _projection_witnesses(A, b, t0, tol.facet)
     is_facet &= can_bind
     open_rows = can_bind & ~is_facet
     # Rows shown redundant by the dual bound (against the certified facets only, so all of them
     # at once) would have an LDP that finds nothing.
     redundant = _dual_bound_redundant(A, b, open_rows, is_facet, n_box, tol.redundant)
     upper = np.where(can_bind & ~redundant, b, INF)
-    for i, todo in enumerate(open_rows & ~redundant):
-        for r, x in _facet_ldps(points, A[i], b[i], upper[i], t0[i], todo, tol.facet):
+    todo = open_rows & ~redundant
+    # Where the projection crosses few rows the LDP's answer has few active rows (most of
+    # those with one crossed row are certified so on the tiltrotor, a third with three).
+    likely = todo & (n_violated < _KKT_ROWS)
+    kkt = _small_active_set_witnesses(A, b, upper, t0, likely, tol.facet, tol.checks.feasible)
+    for i, r, x in kkt:
+        is_facet[i, r] = True
+        on[i, r] = x
+        todo[i, r] = False
+    for i, row_todo in enumerate(todo):
+        for r, x in _facet_ldps(points, A[i], b[i], upper[i], t0[i], row_todo, tol.facet):
             is_facet[i, r] = True
             on[i, r] = x
     witnesses = on + tol.witness * A
@@ -99,14 +112,111 @@ def _facet_ldps(
     it are tested without it."""
     lower = np.full(b.size, -INF)
     found = []
+    region = points.on(t, A)
     for r in todo.nonzero()[0].tolist():
         upper[r], lower[r] = INF, b[r] + margin
-        x = points.closest(t, A, upper, lower, lower_rows=(r,))
+        x = region.closest(upper, lower, lower_rows=(r,))
         lower[r] = -INF
         if x is not None:
             upper[r] = b[r]
             found.append((r, x))
     return found
+
+
+def _small_active_set_witnesses(
+    A: np.ndarray,
+    b: np.ndarray,
+    upper: np.ndarray,
+    t: np.ndarray,
+    todo: np.ndarray,
+    margin: float,
+    feasible: float,
+) -> list[tuple[int, int, np.ndarray]]:
+    """The facet LDPs of the rows ``todo`` (per region of the stack ``A t <= upper``, central
+    points ``t``) whose answer has at most ``_KKT_ROWS`` active rows, solved in closed form for
+    all of them at once: ``(region, row, point)`` per row certified.
+
+    From the projection of ``t`` beyond row ``r`` (what :func:`_projection_witnesses` tried),
+    the most violated row joins the active set and ``t`` is projected onto the active rows'
+    hyperplanes again, up to ``_KKT_ROWS`` rows. Where the point then violates no row by more
+    than ``feasible`` (the check of DAQP's answers) and its multipliers have the KKT signs, it
+    is the LDP's unique answer, up to round-off, and row ``r`` is a facet. That holds with all
+    the other rows present, so it holds too after the LDPs in order drop redundant ones.
+    Elsewhere (a multiplier of the wrong sign, more rows) DAQP decides.
+    """
+    found: list[tuple[int, int, np.ndarray]] = []
+    region, row = todo.nonzero()
+    if not region.size:
+        return found
+    # On the rows' values: a x = (A t) + (A A') mu for x = t + A' mu, so a step costs (rows x
+    # active rows) per LDP, not (rows x parameters); x itself is formed only where certified.
+    MM = np.matmul(A, np.swapaxes(A, 1, 2))
+    At = np.matmul(A, t[:, :, None])[:, :, 0]
+    step = max(1, BATCH_ENTRIES // (A.shape[1] * _KKT_ROWS))
+    for lo in range(0, region.size, step):
+        i, r = region[lo : lo + step], row[lo : lo + step]
+        n = i.size
+        bound = upper[i]
+        bound[np.arange(n), r] = INF  # row r bounds from below, by value[:, 0]
+        active = np.empty((n, _KKT_ROWS), dtype=np.intp)
+        value = np.empty((n, _KKT_ROWS))
+        rows = np.empty((n, _KKT_ROWS, A.shape[1]))  # the active rows of A A'
+        L = np.zeros((n, _KKT_ROWS, _KKT_ROWS))  # Cholesky factor of their Gram matrix
+        new, new_value = r, b[i, r] + margin
+        for k in range(_KKT_ROWS):
+            active[:, k], value[:, k], rows[:, k] = new, new_value, MM[i, new]
+            # the new row of L: L[:k, :k] l = (a_j' a_new)_j, pivot a_new'a_new - |l|^2
+            cross = np.take_along_axis(rows[:, :k], new[:, None, None], axis=2)[:, :, 0]
+            l_new = _forward(L, k, cross)
+            pivot = MM[i, new, new] - (l_new * l_new).sum(axis=1)
+            ok = pivot > _KKT_GRAM  # else a dependent row would be round-off's choice
+            L[:, k, :k], L[:, k, k] = l_new, np.sqrt(np.where(ok, pivot, 1.0))
+            gap = value[:, : k + 1] - np.take_along_axis(At[i], active[:, : k + 1], axis=1)
+            mu = _backward(L, k + 1, _forward(L, k + 1, gap))
+            excess = At[i] + np.einsum("pkm,pk->pm", rows[:, : k + 1], mu) - bound
+            worst = excess.argmax(axis=1)
+            # KKT of min |x - t|^2 / 2 with a_r x >= value_r and a x <= value on the others:
+            # x = t + mu_r a_r + sum mu_q a_q with mu_r >= 0 and mu_q <= 0. Small multipliers
+            # keep the round-off of the values far below the acceptance.
+            signs = ok & (mu[:, 0] >= 0.0) & (mu[:, 1:] <= 0.0).all(axis=1)
+            signs &= np.abs(mu).max(axis=1) <= _KKT_MU
+            done = signs & (excess[np.arange(n), worst] <= feasible)
+            if done.any():
+                x = t[i[done]] + np.einsum(
+                    "pk,pkf->pf", mu[done], A[i[done, None], active[done, : k + 1]]
+                )
+                found.extend(zip(i[done].tolist(), r[done].tolist(), x, strict=True))
+            keep = (signs & ~done).nonzero()[0]
+            if k + 1 == _KKT_ROWS or not keep.size:
+                break
+            i, r, bound, active, value, rows, L = (
+                i[keep],
+                r[keep],
+                bound[keep],
+                active[keep],
+                value[keep],
+                rows[keep],
+                L[keep],
+            )
+            n, new = keep.size, worst[keep]
+            new_value = upper[i, new]
+    return found
+
+
+def _forward(L: np.ndarray, k: int, y: np.ndarray) -> np.ndarray:
+    """``L[:, :k, :k]^-1 y`` for a stack of lower triangular ``L`` (``y`` of ``k`` columns)."""
+    out = np.empty((y.shape[0], k))
+    for j in range(k):
+        out[:, j] = (y[:, j] - (L[:, j, :j] * out[:, :j]).sum(axis=1)) / L[:, j, j]
+    return out
+
+
+def _backward(L: np.ndarray, k: int, y: np.ndarray) -> np.ndarray:
+    """``L[:, :k, :k]^-T y`` for a stack of lower triangular ``L``."""
+    out = np.empty((y.shape[0], k))
+    for j in reversed(range(k)):
+        out[:, j] = (y[:, j] - (L[:, j + 1 : k, j] * out[:, j + 1 :]).sum(axis=1)) / L[:, j, j]
+    return out
 
 
 def _dual_bound_redundant(
@@ -178,21 +288,23 @@ def _center(t: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _projection_witnesses(
     A: np.ndarray, b: np.ndarray, t: np.ndarray, margin: float
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rows of ``{A x <= b}`` (unit rows, ``t`` inside) certified as facets without an LDP.
 
     Row ``r`` is a facet if the projection of ``t`` onto its hyperplane, moved ``margin`` beyond
     it, satisfies every other row: that point is then exactly what the facet LDP of
     :func:`_facet_ldps` returns (the closest point to ``t`` beyond the row), so certified rows get
-    the same witness as with the LDP. Returns the mask and the points (rows). Leading dimensions
-    of ``A``, ``b`` and ``t`` are a batch of such sets.
+    the same witness as with the LDP. Returns the mask, the points (rows) and per row the number
+    of other rows its point violates. Leading dimensions of ``A``, ``b`` and ``t`` are a batch
+    of such sets.
     """
     beyond = b - np.matmul(A, t[..., None])[..., 0] + margin
     points = t[..., None, :] + beyond[..., None] * A
     slack = b[..., None, :] - np.matmul(points, np.swapaxes(A, -1, -2))
     diagonal = np.arange(b.shape[-1])
     slack[..., diagonal, diagonal] = 0.0
-    return (slack >= 0.0).all(axis=-1), points
+    n_violated = np.count_nonzero(slack < 0.0, axis=-1)
+    return n_violated == 0, points, n_violated
 
 
 def _box_dual_bound(Ar: np.ndarray, AF: np.ndarray, bF: np.ndarray) -> np.ndarray:
