@@ -66,6 +66,9 @@ if TYPE_CHECKING:
 
 # Regions mapped to theta at a time when the partition is assembled (bounded temporaries).
 _ASSEMBLY_REGIONS = 4096
+# From this many regions on, the freed exploration state is handed back to the system (the
+# M = 2 tiltrotor's 78,821 regions: 0.6 GB of the peak).
+_RETURN_REGIONS = 20_000
 # Where DAQP cannot find a start point, HiGHS decides; if it fails too, no claim is made.
 _START_LP = FallbackLP(strict=True)
 
@@ -167,11 +170,15 @@ class Explorer:
 
     def release(self) -> None:
         """Drop the regions, witnesses and sets seen, once the partition's arrays hold what is
-        needed of them (a large partition's exploration state is GBs)."""
+        needed of them (a large partition's exploration state is GBs, handed back to the system
+        from ``_RETURN_REGIONS`` regions on: the full garbage collection that takes costs a
+        small solve 40 % of its time)."""
+        large = len(self.store) >= _RETURN_REGIONS
         self.store = RegionStore(self.ldp.nf)
         self.probes, self.infeasible_probes, self.seen = [], [], set()
         self.checkpoint_extra = lambda: None
-        return_freed_memory()
+        if large:
+            return_freed_memory()
 
     def save_checkpoint(self) -> None:
         """Write the state to the control's checkpoint file (chunks in flight queued again)."""

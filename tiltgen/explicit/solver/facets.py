@@ -28,6 +28,9 @@ BATCH_ENTRIES = 1 << 20  # entries of the largest (candidates x rows x rows) arr
 _BOUND_WORK = 20_000
 # The facet LDPs whose answer has at most this many active rows are solved in closed form.
 _KKT_ROWS = 4
+# With fewer parameters a facet LDP costs ~10 us, and the closed form's cost per stack outweighs
+# what it spares (2-3 parameter examples: 5-15 % slower with it; 4 to 24 parameters, 2-6 % faster).
+_KKT_PARAMETERS = 4
 _KKT_GRAM = 1e-8  # least pivot of the active rows' Gram matrix (unit rows) to solve with
 _KKT_MU = 1e3  # largest multiplier of a closed-form answer (its round-off stays below 1e-11)
 
@@ -74,14 +77,16 @@ def _stack_facets(
     redundant = _dual_bound_redundant(A, b, open_rows, is_facet, n_box, tol.redundant)
     upper = np.where(can_bind & ~redundant, b, INF)
     todo = open_rows & ~redundant
-    # Where the projection crosses few rows the LDP's answer has few active rows (most of
-    # those with one crossed row are certified so on the tiltrotor, a third with three).
-    likely = todo & (n_violated < _KKT_ROWS)
-    kkt = _small_active_set_witnesses(A, b, upper, t0, likely, tol.facet, tol.checks.feasible)
-    for i, r, x in kkt:
-        is_facet[i, r] = True
-        on[i, r] = x
-        todo[i, r] = False
+    if A.shape[2] >= _KKT_PARAMETERS:
+        # Where the projection crosses few rows the LDP's answer has few active rows (on the
+        # tiltrotor three quarters of those with one crossed row are certified so, a third of
+        # those with three).
+        likely = todo & (n_violated < _KKT_ROWS)
+        feasible = tol.checks.feasible
+        for i, r, x in _small_active_set_witnesses(A, b, upper, t0, likely, tol.facet, feasible):
+            is_facet[i, r] = True
+            on[i, r] = x
+            todo[i, r] = False
     for i, row_todo in enumerate(todo):
         for r, x in _facet_ldps(points, A[i], b[i], upper[i], t0[i], row_todo, tol.facet):
             is_facet[i, r] = True
