@@ -34,7 +34,9 @@ __all__ = ["Hints", "PairMap", "facet_adjacency"]
 _DEFAULT = Tolerances()
 # Speed tuning, not tolerances:
 _ENTRIES = 1 << 18  # (pair, row) entries per vectorised containment test
-_GROUPED = 1 << 21  # beyond this many (pair, row) entries containment is tested by region
+# Beyond this many (pair, row) entries containment is tested by region: one product per region
+# instead of gathering every pair's rows (4-5x faster from the unreduced M = 1's 1.4 million on).
+_GROUPED = 1 << 16
 _LAW_PAIRS = 1 << 14  # candidate pairs per vectorised law comparison
 _SPLIT_PAIRS = 256  # candidate pairs below which they are tested in this process
 _BALL_PAIRS = 1 << 17  # candidate pairs per containment test at the hint points
