@@ -308,7 +308,7 @@ class ClosestPoint:
 class SameRows:
     """:meth:`ClosestPoint.closest` for one target and one ``A`` under changing bounds: the
     facet LDPs of a region differ only in the bounds of one row, and a reused DAQP workspace
-    spares each of them the setup (a quarter of the call on 76 rows in 24 dimensions). Every
+    spares each of them the setup (a fifth of the call on 77 rows in 24 dimensions). Every
     call starts cold, so that an answer does not depend on the calls before it."""
 
     def __init__(self, points: ClosestPoint, target: np.ndarray, A: np.ndarray) -> None:

@@ -2,10 +2,11 @@
 
 Rows that cannot bind anywhere in the box are dropped without an LDP, and so are rows that
 :func:`_projection_witnesses` certifies as facets or :func:`_box_dual_bound` shows redundant.
-Every other row gets one feasibility LDP "is there a point of the region without this row that
-violates it by ``facet``?", tested in order and removed as soon as found redundant (so duplicated
-rows keep exactly one copy). The centring and the projections run on stacks of regions with the
-same number of rows.
+Every other row gets one LDP "the point closest to the centre of the region without this row
+that violates it by ``facet``", solved in closed form where its answer has a few active rows
+(:func:`_small_active_set_witnesses`), else by DAQP, tested in order and removed as soon as found
+redundant (so duplicated rows keep exactly one copy). The centring, the projections and the
+closed forms run on stacks of regions with the same number of rows.
 """
 
 from __future__ import annotations
