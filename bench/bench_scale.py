@@ -132,8 +132,7 @@ def verdict(path: Path, out: Path) -> str:
 
 
 def compare(name: str, p: MPQP, tmp: Path, have_ppopt: bool) -> None:
-    """One bench row: serial, two workers, PPOPT."""
-
+    """One bench row: serial, two workers, PPOPT (its solution refereed as ours is)."""
     path = tmp / f"{name}.npz"
     save_mpqp(p, path)
     one = run_child(path, 0, tmp / f"{name}-1")

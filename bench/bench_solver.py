@@ -13,6 +13,10 @@ busy second core does not decide a ratio. Where both sides take under ``REPEAT_B
 both (ours and PPOPT's fastest algorithm) are timed a second time, minutes later, and each keeps
 its faster time: this shared machine has slow phases of seconds, which would otherwise decide
 the ratios of the smallest problems.
+
+Where no PPOPT algorithm finds our region count, the fastest one's solution is refereed as ours
+is (:func:`tiltgen.explicit.verify.check_samples`) and at our regions' interior points, where our
+law is KKT-certified (:func:`probe`): holes too small for uniform samples, and wrong laws.
 """
 
 from __future__ import annotations
@@ -87,6 +91,7 @@ class PPOPTLaw(NamedTuple):
         E = np.vstack([np.reshape(cr.E, (-1, nth)) for cr in regions] or [np.zeros((0, nth))])
         f = np.concatenate([np.ravel(cr.f) for cr in regions] or [np.zeros(0)])
         norms = np.linalg.norm(E, axis=1)
+        norms[norms == 0.0] = 1.0  # a row without theta: 0 <= f stays as it is
         sizes = [np.reshape(cr.E, (-1, nth)).shape[0] for cr in regions]
         return cls(
             A=E / norms[:, None],
