@@ -320,20 +320,25 @@ class SameRows:
     ) -> np.ndarray | None:
         """:meth:`ClosestPoint.closest` of this target and ``A`` with these bounds."""
         points, A = self._points, self._A
-        sense = points._sense(upper.size)
-        if self._model is None:
-            model = daqp.Model()
-            model.settings = points._settings
-            # DAQP declines a setup whose bounds cross; the one-shot call reports them
-            if model.setup(points.eye, -self._target, A, upper, lower, sense)[0] >= 0:
-                self._model = model
-        elif self._model.update(bupper=upper, blower=lower, sense=sense) < 0:
-            return points.closest(self._target, A, upper, lower, lower_rows=lower_rows)
-        if self._model is None:
+        if not self._load(upper, lower):
+            # DAQP declines bounds that cross; the one-shot call reports them
             return points.closest(self._target, A, upper, lower, lower_rows=lower_rows)
         points.n_daqp += 1
-        x, _, flag, _ = self._model.solve()
+        x, _, flag, _ = self._model.solve()  # type: ignore[union-attr]
         return points._checked(x, flag, A, upper, lower, lower_rows)
+
+    def _load(self, upper: np.ndarray, lower: np.ndarray) -> bool:
+        """Give the workspace these bounds (set it up on the first call); whether DAQP took
+        them."""
+        sense = self._points._sense(upper.size)
+        if self._model is not None:
+            return self._model.update(bupper=upper, blower=lower, sense=sense) >= 0
+        model = daqp.Model()
+        model.settings = self._points._settings
+        if model.setup(self._points.eye, -self._target, self._A, upper, lower, sense)[0] < 0:
+            return False
+        self._model = model
+        return True
 
 
 class QPSolution(NamedTuple):
