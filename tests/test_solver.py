@@ -340,7 +340,7 @@ def test_small_active_set_witnesses_are_the_facet_ldps_answers():
     A /= np.linalg.norm(A, axis=2)[:, :, None]
     b = rng.uniform(0.3, 1.2, size=(k, m))
     t = np.zeros((k, n))
-    projected, _, n_violated = facets._projection_witnesses(A, b, t, 1e-9)
+    projected, _, violated = facets._projection_witnesses(A, b, t, 1e-9)
     todo = ~projected
     found = facets._small_active_set_witnesses(A, b, b.copy(), t, todo, 1e-9, 1e-9)
     sizes = []
@@ -354,7 +354,7 @@ def test_small_active_set_witnesses_are_the_facet_ldps_answers():
         )  # fmt: skip
         assert flag == 1
         np.testing.assert_allclose(x, ldp, atol=1e-9)
-        sizes.append(int(n_violated[i, r]))
+        sizes.append(int(violated[i, r].sum()))
     assert len(found) > 10 and max(sizes) >= 2
     for i, r in zip(*todo.nonzero(), strict=True):
         beyond = np.arange(m) == r
@@ -416,19 +416,35 @@ def test_farkas_certificate_spares_the_lp_only_where_it_would_say_empty(monkeypa
     for low, high, empty in thin:
         x, calls = point(low, high)
         assert calls == 1 and (x is None) == empty, (low, high)
-    # Random thin sets around a point, some shifted to empty: the LP's verdicts.
-    verdicts, certified = [], 0
+    # Random thin sets around a point, some shifted to empty: the LP's verdicts, also where a
+    # hint (that point) lets a certificate on the rows of least slack there decide.
+    bound = checked_daqp._farkas_bound
+    rows_certified = []
+
+    def recorded(R, *args):
+        certified = bound(R, *args)
+        if certified:
+            rows_certified.append(R.shape[0])
+        return certified
+
+    monkeypatch.setattr(checked_daqp, "_farkas_bound", recorded)
+    verdicts, certified, hinted = [], 0, 0
     for _ in range(150):
         A = rng.standard_normal((12, 4))
-        upper = A @ rng.uniform(-1, 1, 4) + rng.choice([-1e-3, -1e-8, -1e-9, 0.0, 1e-6], 12)
+        center = rng.uniform(-1, 1, 4)
+        upper = A @ center + rng.choice([-1e-3, -1e-8, -1e-9, 0.0, 1e-6], 12)
         args = (A, upper, np.full(12, -checked_daqp.INF), 1e-9, 1e-10)
         lp_calls.clear()
         verdicts.append(lp.point(*args) is None)
         certified += verdicts[-1] and not lp_calls
+        lp_calls.clear()
+        assert (lp.point(*args, hint=center) is None) == verdicts[-1]
+        hinted += verdicts[-1] and not lp_calls
         with monkeypatch.context() as m:
             m.setattr(checked_daqp, "_farkas_empty", lambda *a: False)
             assert (lp.point(*args) is None) == verdicts[-1]
-    assert 0 < certified <= sum(verdicts) < len(verdicts)
+    assert 0 < certified <= hinted <= sum(verdicts) < len(verdicts)
+    assert min(rows_certified) < 12  # certificates on subsets of the rows
 
 
 def test_same_rows_workspace_answers_as_one_shot_calls(monkeypatch):
@@ -619,27 +635,32 @@ def test_batched_subproblems_match_one_by_one():
         np.testing.assert_allclose(wit_b, wit_s, atol=1e-9)
 
 
-def test_box_dual_bound_is_an_upper_bound():
-    """The dual bound that drops rows without an LDP never undercuts the true maximum over the
-    facets and the box (an LP), and is exact where one facet decides it."""
+def test_front_facet_bound_drops_only_redundant_rows():
+    """The one-facet dual bound that drops rows without an LDP drops only rows that stay below
+    their bound over the region and the box (an LP), among them rows just behind a facet."""
     rng = np.random.default_rng(3)
-    n, n_rows, n_facets, nf = 20, 12, 4, 3
-    Ar = rng.standard_normal((n, n_rows, nf))
-    AF = rng.standard_normal((n, n_facets, nf))
-    AF[:, -1] = 0.0  # padding facets: zero rows
-    bF = rng.uniform(0.1, 1.0, size=(n, n_facets))
-    bF[:, -1] = 0.0
-    bound = facets._box_dual_bound(Ar, AF, bF)
-    exact = 0
-    for i in range(n):
-        for r in range(n_rows):
-            res = scipy.optimize.linprog(
-                -Ar[i, r], A_ub=AF[i, :-1], b_ub=bF[i, :-1], bounds=[(-1.0, 1.0)] * nf
-            )
-            assert res.status == 0
-            assert bound[i, r] >= -res.fun - 1e-12, (i, r)
-            exact += bool(bound[i, r] <= -res.fun + 1e-9)
-    assert exact > n * n_rows // 4
+    k, n, m = 20, 5, 24
+    A = rng.standard_normal((k, m, n))
+    A[:, 1] = A[:, 0] + 0.01 * rng.standard_normal((k, n))  # row 1 just behind row 0
+    A /= np.linalg.norm(A, axis=2)[:, :, None]
+    b = rng.uniform(0.3, 1.2, size=(k, m))
+    b[:, 1] = b[:, 0] + 0.2
+    box = np.vstack([np.eye(n), -np.eye(n)])
+    A = np.concatenate([A, np.broadcast_to(box, (k, 2 * n, n))], axis=1)
+    b = np.concatenate([b, np.ones((k, 2 * n))], axis=1)
+    t = np.zeros((k, n))
+    is_facet, _, violated = facets._projection_witnesses(A, b, t, 1e-9)
+    open_rows = ~is_facet
+    open_rows[:, -2 * n :] = False
+    dropped = facets._front_facet_redundant(A, b, open_rows, is_facet, violated, 2 * n, 1e-9)
+    assert not (dropped & ~open_rows).any()
+    for i, r in zip(*dropped.nonzero(), strict=True):
+        others = np.arange(A.shape[1]) != r
+        res = scipy.optimize.linprog(-A[i, r], A_ub=A[i, others], b_ub=b[i, others],
+                                     bounds=[(None, None)] * n)  # fmt: skip
+        assert res.status == 0 and -res.fun < b[i, r], (i, r)
+    behind = is_facet[:, 0]  # where row 0 is a certified facet, row 1 goes
+    assert behind.sum() > 5 and dropped[behind, 1].all() and dropped[:, 2:].any()
 
 
 def test_region_limit_stops_the_solve():

@@ -88,21 +88,16 @@ class FallbackLP:
         lower: np.ndarray,
         accept: float,
         highs: float | None,
+        hint: np.ndarray | None = None,
     ) -> np.ndarray | None:
         """The LP's point of ``{lower <= (x; A x) <= upper}`` (leading simple bounds as in DAQP)
         if its value is at most ``accept``, else None; ``highs`` is HiGHS's feasibility
-        tolerance (None: its default)."""
-        n, ms = A.shape[1], upper.size - A.shape[0]
-        lo = np.broadcast_to(np.asarray(self.bounds[0], dtype=float), (n,)).copy()
-        hi = np.broadcast_to(np.asarray(self.bounds[1], dtype=float), (n,)).copy()
-        if ms:
-            lo[:ms] = np.maximum(lo[:ms], np.where(lower[:ms] <= -INF, -np.inf, lower[:ms]))
-            hi[:ms] = np.minimum(hi[:ms], np.where(upper[:ms] >= INF, np.inf, upper[:ms]))
-        has_upper, has_lower = upper[ms:] < INF, lower[ms:] > -INF
-        rows = np.vstack([A[has_upper], -A[has_lower]])
-        rhs = np.concatenate([upper[ms:][has_upper], -lower[ms:][has_lower]])
-        if not self.margin and _farkas_empty(rows, rhs, lo, hi, accept):
+        tolerance (None: its default). ``hint``, a point near the set, guides the search for a
+        certificate that it is empty (:func:`_farkas_empty`)."""
+        lo, hi, rows, rhs = self._inequalities(A, upper, lower)
+        if not self.margin and _farkas_empty(rows, rhs, lo, hi, accept, hint):
             return None  # the LP's value would exceed accept: the LP is spared
+        n = A.shape[1]
         sign = 1.0 if self.margin else -1.0
         extra = (-np.inf, 1.0) if self.margin else (0.0, np.inf)
         options: dict[str, object] = {} if self.presolve else {"presolve": False}
@@ -127,9 +122,30 @@ class FallbackLP:
         value = violation(A, upper, lower, x) if self.recheck else res.fun
         return x if value <= accept else None
 
+    def _inequalities(
+        self, A: np.ndarray, upper: np.ndarray, lower: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``{lower <= (x; A x) <= upper}`` within ``bounds`` as the box ``[lo, hi]`` and the
+        rows ``R x <= d``: ``(lo, hi, R, d)``."""
+        n, ms = A.shape[1], upper.size - A.shape[0]
+        lo = np.broadcast_to(np.asarray(self.bounds[0], dtype=float), (n,)).copy()
+        hi = np.broadcast_to(np.asarray(self.bounds[1], dtype=float), (n,)).copy()
+        if ms:
+            lo[:ms] = np.maximum(lo[:ms], np.where(lower[:ms] <= -INF, -np.inf, lower[:ms]))
+            hi[:ms] = np.minimum(hi[:ms], np.where(upper[:ms] >= INF, np.inf, upper[:ms]))
+        has_upper, has_lower = upper[ms:] < INF, lower[ms:] > -INF
+        rows = np.vstack([A[has_upper], -A[has_lower]])
+        rhs = np.concatenate([upper[ms:][has_upper], -lower[ms:][has_lower]])
+        return lo, hi, rows, rhs
+
 
 def _farkas_empty(
-    R: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, accept: float
+    R: np.ndarray,
+    d: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    accept: float,
+    hint: np.ndarray | None = None,
 ) -> bool:
     """Whether every ``x`` in the box ``[lo, hi]`` violates some row of ``R x <= d`` by more
     than twice ``accept``, shown by a Farkas certificate: for ``y >= 0``,
@@ -141,13 +157,34 @@ def _farkas_empty(
     ``accept``) exceeds ``accept`` too, so the verdict is the LP's; elsewhere (a set thin but
     not empty, a certificate too weak) the LP decides. The thin sets of unreduced mp-QPs
     (nearly all of their LPs) are shown empty this way.
+
+    With a ``hint`` (a point near the set), ``y`` is first sought on the rows of least slack
+    there, about ``n / 2`` and then ``3 n / 2`` of them: a certificate (``R'y = 0``) has
+    ``y'(d - R x) = d'y < 0`` at every ``x``, so near the set the rows with much slack carry
+    little of ``y``, and a least squares on fewer columns costs less (on the thin candidates of
+    the unreduced tiltrotor M = 1, 2.6x less, and it certifies 10 more of 986).
     """
     if not d.size or not (np.isfinite(lo).all() and np.isfinite(hi).all()) or (lo > hi).any():
         return False  # (an empty box is the LP's to report)
     n = R.shape[1]
+    subsets: list[np.ndarray | slice] = [slice(None)]
+    if hint is not None:
+        order = np.argsort(d - R @ hint, kind="stable")
+        subsets[:0] = [order[:k] for k in (n // 2 + 1, 3 * n // 2 + 1) if k < d.size]
+    return any(_farkas_bound(R[rows], d[rows], lo, hi, accept) for rows in subsets)
+
+
+def _farkas_bound(
+    R: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, accept: float
+) -> bool:
+    """:func:`_farkas_empty` on all rows of ``R x <= d``."""
+    n = R.shape[1]
     target = np.zeros(n + 1)
     target[-1] = -1.0
-    y, _ = scipy.optimize.nnls(np.vstack([R.T, d[None, :]]), target)
+    try:
+        y, _ = scipy.optimize.nnls(np.vstack([R.T, d[None, :]]), target)
+    except RuntimeError:  # its iteration limit: no certificate
+        return False
     total = float(y.sum())
     if total <= 0.0:
         return False
@@ -273,7 +310,7 @@ class ClosestPoint:
             return x
         if decide is not None:
             return decide(A, b, shrunk)
-        return self.lp_point(A, shrunk, self.no_lower(b.size))
+        return self.lp_point(A, shrunk, self.no_lower(b.size), hint=near)
 
     def lp_point(
         self,
@@ -283,12 +320,13 @@ class ClosestPoint:
         *,
         lp: FallbackLP | None = None,
         accept: float | None = None,
+        hint: np.ndarray | None = None,
     ) -> np.ndarray | None:
         """The point of :meth:`FallbackLP.point` (by default this checker's LP, accepted within
-        ``tol.feasible``), counted in ``n_lp``."""
+        ``tol.feasible``; ``hint`` as there), counted in ``n_lp``."""
         self.n_lp += 1
         accept = self.tol.feasible if accept is None else accept
-        return (lp or self.lp).point(A, upper, lower, accept, self.tol.highs)
+        return (lp or self.lp).point(A, upper, lower, accept, self.tol.highs, hint)
 
     def no_lower(self, m: int) -> np.ndarray:
         """``m`` lower bounds of -INF (cached, never written)."""

@@ -1,7 +1,8 @@
 """The minimal H-representation of critical regions and a witness point beyond each facet.
 
 Rows that cannot bind anywhere in the box are dropped without an LDP, and so are rows that
-:func:`_projection_witnesses` certifies as facets or :func:`_box_dual_bound` shows redundant.
+:func:`_projection_witnesses` certifies as facets or :func:`_front_facet_redundant` shows
+redundant (by one certified facet in front of the row, and the box).
 Every other row gets one LDP "the point closest to the centre of the region without this row
 that violates it by ``facet``", solved in closed form where its answer has a few active rows
 (:func:`_small_active_set_witnesses`), else by DAQP, tested in order and removed as soon as found
@@ -24,9 +25,6 @@ if TYPE_CHECKING:
 
 # Speed tuning, not tolerances:
 BATCH_ENTRIES = 1 << 20  # entries of the largest (candidates x rows x rows) array of a batch
-# Regions with more (open row, facet, breakpoint, coordinate) combinations than this are left to
-# the LDPs: with many parameters the dual bound is weak there and costly.
-_BOUND_WORK = 20_000
 # The facet LDPs whose answer has at most this many active rows are solved in closed form.
 _KKT_ROWS = 4
 # With fewer parameters a facet LDP costs ~10 us, and the closed form's cost per stack outweighs
@@ -70,12 +68,13 @@ def _stack_facets(
     can_bind = l1 > b
     can_bind[:, -n_box:] = True
     t0 = _center(np.stack([c.t0 for c in chunk]), A, b)
-    is_facet, on, n_violated = _projection_witnesses(A, b, t0, tol.facet)
+    is_facet, on, violated = _projection_witnesses(A, b, t0, tol.facet)
+    n_violated = violated.sum(axis=-1)
     is_facet &= can_bind
     open_rows = can_bind & ~is_facet
     # Rows shown redundant by the dual bound (against the certified facets only, so all of them
     # at once) would have an LDP that finds nothing.
-    redundant = _dual_bound_redundant(A, b, open_rows, is_facet, n_box, tol.redundant)
+    redundant = _front_facet_redundant(A, b, open_rows, is_facet, violated, n_box, tol.redundant)
     upper = np.where(can_bind & ~redundant, b, INF)
     todo = open_rows & ~redundant
     if A.shape[2] >= _KKT_PARAMETERS:
@@ -225,49 +224,6 @@ def _backward(L: np.ndarray, k: int, y: np.ndarray) -> np.ndarray:
     return out
 
 
-def _dual_bound_redundant(
-    A: np.ndarray,
-    b: np.ndarray,
-    open_rows: np.ndarray,
-    facets: np.ndarray,
-    n_box: int,
-    gap: float,
-) -> np.ndarray:
-    """Per region of the stack ``A t <= b`` (rows masked by ``open_rows`` and by the certified
-    ``facets``), the open rows that a dual bound over the box and the certified facets (not the
-    last ``n_box`` rows, the box) shows to stay below their bound by ``gap``.
-
-    Regions with more than ``_BOUND_WORK`` combinations are left to the LDPs. The others are
-    stacked, with their facets first (padding facets are zero rows, which only add the candidate
-    ``y = 0`` to the bound).
-    """
-    redundant = np.zeros(open_rows.shape, dtype=bool)
-    facets = facets.copy()
-    facets[:, -n_box:] = False
-    n_open, n_facets = open_rows.sum(axis=1), facets.sum(axis=1)
-    nf = A.shape[2]
-    work = n_open * n_facets * nf * nf
-    use = ((n_open > 0) & (n_facets > 0) & (work <= _BOUND_WORK)).nonzero()[0]
-    if not use.size:
-        return redundant
-    n_r, n_f = int(n_open[use].max()), int(n_facets[use].max())
-    step = max(1, BATCH_ENTRIES // (n_r * n_f * nf))
-    for part in (use[lo : lo + step] for lo in range(0, use.size, step)):
-        # the open rows and the facets first, in row order; padding facets are zero rows
-        region = part[:, None]
-        rows = np.argsort(~open_rows[part], axis=1, kind="stable")[:, :n_r]
-        frows = np.argsort(~facets[part], axis=1, kind="stable")[:, :n_f]
-        AF, bF = A[region, frows], b[region, frows]
-        padding = ~facets[region, frows]
-        AF[padding] = 0.0
-        bF[padding] = 0.0
-        bound = _box_dual_bound(A[region, rows], AF, bF)
-        below = (bound < b[region, rows] - gap) & open_rows[region, rows]
-        hit = below.nonzero()
-        redundant[part[hit[0]], rows[hit]] = True
-    return redundant
-
-
 def _center(t: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Move each point ``t[i]`` towards the middle of its region ``A[i] t <= b[i]`` by chord
     midpoints along the axes (stacked regions).
@@ -309,36 +265,38 @@ def _projection_witnesses(
     slack = b[..., None, :] - np.matmul(points, np.swapaxes(A, -1, -2))
     diagonal = np.arange(b.shape[-1])
     slack[..., diagonal, diagonal] = 0.0
-    n_violated = np.count_nonzero(slack < 0.0, axis=-1)
-    return n_violated == 0, points, n_violated
+    violated = slack < 0.0
+    return ~violated.any(axis=-1), points, violated
 
 
-def _box_dual_bound(Ar: np.ndarray, AF: np.ndarray, bF: np.ndarray) -> np.ndarray:
-    """Per problem ``i`` and row ``a`` of ``Ar[i]``, an upper bound of ``a't`` over
-    ``{AF[i] t <= bF[i]} ∩ [-1, 1]^nf``.
+def _front_facet_redundant(
+    A: np.ndarray,
+    b: np.ndarray,
+    open_rows: np.ndarray,
+    facets: np.ndarray,
+    violated: np.ndarray,
+    n_box: int,
+    gap: float,
+) -> np.ndarray:
+    """Per region of the stack ``A t <= b``, the open rows ``r`` that one certified facet ``f``
+    in front of them (violated where the central point's projection onto ``r`` lies,
+    ``violated[i, r, f]``; not a box row) shows to stay below their bound by ``gap``.
 
-    Weak duality: for ``y >= 0`` and ``t`` in the set, ``a't = y'AF t + (a - AF'y)'t <=
-    y'bF + |a - AF'y|_1``. The bound is the least of these over the ``y`` on one row ``p`` of
-    ``AF`` at the breakpoints ``y_p = a_j / AF_pj >= 0`` of this piecewise-linear function (the
-    exact maximum wherever it is attained on the box and at most one row of ``AF``). It is
-    sound for any ``y >= 0`` whatever the rounding in choosing it, so it only ever errs towards
-    "not shown redundant".
+    Weak duality with one multiplier: over the box and ``{a_f t <= b_f}``, ``a_r t <= mu b_f +
+    |a_r - mu a_f|_1`` for any ``mu >= 0``, taken at ``mu = max(a_r' a_f, 0)`` (on the unreduced
+    tiltrotor M = 1, within 4e-16 of the best ``mu`` wherever that one shows a row redundant,
+    and facets behind a row never add one). Sound whatever the rounding in choosing ``mu``.
     """
-    n, n_rows, nf = Ar.shape
-    n_facets = AF.shape[1]
-    # Every (problem, row, facet) triple along one long last axis, coordinates first: numpy's
-    # broadcasting over short trailing axes costs more than the arithmetic here.
-    shape = (nf, n, n_rows, n_facets)
-    a, f, b = np.empty(shape), np.empty(shape), np.empty(shape[1:])
-    a[...] = Ar.transpose(2, 0, 1)[..., None]
-    f[...] = AF.transpose(2, 0, 1)[:, :, None, :]
-    b[...] = bF[:, None, :]
-    a, f = a.reshape(nf, -1), f.reshape(nf, -1)
-    # mu[j] = y_p = a_j / AF_pj, the breakpoints; 0 where AF_pj = 0 (that candidate is y = 0,
-    # the l1 bound itself)
-    mu = np.divide(a, f, out=np.zeros(a.shape), where=f != 0.0)
-    value = mu * b.reshape(-1)
-    for row_a, row_f in zip(a, f, strict=True):
-        value += np.abs(row_a - mu * row_f)
-    value[mu < 0.0] = np.inf
-    return np.minimum.reduce(value).reshape(shape[1:]).min(axis=-1)
+    redundant = np.zeros(open_rows.shape, dtype=bool)
+    facets = facets.copy()
+    facets[:, -n_box:] = False
+    i, r, f = np.nonzero(open_rows[:, :, None] & facets[:, None, :] & violated)
+    step = max(1, BATCH_ENTRIES // A.shape[2])
+    for lo in range(0, i.size, step):
+        ii, rr, ff = i[lo : lo + step], r[lo : lo + step], f[lo : lo + step]
+        ar, af = A[ii, rr], A[ii, ff]
+        mu = np.maximum(np.einsum("pj,pj->p", ar, af), 0.0)
+        bound = mu * b[ii, ff] + np.abs(ar - mu[:, None] * af).sum(axis=1)
+        hit = bound < b[ii, rr] - gap
+        redundant[ii[hit], rr[hit]] = True
+    return redundant
