@@ -365,6 +365,35 @@ def test_small_active_set_witnesses_are_the_facet_ldps_answers():
         assert flag == 1 or (i, r) not in {(f[0], f[1]) for f in found}
 
 
+def test_thin_set_is_shown_empty_from_a_point_of_it(monkeypatch):
+    """interior_point on a slab thinner than the ball (and on one wide enough): where a point
+    of the unshrunk set is known, a Farkas certificate from it decides "empty" without the
+    retry from that point or the LP; the wide slab still gets its point."""
+    from tiltgen.explicit.tolerances import CheckTolerances
+
+    calls = []
+    real = checked_daqp.daqp.solve
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(checked_daqp.daqp, "solve", counted)
+    points = checked_daqp.ClosestPoint(3, CheckTolerances(), checked_daqp.FallbackLP((-2.0, 2.0)))
+    a = np.array([1.0, 2.0, 2.0]) / 3.0
+    box = np.vstack([np.eye(3), -np.eye(3)])
+    A = np.vstack([a, -a, box])
+    for width, empty in ((1e-8, True), (1e-6, False)):
+        b = np.r_[0.3 + width, -0.3, np.ones(6)]
+        calls.clear()
+        x = points.interior_point(A, b, 1e-7, np.zeros(3))
+        assert (x is None) == empty
+        if empty:
+            assert len(calls) == 2 and points.n_lp == 0
+        else:
+            assert (A @ x <= b - 1e-7 + 1e-9).all()
+
+
 def test_daqp_false_empty_verdict_is_rechecked(monkeypatch):
     """Regression (3-mass example: thin regions lost): DAQP declared thin sets empty from far
     targets. Where the unshrunk set is not empty, the verdict is checked again from a point of it
@@ -661,6 +690,20 @@ def test_front_facet_bound_drops_only_redundant_rows():
         assert res.status == 0 and -res.fun < b[i, r], (i, r)
     behind = is_facet[:, 0]  # where row 0 is a certified facet, row 1 goes
     assert behind.sum() > 5 and dropped[behind, 1].all() and dropped[:, 2:].any()
+    # A row behind the ridge of two facets, x_1 + x_2 <= 1.06 behind x_1 <= 0.5 and x_2 <= 0.5:
+    # neither facet alone shows it, both do.
+    e = np.eye(n)
+    A = np.vstack([e[0], e[1], (e[0] + e[1]) / np.sqrt(2.0), box])[None]
+    b = np.r_[0.5, 0.5, 0.75, np.ones(2 * n)][None]
+    is_facet, _, violated = facets._projection_witnesses(A, b, np.zeros((1, n)), 1e-9)
+    assert is_facet[0, :2].all() and not is_facet[0, 2]
+    open_rows = np.zeros_like(is_facet)
+    open_rows[0, 2] = True
+    for known, expect in (((0,), False), ((1,), False), ((0, 1), True)):
+        certified = np.zeros_like(is_facet)
+        certified[0, list(known)] = True
+        drop = facets._front_facet_redundant(A, b, open_rows, certified, violated, 2 * n, 1e-9)
+        assert drop[0, 2] == expect, known
 
 
 def test_region_limit_stops_the_solve():

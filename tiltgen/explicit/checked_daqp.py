@@ -89,14 +89,16 @@ class FallbackLP:
         accept: float,
         highs: float | None,
         hint: np.ndarray | None = None,
+        *,
+        farkas: bool = True,
     ) -> np.ndarray | None:
         """The LP's point of ``{lower <= (x; A x) <= upper}`` (leading simple bounds as in DAQP)
         if its value is at most ``accept``, else None; ``highs`` is HiGHS's feasibility
-        tolerance (None: its default). ``hint``, a point near the set, guides the search for a
-        certificate that it is empty (:func:`_farkas_empty`)."""
-        lo, hi, rows, rhs = self._inequalities(A, upper, lower)
-        if not self.margin and _farkas_empty(rows, rhs, lo, hi, accept, hint):
+        tolerance (None: its default). :meth:`shown_empty` (with ``hint``) is tried first,
+        unless ``farkas`` is False (the caller tried it)."""
+        if farkas and self.shown_empty(A, upper, lower, accept, hint):
             return None  # the LP's value would exceed accept: the LP is spared
+        lo, hi, rows, rhs = self._inequalities(A, upper, lower)
         n = A.shape[1]
         sign = 1.0 if self.margin else -1.0
         extra = (-np.inf, 1.0) if self.margin else (0.0, np.inf)
@@ -121,6 +123,23 @@ class FallbackLP:
         x = np.asarray(res.x[:-1])
         value = violation(A, upper, lower, x) if self.recheck else res.fun
         return x if value <= accept else None
+
+    def shown_empty(
+        self,
+        A: np.ndarray,
+        upper: np.ndarray,
+        lower: np.ndarray,
+        accept: float,
+        hint: np.ndarray | None = None,
+    ) -> bool:
+        """Whether a Farkas certificate shows that :meth:`point` would find nothing (every
+        ``x`` within ``bounds`` violates a row by more than twice ``accept``; see
+        :func:`_farkas_empty`, guided by ``hint``, a point near the set); False where none is
+        found, and for the LP with a margin (its value is a radius)."""
+        if self.margin:
+            return False
+        lo, hi, rows, rhs = self._inequalities(A, upper, lower)
+        return _farkas_empty(rows, rhs, lo, hi, accept, hint)
 
     def _inequalities(
         self, A: np.ndarray, upper: np.ndarray, lower: np.ndarray
@@ -294,9 +313,11 @@ class ClosestPoint:
 
         DAQP's verdict "empty" on thin sets depends on the target: on the 3-mass example it
         declared sets of inscribed radius 2e-8 empty from targets far away and not from near
-        ones, which lost regions. So where the unshrunk set is not empty, the shrunk one is
-        tested again from a point of it and, if still empty, ``decide(A, b, shrunk)`` has the
-        last word (default: the LP on the shrunk set).
+        ones, which lost regions. So where the unshrunk set is not empty, a Farkas certificate
+        that the shrunk one is empty is sought from a point of it (:meth:`FallbackLP.shown_empty`;
+        on the unreduced tiltrotor M = 1 the test below never found a point where it was
+        sought); without one, the shrunk set is tested again from that point and, if still
+        empty, ``decide(A, b, shrunk)`` has the last word (default: the LP on the shrunk set).
         """
         shrunk = b - radius
         x = self.closest(target, A, shrunk)
@@ -305,12 +326,15 @@ class ClosestPoint:
         near = self.closest(target, A, b)
         if near is None:
             return None
+        no_lower = self.no_lower(b.size)
+        if self.lp.shown_empty(A, shrunk, no_lower, self.tol.feasible, near):
+            return None  # neither the test from near nor the last word would find a point
         x = self.closest(near, A, shrunk)
         if x is not None:
             return x
         if decide is not None:
             return decide(A, b, shrunk)
-        return self.lp_point(A, shrunk, self.no_lower(b.size), hint=near)
+        return self.lp_point(A, shrunk, no_lower, farkas=False)
 
     def lp_point(
         self,
@@ -321,12 +345,13 @@ class ClosestPoint:
         lp: FallbackLP | None = None,
         accept: float | None = None,
         hint: np.ndarray | None = None,
+        farkas: bool = True,
     ) -> np.ndarray | None:
         """The point of :meth:`FallbackLP.point` (by default this checker's LP, accepted within
-        ``tol.feasible``; ``hint`` as there), counted in ``n_lp``."""
+        ``tol.feasible``; ``hint`` and ``farkas`` as there), counted in ``n_lp``."""
         self.n_lp += 1
         accept = self.tol.feasible if accept is None else accept
-        return (lp or self.lp).point(A, upper, lower, accept, self.tol.highs, hint)
+        return (lp or self.lp).point(A, upper, lower, accept, self.tol.highs, hint, farkas=farkas)
 
     def no_lower(self, m: int) -> np.ndarray:
         """``m`` lower bounds of -INF (cached, never written)."""

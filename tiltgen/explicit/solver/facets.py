@@ -72,11 +72,8 @@ def _stack_facets(
     n_violated = violated.sum(axis=-1)
     is_facet &= can_bind
     open_rows = can_bind & ~is_facet
-    # Rows shown redundant by the dual bound (against the certified facets only, so all of them
-    # at once) would have an LDP that finds nothing.
-    redundant = _front_facet_redundant(A, b, open_rows, is_facet, violated, n_box, tol.redundant)
-    upper = np.where(can_bind & ~redundant, b, INF)
-    todo = open_rows & ~redundant
+    upper = np.where(can_bind, b, INF)
+    todo = open_rows.copy()
     if A.shape[2] >= _KKT_PARAMETERS:
         # Where the projection crosses few rows the LDP's answer has few active rows (on the
         # tiltrotor three quarters of those with one crossed row are certified so, a third of
@@ -87,6 +84,11 @@ def _stack_facets(
             is_facet[i, r] = True
             on[i, r] = x
             todo[i, r] = False
+    # Rows shown redundant by the dual bound (against the certified facets only, so all of them
+    # at once) would have an LDP that finds nothing.
+    redundant = _front_facet_redundant(A, b, todo, is_facet, violated, n_box, tol.redundant)
+    upper[redundant] = INF
+    todo &= ~redundant
     for i, row_todo in enumerate(todo):
         for r, x in _facet_ldps(points, A[i], b[i], upper[i], t0[i], row_todo, tol.facet):
             is_facet[i, r] = True
@@ -278,14 +280,16 @@ def _front_facet_redundant(
     n_box: int,
     gap: float,
 ) -> np.ndarray:
-    """Per region of the stack ``A t <= b``, the open rows ``r`` that one certified facet ``f``
-    in front of them (violated where the central point's projection onto ``r`` lies,
-    ``violated[i, r, f]``; not a box row) shows to stay below their bound by ``gap``.
+    """Per region of the stack ``A t <= b``, the open rows ``r`` that one or two certified
+    facets in front of them (violated where the central point's projection onto ``r`` lies,
+    ``violated[i, r, f]``; not box rows) show to stay below their bound by ``gap``.
 
-    Weak duality with one multiplier: over the box and ``{a_f t <= b_f}``, ``a_r t <= mu b_f +
-    |a_r - mu a_f|_1`` for any ``mu >= 0``, taken at ``mu = max(a_r' a_f, 0)`` (on the unreduced
-    tiltrotor M = 1, within 4e-16 of the best ``mu`` wherever that one shows a row redundant,
-    and facets behind a row never add one). Sound whatever the rounding in choosing ``mu``.
+    Weak duality: over the box and ``{a_f t <= b_f}``, ``a_r t <= sum mu_f b_f + |a_r - sum
+    mu_f a_f|_1`` for any ``mu >= 0``. With one facet ``mu = max(a_r' a_f, 0)`` (on the
+    unreduced tiltrotor M = 1, within 4e-16 of the best ``mu`` wherever that one shows a row
+    redundant, and facets behind a row never add one); then, for the rows left, with two
+    facets the least-squares ``mu`` of ``a_r`` on them where it is non-negative (a fifth of
+    those rows there). Sound whatever the rounding in choosing ``mu``.
     """
     redundant = np.zeros(open_rows.shape, dtype=bool)
     facets = facets.copy()
@@ -299,4 +303,31 @@ def _front_facet_redundant(
         bound = mu * b[ii, ff] + np.abs(ar - mu[:, None] * af).sum(axis=1)
         hit = bound < b[ii, rr] - gap
         redundant[ii[hit], rr[hit]] = True
+    left = ~redundant[i, r]
+    i, r, f = i[left], r[left], f[left]
+    first, second = _pairs_within(i * A.shape[1] + r)
+    for lo in range(0, first.size, step):
+        p, q = first[lo : lo + step], second[lo : lo + step]
+        ii, rr, ff, gg = i[p], r[p], f[p], f[q]
+        ar, af, ag = A[ii, rr], A[ii, ff], A[ii, gg]
+        dot = lambda x, y: np.einsum("pj,pj->p", x, y)  # noqa: E731
+        ff_, fg, gg_, rf, rg = dot(af, af), dot(af, ag), dot(ag, ag), dot(ar, af), dot(ar, ag)
+        det = ff_ * gg_ - fg * fg
+        ok = det > _KKT_GRAM
+        det = np.where(ok, det, 1.0)
+        mu_f, mu_g = (gg_ * rf - fg * rg) / det, (ff_ * rg - fg * rf) / det
+        ok &= (mu_f >= 0.0) & (mu_g >= 0.0)
+        rest = ar - mu_f[:, None] * af - mu_g[:, None] * ag
+        bound = mu_f * b[ii, ff] + mu_g * b[ii, gg] + np.abs(rest).sum(axis=1)
+        hit = ok & (bound < b[ii, rr] - gap)
+        redundant[ii[hit], rr[hit]] = True
     return redundant
+
+
+def _pairs_within(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All index pairs ``(p, q)``, ``p < q``, of entries with equal ``keys`` (sorted)."""
+    n = keys.size
+    counts = np.searchsorted(keys, keys, side="right") - np.arange(n) - 1
+    p = np.repeat(np.arange(n), counts)
+    start = np.cumsum(counts) - counts
+    return p, p + 1 + np.arange(p.size) - np.repeat(start, counts)
