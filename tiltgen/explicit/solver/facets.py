@@ -2,7 +2,7 @@
 
 Rows that cannot bind anywhere in the box are dropped without an LDP, and so are rows that
 :func:`_projection_witnesses` certifies as facets or :func:`_front_facet_redundant` shows
-redundant (by one certified facet in front of the row, and the box).
+redundant (by one or two certified facets in front of the row, and the box).
 Every other row gets one LDP "the point closest to the centre of the region without this row
 that violates it by ``facet``", solved in closed form where its answer has a few active rows
 (:func:`_small_active_set_witnesses`), else by DAQP, tested in order and removed as soon as found
@@ -84,8 +84,9 @@ def _stack_facets(
             is_facet[i, r] = True
             on[i, r] = x
             todo[i, r] = False
-    # Rows shown redundant by the dual bound (against the certified facets only, so all of them
-    # at once) would have an LDP that finds nothing.
+    # Rows shown redundant by the dual bound (against the facets certified so far, by the
+    # projections and the closed forms, so all of them at once) would have an LDP that finds
+    # nothing.
     redundant = _front_facet_redundant(A, b, todo, is_facet, violated, n_box, tol.redundant)
     upper[redundant] = INF
     todo &= ~redundant
@@ -258,8 +259,8 @@ def _projection_witnesses(
     Row ``r`` is a facet if the projection of ``t`` onto its hyperplane, moved ``margin`` beyond
     it, satisfies every other row: that point is then exactly what the facet LDP of
     :func:`_facet_ldps` returns (the closest point to ``t`` beyond the row), so certified rows get
-    the same witness as with the LDP. Returns the mask, the points (rows) and per row the number
-    of other rows its point violates. Leading dimensions of ``A``, ``b`` and ``t`` are a batch
+    the same witness as with the LDP. Returns the mask, the points (rows) and per row the mask of
+    the other rows its point violates. Leading dimensions of ``A``, ``b`` and ``t`` are a batch
     of such sets.
     """
     beyond = b - np.matmul(A, t[..., None])[..., 0] + margin
@@ -285,11 +286,11 @@ def _front_facet_redundant(
     ``violated[i, r, f]``; not box rows) show to stay below their bound by ``gap``.
 
     Weak duality: over the box and ``{a_f t <= b_f}``, ``a_r t <= sum mu_f b_f + |a_r - sum
-    mu_f a_f|_1`` for any ``mu >= 0``. With one facet ``mu = max(a_r' a_f, 0)`` (on the
-    unreduced tiltrotor M = 1, within 4e-16 of the best ``mu`` wherever that one shows a row
-    redundant, and facets behind a row never add one); then, for the rows left, with two
-    facets the least-squares ``mu`` of ``a_r`` on them where it is non-negative (a fifth of
-    those rows there). Sound whatever the rounding in choosing ``mu``.
+    mu_f a_f|_1`` for any ``mu >= 0``. With one facet ``mu = max(a_r' a_f, 0)`` (on 300 regions
+    of the unreduced tiltrotor M = 1 it shows 1978 of the 1980 rows that the best ``mu`` shows,
+    and facets behind a row add none); then, for the rows left, with two facets the
+    least-squares ``mu`` of ``a_r`` on them where it is non-negative (an eighth of those rows
+    there). Sound whatever the rounding in choosing ``mu``.
     """
     redundant = np.zeros(open_rows.shape, dtype=bool)
     facets = facets.copy()
@@ -299,7 +300,7 @@ def _front_facet_redundant(
     for lo in range(0, i.size, step):
         ii, rr, ff = i[lo : lo + step], r[lo : lo + step], f[lo : lo + step]
         ar, af = A[ii, rr], A[ii, ff]
-        mu = np.maximum(np.einsum("pj,pj->p", ar, af), 0.0)
+        mu = np.maximum(_dots(ar, af), 0.0)
         bound = mu * b[ii, ff] + np.abs(ar - mu[:, None] * af).sum(axis=1)
         hit = bound < b[ii, rr] - gap
         redundant[ii[hit], rr[hit]] = True
@@ -310,8 +311,8 @@ def _front_facet_redundant(
         p, q = first[lo : lo + step], second[lo : lo + step]
         ii, rr, ff, gg = i[p], r[p], f[p], f[q]
         ar, af, ag = A[ii, rr], A[ii, ff], A[ii, gg]
-        dot = lambda x, y: np.einsum("pj,pj->p", x, y)  # noqa: E731
-        ff_, fg, gg_, rf, rg = dot(af, af), dot(af, ag), dot(ag, ag), dot(ar, af), dot(ar, ag)
+        ff_, fg, gg_ = _dots(af, af), _dots(af, ag), _dots(ag, ag)
+        rf, rg = _dots(ar, af), _dots(ar, ag)
         det = ff_ * gg_ - fg * fg
         ok = det > _KKT_GRAM
         det = np.where(ok, det, 1.0)
@@ -331,3 +332,8 @@ def _pairs_within(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     p = np.repeat(np.arange(n), counts)
     start = np.cumsum(counts) - counts
     return p, p + 1 + np.arange(p.size) - np.repeat(start, counts)
+
+
+def _dots(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The dot products of the rows of ``x`` and ``y``."""
+    return np.einsum("pj,pj->p", x, y)
