@@ -13,7 +13,7 @@ from tiltgen.explicit import checked_daqp, examples
 from tiltgen.explicit.mpqp import MPQP, MPQPError
 from tiltgen.explicit.partition import Partition, save_partition
 from tiltgen.explicit.qp import solve_qp
-from tiltgen.explicit.solver import SolverSettings, facets, solve, subproblems
+from tiltgen.explicit.solver import SolverSettings, Tolerances, facets, solve, subproblems
 from tiltgen.explicit.solver.ldp import to_ldp
 from tiltgen.explicit.verify import verify
 
@@ -704,6 +704,71 @@ def test_front_facet_bound_drops_only_redundant_rows():
         certified[0, list(known)] = True
         drop = facets._front_facet_redundant(A, b, open_rows, certified, violated, 2 * n, 1e-9)
         assert drop[0, 2] == expect, known
+
+
+class _SaysEmpty(checked_daqp.ClosestPoint):
+    """A checker whose DAQP calls a facet LDP empty while rows 0 and 1 are both in it, as DAQP
+    did for slabs between nearly parallel rows of the unreduced tiltrotor."""
+
+    def on(self, target, A):
+        self._target, self._A = target, A
+        return self
+
+    def closest(self, upper, lower, *, lower_rows=None):
+        if ((upper[:2] < checked_daqp.INF) | (lower[:2] > -checked_daqp.INF)).all():
+            return None
+        return super().closest(self._target, self._A, upper, lower, lower_rows=lower_rows)
+
+
+def _twin_region(eps: float, offset: float = 0.0):
+    """Rows 0 and 1 tilted by +-eps from x_1 <= 0.5 (row 1 at 0.5 + offset), then the box."""
+    c, s = np.cos(eps), np.sin(eps)
+    A = np.array([[c, s], [c, -s], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    b = np.array([0.5, 0.5 + offset, 1.0, 1.0, 1.0, 1.0])
+    return A, b
+
+
+def test_a_wrong_empty_verdict_between_twins_is_decided_by_the_lp():
+    """A facet LDP that DAQP calls empty with a nearly parallel row in the set is decided by the
+    LP where dropping the row wrongly would let the region reach beyond tol.lowdim; elsewhere
+    (twins closer than that over the box, an equal row, no twin) the verdict stands unchecked."""
+    tol = Tolerances()
+    t = np.array([-0.5, 0.0])
+
+    def ldps(A, b):
+        points = _SaysEmpty(2, tol.checks, subproblems._LP)
+        todo = np.zeros(b.size, dtype=bool)
+        todo[:2] = True
+        found = facets._facet_ldps(points, A, b, b.copy(), t, todo, tol)
+        return found, points.n_lp
+
+    # crossing twins (1 - cos 8e-8): each is a facet, 4e-4 of the box beyond the other
+    A, b = _twin_region(2e-4)
+    found, n_lp = ldps(A, b)
+    assert [r for r, _ in found] == [0, 1] and n_lp == 2
+    for r, x in found:
+        assert A[r] @ x >= b[r] + tol.facet
+        assert (np.delete(A @ x - b, r) <= 0.0).all()
+    # twins within 2e-9 of each other over the box, an equal row, one 1e-8 behind, a row far
+    # from parallel: row 0 is dropped unchecked (the region reaches at most 2e-9 beyond it in
+    # the first three) and row 1 is found
+    for eps, offset in ((1e-9, 0.0), (0.0, 0.0), (0.0, 1e-8), (0.3, 0.0)):
+        found, n_lp = ldps(*_twin_region(eps, offset))
+        assert [r for r, _ in found] == [1] and n_lp == 0, (eps, offset)
+
+
+def test_central_point_accepts_no_point_of_an_empty_set():
+    """x >= 1e-9 and x <= 0: empty, though the feasibility LP's point violates it by 1e-9 at
+    most (within tol.feasible, which lp_point accepts); central_point returns None, and a
+    point strictly inside a slab 4e-8 wide."""
+    tol = Tolerances()
+    points = checked_daqp.ClosestPoint(1, tol.checks, subproblems._LP)
+    A = np.array([[1.0], [1.0]])
+    upper, lower = np.array([checked_daqp.INF, 0.0]), np.array([1e-9, -checked_daqp.INF])
+    assert points.lp_point(A, upper, lower, farkas=False) is not None
+    assert points.central_point(A, upper, lower, np.zeros(1)) is None
+    x = points.central_point(A, np.array([checked_daqp.INF, 4e-8]), lower, np.zeros(1))
+    assert x is not None and 1e-9 < x[0] < 4e-8
 
 
 def test_region_limit_stops_the_solve():

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, NamedTuple
 
 import daqp
@@ -245,6 +245,7 @@ class ClosestPoint:
         self.eye = np.eye(n)
         self.tol = tol
         self.lp = lp
+        self._central_lp = replace(lp, margin=True)
         self._settings = {
             name: value
             for name, value in (("primal_tol", tol.daqp), ("sing_tol", tol.daqp_sing))
@@ -352,6 +353,19 @@ class ClosestPoint:
         self.n_lp += 1
         accept = self.tol.feasible if accept is None else accept
         return (lp or self.lp).point(A, upper, lower, accept, self.tol.highs, hint, farkas=farkas)
+
+    def central_point(
+        self, A: np.ndarray, upper: np.ndarray, lower: np.ndarray, hint: np.ndarray
+    ) -> np.ndarray | None:
+        """A point as far inside ``{lower <= (x; A x) <= upper}`` as this checker's LP with a
+        margin finds, None if a Farkas certificate guided by ``hint`` (see
+        :meth:`FallbackLP.shown_empty`) shows the set empty or the LP's point is not inside it.
+        For sets so thin that a vertex, the feasibility LP's answer, violates a row by more
+        than ``tol.feasible`` in round-off; and no point of an empty set is accepted within
+        that tolerance."""
+        if self.lp.shown_empty(A, upper, lower, self.tol.feasible, hint):
+            return None
+        return self.lp_point(A, upper, lower, lp=self._central_lp, accept=0.0, farkas=False)
 
     def no_lower(self, m: int) -> np.ndarray:
         """``m`` lower bounds of -INF (cached, never written)."""

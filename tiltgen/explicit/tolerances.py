@@ -149,6 +149,13 @@ class Tolerances:
     lowdim: float = 1e-7
     facet: float = 1e-9  # a row is a facet if dropping it adds a point this far beyond it
     witness: float = 1e-5  # how far beyond a facet the neighbour is probed
+    # DAQP's verdict "redundant" on a facet LDP is checked (a Farkas certificate, else an LP with
+    # a margin) where other rows are within this of parallel to the tested one (1 - cos) and
+    # none keeps the region within `lowdim` of it over the box: the LDP's set is then a slab
+    # between nearly parallel rows, which makes DAQP's working set nearly singular, and it
+    # called such facets redundant (unreduced tiltrotor M = 1: 95 facets lost, the regions
+    # reaching up to 4.1e-5 beyond them).
+    twin: float = 1e-6
     zero: float = 1e-10  # a row with |a| and |b| below this vanishes identically
     licq: float = 1e-6  # smallest singular value of M_A (unit rows) for LICQ
     # A row whose dual bound over the box and the certified facets stays this far below its

@@ -6,8 +6,10 @@ redundant (by one or two certified facets in front of the row, and the box).
 Every other row gets one LDP "the point closest to the centre of the region without this row
 that violates it by ``facet``", solved in closed form where its answer has a few active rows
 (:func:`_small_active_set_witnesses`), else by DAQP, tested in order and removed as soon as found
-redundant (so duplicated rows keep exactly one copy). The centring, the projections and the
-closed forms run on stacks of regions with the same number of rows.
+redundant (so duplicated rows keep exactly one copy); DAQP's "redundant" is checked where a
+nearly parallel row could leave the region reaching beyond ``lowdim`` past the row. The
+centring, the projections and the closed forms run on stacks of regions with the same number
+of rows.
 """
 
 from __future__ import annotations
@@ -91,7 +93,7 @@ def _stack_facets(
     upper[redundant] = INF
     todo &= ~redundant
     for i, row_todo in enumerate(todo):
-        for r, x in _facet_ldps(points, A[i], b[i], upper[i], t0[i], row_todo, tol.facet):
+        for r, x in _facet_ldps(points, A[i], b[i], upper[i], t0[i], row_todo, tol):
             is_facet[i, r] = True
             on[i, r] = x
     witnesses = on + tol.witness * A
@@ -111,24 +113,42 @@ def _facet_ldps(
     upper: np.ndarray,
     t: np.ndarray,
     todo: np.ndarray,
-    margin: float,
+    tol: Tolerances,
 ) -> list[tuple[int, np.ndarray]]:
     """The facets among the rows ``todo`` of the region ``A t <= b`` (central point ``t``), with
     the points they were found by: one LDP per row, in order, for the point closest to ``t`` at
-    least ``margin`` beyond the row within the other rows of ``upper`` (``b``, INF where
+    least ``tol.facet`` beyond the row within the other rows of ``upper`` (``b``, INF where
     dropped; changed). A redundant row is dropped from ``upper`` at once, so that the rows after
-    it are tested without it."""
+    it are tested without it. DAQP's "redundant" is checked by
+    :meth:`~tiltgen.explicit.checked_daqp.ClosestPoint.central_point` where rows within
+    ``tol.twin`` of parallel to the tested one would leave the region reaching more than
+    ``tol.lowdim`` beyond it (:func:`_deep_twins`)."""
     lower = np.full(b.size, -INF)
     found = []
     region = points.on(t, A)
     for r in todo.nonzero()[0].tolist():
-        upper[r], lower[r] = INF, b[r] + margin
+        upper[r], lower[r] = INF, b[r] + tol.facet
         x = region.closest(upper, lower, lower_rows=(r,))
+        if x is None and _deep_twins(A, upper, r, b[r] + tol.lowdim, tol.twin):
+            # the rows of least slack where the row is tight carry a certificate, if any
+            x = points.central_point(A, upper, lower, t + (lower[r] - A[r] @ t) * A[r])
         lower[r] = -INF
         if x is not None:
             upper[r] = b[r]
             found.append((r, x))
     return found
+
+
+def _deep_twins(A: np.ndarray, upper: np.ndarray, r: int, depth: float, twin: float) -> bool:
+    """Whether rows of ``upper`` (finite) lie within ``twin`` of parallel to row ``r`` and none
+    of them keeps ``A[r] t`` below ``depth`` over the box by itself (``A[r] t <= upper_j +
+    |A_j - A[r]|_1`` there): where row ``r`` is dropped wrongly, the region then reaches that
+    far beyond it."""
+    rows = (upper < INF).nonzero()[0]
+    twins = rows[A[rows] @ A[r] > 1.0 - twin]
+    if not twins.size:
+        return False
+    return bool((upper[twins] + np.abs(A[twins] - A[r]).sum(axis=1)).min() > depth)
 
 
 def _small_active_set_witnesses(
