@@ -342,7 +342,8 @@ def test_small_active_set_witnesses_are_the_facet_ldps_answers():
     t = np.zeros((k, n))
     projected, _, violated = facets._projection_witnesses(A, b, t, 1e-9)
     todo = ~projected
-    found = facets._small_active_set_witnesses(A, b, b.copy(), t, todo, 1e-9, 1e-9)
+    MM = A @ np.swapaxes(A, 1, 2)
+    found = facets._small_active_set_witnesses(A, MM, b, b.copy(), t, todo, 1e-9, 1e-9)
     sizes = []
     for i, r, x in found:
         assert todo[i, r]
@@ -739,7 +740,9 @@ def test_a_wrong_empty_verdict_between_twins_is_decided_by_the_lp():
         points = _SaysEmpty(2, tol.checks, subproblems._LP)
         todo = np.zeros(b.size, dtype=bool)
         todo[:2] = True
-        found = facets._facet_ldps(points, A, b, b.copy(), t, todo, tol)
+        twinned = A @ A.T > 1.0 - tol.twin
+        np.fill_diagonal(twinned, False)
+        found = facets._facet_ldps(points, A, b, b.copy(), t, todo, twinned, tol)
         return found, points.n_lp
 
     # crossing twins (1 - cos 8e-8): each is a facet, 4e-4 of the box beyond the other

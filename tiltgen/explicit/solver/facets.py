@@ -70,6 +70,11 @@ def _stack_facets(
     can_bind = l1 > b
     can_bind[:, -n_box:] = True
     t0 = _center(np.stack([c.t0 for c in chunk]), A, b)
+    MM = np.matmul(A, np.swapaxes(A, 1, 2))
+    # Rows with a nearly parallel one, whose LDP's verdict "redundant" may need a check.
+    twinned = MM > 1.0 - tol.twin
+    diagonal = np.arange(A.shape[1])
+    twinned[:, diagonal, diagonal] = False
     is_facet, on, violated = _projection_witnesses(A, b, t0, tol.facet)
     n_violated = violated.sum(axis=-1)
     is_facet &= can_bind
@@ -82,7 +87,8 @@ def _stack_facets(
         # those with three).
         likely = todo & (n_violated < _KKT_ROWS)
         feasible = tol.checks.feasible
-        for i, r, x in _small_active_set_witnesses(A, b, upper, t0, likely, tol.facet, feasible):
+        certified = _small_active_set_witnesses(A, MM, b, upper, t0, likely, tol.facet, feasible)
+        for i, r, x in certified:
             is_facet[i, r] = True
             on[i, r] = x
             todo[i, r] = False
@@ -93,7 +99,7 @@ def _stack_facets(
     upper[redundant] = INF
     todo &= ~redundant
     for i, row_todo in enumerate(todo):
-        for r, x in _facet_ldps(points, A[i], b[i], upper[i], t0[i], row_todo, tol):
+        for r, x in _facet_ldps(points, A[i], b[i], upper[i], t0[i], row_todo, twinned[i], tol):
             is_facet[i, r] = True
             on[i, r] = x
     witnesses = on + tol.witness * A
@@ -113,6 +119,7 @@ def _facet_ldps(
     upper: np.ndarray,
     t: np.ndarray,
     todo: np.ndarray,
+    twinned: np.ndarray,
     tol: Tolerances,
 ) -> list[tuple[int, np.ndarray]]:
     """The facets among the rows ``todo`` of the region ``A t <= b`` (central point ``t``), with
@@ -121,15 +128,16 @@ def _facet_ldps(
     dropped; changed). A redundant row is dropped from ``upper`` at once, so that the rows after
     it are tested without it. DAQP's "redundant" is checked by
     :meth:`~tiltgen.explicit.checked_daqp.ClosestPoint.central_point` where rows within
-    ``tol.twin`` of parallel to the tested one would leave the region reaching more than
-    ``tol.lowdim`` beyond it (:func:`_deep_twins`)."""
+    ``tol.twin`` of parallel to the tested one (``twinned[r]``) would leave the region
+    reaching more than ``tol.lowdim`` beyond it (:func:`_deep_twins`)."""
     lower = np.full(b.size, -INF)
     found = []
     region = points.on(t, A)
+    has_twin = twinned.any(axis=1).tolist()
     for r in todo.nonzero()[0].tolist():
         upper[r], lower[r] = INF, b[r] + tol.facet
         x = region.closest(upper, lower, lower_rows=(r,))
-        if x is None and _deep_twins(A, upper, r, b[r] + tol.lowdim, tol.twin):
+        if x is None and has_twin[r] and _deep_twins(A, upper, r, b[r] + tol.lowdim, twinned[r]):
             # the rows of least slack where the row is tight carry a certificate, if any
             x = points.central_point(A, upper, lower, t + (lower[r] - A[r] @ t) * A[r])
         lower[r] = -INF
@@ -139,13 +147,14 @@ def _facet_ldps(
     return found
 
 
-def _deep_twins(A: np.ndarray, upper: np.ndarray, r: int, depth: float, twin: float) -> bool:
-    """Whether rows of ``upper`` (finite) lie within ``twin`` of parallel to row ``r`` and none
-    of them keeps ``A[r] t`` below ``depth`` over the box by itself (``A[r] t <= upper_j +
-    |A_j - A[r]|_1`` there): where row ``r`` is dropped wrongly, the region then reaches that
-    far beyond it."""
-    rows = (upper < INF).nonzero()[0]
-    twins = rows[A[rows] @ A[r] > 1.0 - twin]
+def _deep_twins(
+    A: np.ndarray, upper: np.ndarray, r: int, depth: float, twinned: np.ndarray
+) -> bool:
+    """Whether rows ``twinned`` (nearly parallel to row ``r``) are left in ``upper`` (finite)
+    and none of them keeps ``A[r] t`` below ``depth`` over the box by itself (``A[r] t <=
+    upper_j + |A_j - A[r]|_1`` there): where row ``r`` is dropped wrongly, the region then
+    reaches that far beyond it."""
+    twins = (twinned & (upper < INF)).nonzero()[0]
     if not twins.size:
         return False
     return bool((upper[twins] + np.abs(A[twins] - A[r]).sum(axis=1)).min() > depth)
@@ -153,6 +162,7 @@ def _deep_twins(A: np.ndarray, upper: np.ndarray, r: int, depth: float, twin: fl
 
 def _small_active_set_witnesses(
     A: np.ndarray,
+    MM: np.ndarray,
     b: np.ndarray,
     upper: np.ndarray,
     t: np.ndarray,
@@ -161,8 +171,8 @@ def _small_active_set_witnesses(
     feasible: float,
 ) -> list[tuple[int, int, np.ndarray]]:
     """The facet LDPs of the rows ``todo`` (per region of the stack ``A t <= upper``, central
-    points ``t``) whose answer has at most ``_KKT_ROWS`` active rows, solved in closed form for
-    all of them at once: ``(region, row, point)`` per row certified.
+    points ``t``; ``MM`` is ``A A'``) whose answer has at most ``_KKT_ROWS`` active rows, solved
+    in closed form for all of them at once: ``(region, row, point)`` per row certified.
 
     From the projection of ``t`` beyond row ``r`` (what :func:`_projection_witnesses` tried),
     the most violated row joins the active set and ``t`` is projected onto the active rows'
@@ -178,7 +188,6 @@ def _small_active_set_witnesses(
         return found
     # On the rows' values: a x = (A t) + (A A') mu for x = t + A' mu, so a step costs (rows x
     # active rows) per LDP, not (rows x parameters); x itself is formed only where certified.
-    MM = np.matmul(A, np.swapaxes(A, 1, 2))
     At = np.matmul(A, t[:, :, None])[:, :, 0]
     step = max(1, BATCH_ENTRIES // (A.shape[1] * _KKT_ROWS))
     for lo in range(0, region.size, step):
