@@ -10,6 +10,8 @@ sets it can report optimality at a point that violates a row by O(1), or cycle, 
   its answer fails the check;
 * :meth:`ClosestPoint.interior_point`: whether a set shrunk by a radius is empty, tested from the
   target, then unshrunk and from a point of it, then decided by an LP;
+* :meth:`ClosestPoint.central_point`: a point strictly inside a set DAQP called empty, or a
+  certificate that it is, for the callers that must not trust that verdict;
 * :class:`CheckedQP`: the optimal active set of a QP at one parameter; a DAQP failure is never
   read as infeasibility but solved again by the reference solver.
 """
