@@ -740,8 +740,7 @@ def test_a_wrong_empty_verdict_between_twins_is_decided_by_the_lp():
         points = _SaysEmpty(2, tol.checks, subproblems._LP)
         todo = np.zeros(b.size, dtype=bool)
         todo[:2] = True
-        twinned = A @ A.T > 1.0 - tol.twin
-        np.fill_diagonal(twinned, False)
+        twinned = facets._twinned(A @ A.T, tol.twin)
         found = facets._facet_ldps(points, A, b, b.copy(), t, todo, twinned, tol)
         return found, points.n_lp
 

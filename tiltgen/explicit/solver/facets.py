@@ -71,10 +71,7 @@ def _stack_facets(
     can_bind[:, -n_box:] = True
     t0 = _center(np.stack([c.t0 for c in chunk]), A, b)
     MM = np.matmul(A, np.swapaxes(A, 1, 2))
-    # Rows with a nearly parallel one, whose LDP's verdict "redundant" may need a check.
-    twinned = MM > 1.0 - tol.twin
-    diagonal = np.arange(A.shape[1])
-    twinned[:, diagonal, diagonal] = False
+    twinned = _twinned(MM, tol.twin)
     is_facet, on, violated = _projection_witnesses(A, b, t0, tol.facet)
     n_violated = violated.sum(axis=-1)
     is_facet &= can_bind
@@ -145,6 +142,15 @@ def _facet_ldps(
             upper[r] = b[r]
             found.append((r, x))
     return found
+
+
+def _twinned(MM: np.ndarray, twin: float) -> np.ndarray:
+    """Per region (``MM = A A'``, unit rows, stacked or one), the pairs of distinct rows within
+    ``twin`` of parallel: the rows whose LDP's verdict "redundant" may need a check."""
+    twinned = MM > 1.0 - twin
+    diagonal = np.arange(MM.shape[-1])
+    twinned[..., diagonal, diagonal] = False
+    return twinned
 
 
 def _deep_twins(
