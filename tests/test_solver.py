@@ -422,13 +422,13 @@ def test_farkas_certificate_spares_the_lp_only_where_it_would_say_empty(monkeypa
     Farkas certificate without the LP; thin non-empty sets, and sets empty by less, still go to
     the LP; over random thin sets the verdicts are the LP's alone."""
     lp_calls = []
-    real = scipy.optimize.linprog
+    real = checked_daqp.highspy.Highs
 
-    def counted(*args, **kwargs):
+    def counted():  # one HiGHS instance per LP
         lp_calls.append(1)
-        return real(*args, **kwargs)
+        return real()
 
-    monkeypatch.setattr(checked_daqp.scipy.optimize, "linprog", counted)
+    monkeypatch.setattr(checked_daqp.highspy, "Highs", counted)
     lp = checked_daqp.FallbackLP(bounds=(-2.0, 2.0))
     rng = np.random.default_rng(5)
     a = rng.standard_normal(3)
@@ -458,6 +458,11 @@ def test_farkas_certificate_spares_the_lp_only_where_it_would_say_empty(monkeypa
         return certified
 
     monkeypatch.setattr(checked_daqp, "_farkas_bound", recorded)
+    A8 = np.vstack([a, -a, loose[:, :3]])
+    empty8 = np.concatenate([[-0.1, -0.1], loose[:, 3]])  # {0.1 <= a'x <= -0.1}
+    assert lp.point(A8, empty8, np.full(8, -checked_daqp.INF), 1e-9, None, np.zeros(3)) is None
+    assert rows_certified == [8]  # in 3 dimensions all rows at once, though with a hint
+    monkeypatch.setattr(checked_daqp, "_FARKAS_SUBSET_PARAMETERS", 4)
     verdicts, certified, hinted = [], 0, 0
     for _ in range(150):
         A = rng.standard_normal((12, 4))

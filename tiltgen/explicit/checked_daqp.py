@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, NamedTuple
 
 import daqp
+import highspy
 import numpy as np
 import scipy.optimize
 
@@ -44,6 +45,11 @@ __all__ = [
 ]
 
 INF = 1e30  # DAQP's "no bound" (its DAQP_INF); also the empty bound of the solver's reductions
+_EPS = float(np.finfo(float).eps)
+# Speed tuning: in fewer dimensions a Farkas certificate is sought on all rows at once (there a
+# least squares costs less than the Python around it, and few rows of least slack seldom hold a
+# certificate: in 6 dimensions n / 2 + 1 rows held one for 3 % of the sets it was sought for).
+_FARKAS_SUBSET_PARAMETERS = 12
 
 
 class DAQPExit(enum.IntEnum):
@@ -71,14 +77,14 @@ class FallbackLP:
     ``margin=False`` from ``min s s.t. A x - s <= upper, s >= 0`` (any feasible point), with
     ``margin=True`` as ``-r`` from ``max r s.t. A x + r <= upper, r <= 1`` (a central point). The
     point is accepted if that value (``recheck``: its own violation) is at most the call's
-    tolerance. The methods are tried in turn; if none solves the LP, ``strict`` raises, else the
-    set counts as empty. ``presolve=False`` spares small LPs a presolve that costs more than it
-    saves.
+    tolerance. HiGHS's ``methods`` (its ``solver`` option) are tried in turn; if none solves the
+    LP, ``strict`` raises, else the set counts as empty. ``presolve=False`` spares small LPs a
+    presolve that costs more than it saves.
     """
 
     bounds: tuple[float | np.ndarray, float | np.ndarray] = (-np.inf, np.inf)
     margin: bool = False
-    methods: tuple[str, ...] = ("highs",)
+    methods: tuple[str, ...] = ("choose",)
     presolve: bool = True
     strict: bool = False
     recheck: bool = False
@@ -89,41 +95,71 @@ class FallbackLP:
         upper: np.ndarray,
         lower: np.ndarray,
         accept: float,
-        highs: float | None,
+        tolerance: float | None,
         hint: np.ndarray | None = None,
         *,
         farkas: bool = True,
     ) -> np.ndarray | None:
         """The LP's point of ``{lower <= (x; A x) <= upper}`` (leading simple bounds as in DAQP)
-        if its value is at most ``accept``, else None; ``highs`` is HiGHS's feasibility
+        if its value is at most ``accept``, else None; ``tolerance`` is HiGHS's feasibility
         tolerance (None: its default). :meth:`shown_empty` (with ``hint``) is tried first,
         unless ``farkas`` is False (the caller tried it)."""
         if farkas and self.shown_empty(A, upper, lower, accept, hint):
             return None  # the LP's value would exceed accept: the LP is spared
         lo, hi, rows, rhs = self._inequalities(A, upper, lower)
-        n = A.shape[1]
+        n, m = A.shape[1], rows.shape[0]
         sign = 1.0 if self.margin else -1.0
         extra = (-np.inf, 1.0) if self.margin else (0.0, np.inf)
-        options: dict[str, object] = {} if self.presolve else {"presolve": False}
-        if highs is not None:
-            options["primal_feasibility_tolerance"] = options["dual_feasibility_tolerance"] = highs
-        for method in self.methods:
-            res = scipy.optimize.linprog(
-                np.r_[np.zeros(n), -sign],
-                A_ub=np.hstack([rows, np.full((rows.shape[0], 1), sign)]),
-                b_ub=rhs,
-                bounds=np.vstack([np.column_stack([lo, hi]), extra]),
-                method=method,
-                options=options,
+        cost = np.zeros(n + 1)
+        cost[n] = -sign
+        values = np.hstack([rows, np.full((m, 1), sign)])
+        for solver in self.methods:
+            # A fresh instance per LP (0.08 ms): the answer does not depend on the LPs before.
+            highs = highspy.Highs()
+            for option, value in (
+                ("output_flag", False),
+                ("solver", solver),
+                ("presolve", "on" if self.presolve else "off"),
+                *(
+                    ()
+                    if tolerance is None
+                    else (
+                        ("primal_feasibility_tolerance", tolerance),
+                        ("dual_feasibility_tolerance", tolerance),
+                    )
+                ),
+            ):
+                highs.setOptionValue(option, value)
+            highs.passModel(
+                n + 1,
+                m,
+                m * (n + 1),
+                int(highspy.MatrixFormat.kRowwise),
+                int(highspy.ObjSense.kMinimize),
+                0.0,
+                cost,
+                np.r_[lo, extra[0]],
+                np.r_[hi, extra[1]],
+                np.full(m, -np.inf),
+                rhs,
+                np.arange(0, m * (n + 1), n + 1, dtype=np.int32),
+                np.tile(np.arange(n + 1, dtype=np.int32), m),
+                values.ravel(),
+                np.zeros(n + 1, dtype=np.int32),  # every column continuous
             )
-            if res.status == 0:
+            highs.run()
+            if highs.getModelStatus() == highspy.HighsModelStatus.kOptimal:
                 break
         else:
             if self.strict:
-                raise RuntimeError(f"HiGHS failed on a feasibility LP: {res.message}")
+                status = highs.modelStatusToString(highs.getModelStatus())
+                raise RuntimeError(f"HiGHS failed on a feasibility LP: {status}")
             return None
-        x = np.asarray(res.x[:-1])
-        value = violation(A, upper, lower, x) if self.recheck else res.fun
+        x = np.array(highs.getSolution().col_value[:n])
+        if self.recheck:
+            value = violation(A, upper, lower, x)
+        else:
+            value = highs.getInfo().objective_function_value
         return x if value <= accept else None
 
     def shown_empty(
@@ -179,8 +215,9 @@ def _farkas_empty(
     not empty, a certificate too weak) the LP decides. The thin sets of unreduced mp-QPs
     (nearly all of their LPs) are shown empty this way.
 
-    With a ``hint`` (a point near the set), ``y`` is first sought on the rows of least slack
-    there, about ``n / 2`` and then ``3 n / 2`` of them: a certificate (``R'y = 0``) has
+    With a ``hint`` (a point near the set) in ``_FARKAS_SUBSET_PARAMETERS`` dimensions or more,
+    ``y`` is first sought on the rows of least slack there, about ``n / 2`` and then ``3 n / 2``
+    of them: a certificate (``R'y = 0``) has
     ``y'(d - R x) = d'y < 0`` at every ``x``, so near the set the rows with much slack carry
     little of ``y``, and a least squares on fewer columns costs less (on the thin candidates of
     the unreduced tiltrotor M = 1, 2.6x less, and it certifies 10 more of 986).
@@ -189,7 +226,7 @@ def _farkas_empty(
         return False  # (an empty box is the LP's to report)
     n = R.shape[1]
     subsets: list[np.ndarray | slice] = [slice(None)]
-    if hint is not None:
+    if hint is not None and n >= _FARKAS_SUBSET_PARAMETERS:
         order = np.argsort(d - R @ hint, kind="stable")
         subsets[:0] = [order[:k] for k in (n // 2 + 1, 3 * n // 2 + 1) if k < d.size]
     return any(_farkas_bound(R[rows], d[rows], lo, hi, accept) for rows in subsets)
@@ -199,21 +236,24 @@ def _farkas_bound(
     R: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, accept: float
 ) -> bool:
     """:func:`_farkas_empty` on all rows of ``R x <= d``."""
-    n = R.shape[1]
+    n, m = R.shape[1], d.size
+    system = np.empty((n + 1, m))
+    system[:n], system[n] = R.T, d
     target = np.zeros(n + 1)
-    target[-1] = -1.0
+    target[n] = -1.0
     try:
-        y, _ = scipy.optimize.nnls(np.vstack([R.T, d[None, :]]), target)
+        y, _ = scipy.optimize.nnls(system, target)
     except RuntimeError:  # its iteration limit: no certificate
         return False
-    total = float(y.sum())
-    if total <= 0.0:
+    used = y.nonzero()[0]  # at most n + 1 rows: the bound's sums run over them alone
+    if not used.size:
         return False
-    g = R.T @ y
-    lowest = float(np.minimum(g * lo, g * hi).sum())  # min over the box of g'x
-    bound = lowest - float(d @ y)
-    size = float(np.abs(d) @ y + (np.abs(R).T @ y) @ np.maximum(np.abs(lo), np.abs(hi)))
-    return bound - 4.0 * (n + d.size) * np.finfo(float).eps * size > 2.0 * accept * total
+    y, R, d = y[used], R[used], d[used]
+    g = y @ R
+    lowest = np.minimum(g * lo, g * hi).sum()  # min over the box of g'x
+    bound = lowest - d @ y
+    size = np.abs(d) @ y + (y @ np.abs(R)) @ np.maximum(np.abs(lo), np.abs(hi))
+    return bool(bound - 4.0 * (n + m) * _EPS * size > 2.0 * accept * y.sum())
 
 
 def violation(

@@ -26,7 +26,7 @@ __all__ = ["Candidate", "Status", "Subproblems", "Tolerances"]
 # box (or the box without one of its rows, which by convexity meets the half space beyond that
 # row near the box if at all), and bounded variables keep HiGHS clear of the failures it has on
 # free ones; its interior point method where the dual simplex fails, and an error where both do.
-_LP = FallbackLP(bounds=(-2.0, 2.0), methods=("highs-ds", "highs-ipm"), strict=True, recheck=True)
+_LP = FallbackLP(bounds=(-2.0, 2.0), methods=("simplex", "ipm"), strict=True, recheck=True)
 
 
 class Status(enum.Enum):
