@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.bench_solver import PPOPTLaw, ensure_ppopt, ppopt_checks, run_ppopt
+from bench.bench_solver import WARM_UP, PPOPTLaw, ensure_ppopt, ppopt_checks, run_ppopt
 from tiltgen.explicit.mpqp import MPQP, load_mpqp, save_mpqp
 from tiltgen.explicit.partition import load_partition, save_partition
 from tiltgen.explicit.verify import verify
@@ -57,7 +57,8 @@ def tiltrotor(control_horizon: int, unreduced: bool) -> MPQP:
 
 def child(mpqp_path: str, jobs: int, out: str) -> None:
     """Subprocess entry: solve (serially for ``jobs`` 0, else on a LocalCluster of ``jobs``
-    workers, started first), save the partition to ``out``, print figures as JSON."""
+    workers, started first) after a warm-up solve, as PPOPT's child does, save the partition to
+    ``out``, print figures as JSON."""
     from tiltgen.explicit.solver import solve
     from tiltgen.explicit.solver.run_control import peak_memory_bytes
 
@@ -68,11 +69,13 @@ def child(mpqp_path: str, jobs: int, out: str) -> None:
         from tiltgen.explicit.solver.distributed import DaskCluster
 
         with DaskCluster(jobs=jobs) as cluster:
+            solve(WARM_UP(), progress=False, cluster=cluster)
             t0 = time.perf_counter()
             part = solve(p, progress=False, cluster=cluster)
             seconds = time.perf_counter() - t0
             workers = cluster.client.run(peak_memory_bytes)
     else:
+        solve(WARM_UP(), progress=False)
         t0 = time.perf_counter()
         part = solve(p, progress=False)
         seconds = time.perf_counter() - t0
