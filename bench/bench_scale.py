@@ -150,6 +150,8 @@ def compare(name: str, p: MPQP, tmp: Path, have_ppopt: bool) -> None:
         ours = load_partition(tmp / f"{name}-1")
         checks = ppopt_checks(PPOPTLaw.load(law_path), p, ours, SAMPLES)
         ppopt = f"{pp['regions']} regions {pp['seconds']:.1f} s, ratio {ratio:.1f}; {checks}"
+    elif pp["status"] == "error":  # no answer to compare: only how long it ran without one
+        ppopt = f"failed after {pp['after']:.0f} s ({pp['reason']}), no partition"
     else:
         ppopt = f"{pp['status']}, ratio > {timeout / one['seconds']:.1f}"
     per_region = one["grown"] / one["regions"]

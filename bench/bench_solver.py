@@ -164,17 +164,20 @@ def fastest(run: Callable[[], object]) -> tuple[object, float]:
 def run_ppopt(
     mpqp_path: Path, algorithm: str, timeout: float, law_path: Path | None = None
 ) -> dict:
-    """One PPOPT algorithm in a subprocess: regions and seconds, or a status on failure; with
+    """One PPOPT algorithm in a subprocess: regions and seconds, or a status on failure
+    (``timeout``, or ``error`` with the seconds until it and the exception's last line); with
     ``law_path``, its solution saved there (:meth:`PPOPTLaw.load`)."""
     cmd = [sys.executable, "-m", "bench.bench_solver", "--ppopt-child", str(mpqp_path), algorithm]
     cmd += ["--ppopt-law", str(law_path)] if law_path else []
+    t0 = time.perf_counter()
     try:
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
     except subprocess.TimeoutExpired:
         return {"status": f">{timeout:.0f}s"}
     lines = [line for line in out.stdout.splitlines() if line.startswith("{")]
     if out.returncode != 0 or not lines:
-        return {"status": "error"}
+        reason = (out.stderr.strip().splitlines() or ["no output"])[-1]
+        return {"status": "error", "after": time.perf_counter() - t0, "reason": reason}
     return {"status": "ok", **json.loads(lines[-1])}
 
 

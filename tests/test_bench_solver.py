@@ -13,7 +13,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.bench_solver import PPOPTLaw, probe
+from bench.bench_solver import PPOPTLaw, probe, run_ppopt
 from tiltgen.explicit import examples
 from tiltgen.explicit.solver import solve
 from tiltgen.explicit.verify import check_samples
@@ -54,3 +54,11 @@ def test_a_missing_region_and_a_moved_law_are_found(hand_2d):
     assert probe(missing, part)["uncovered"] == 1
     moved = PPOPTLaw.of(_as_ppopt(part, range(part.n_regions), shift=1e-3), p.nz, p.nth)
     assert probe(moved, part)["wrong"] == part.n_regions
+
+
+def test_a_failed_ppopt_run_reports_its_error_not_a_ratio(tmp_path):
+    """run_ppopt: a child that fails (here: no such mp-QP file) gives status "error", how long
+    it ran and the exception's last line, so that no bench prints a ratio for it."""
+    res = run_ppopt(tmp_path / "missing.npz", "combinatorial_graph", timeout=120.0)
+    assert res["status"] == "error" and res["after"] > 0.0
+    assert "Error" in res["reason"], res["reason"]

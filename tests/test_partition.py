@@ -132,6 +132,17 @@ def test_check_samples_referees_a_law_from_elsewhere(hand_1d):
     assert holes.holes > 0 and not holes.passed
     moved = check_samples(law._replace(c=part.c + 1e-3), p, 400)
     assert moved.max_abs_error == pytest.approx(1e-3) and not moved.passed
+    # The middle region shrunk to |theta| <= 0.95: a point of the gaps is in no region, but
+    # within tol = 0.1 of its neighbour (whose law is 0.05 off at most there), so no hole;
+    # with tol = 0.01 the gaps are holes.
+    middle = next(i for i in range(part.n_regions) if part.active_set(i) == ())
+    b = part.b.copy()
+    b[part.row_offsets[middle] : part.row_offsets[middle + 1]] -= 0.05
+    gaps = law._replace(b=b)
+    wide = check_samples(gaps, p, 1000, tol=0.1)
+    assert wide.passed and wide.holes == 0 and 0.0 < wide.max_abs_error <= 0.05
+    narrow = check_samples(gaps, p, 1000, tol=0.01)
+    assert narrow.holes > 0 and not narrow.passed
 
 
 def test_verify_size_mismatch(hand_1d):

@@ -778,6 +778,29 @@ def test_central_point_accepts_no_point_of_an_empty_set():
     assert x is not None and 1e-9 < x[0] < 4e-8
 
 
+def test_fallback_lp_answer_does_not_depend_on_the_lps_before():
+    """FallbackLP: the same LP after other LPs (feasible, with a margin, empty) gives the same
+    point bit for bit, with each of HiGHS's methods; a strict LP that no method solves raises."""
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((30, 6))
+    A /= np.linalg.norm(A, axis=1)[:, None]
+    upper = A @ rng.uniform(-0.5, 0.5, 6) + rng.uniform(0.0, 0.3, 30)
+    lower = np.full(30, -checked_daqp.INF)
+    for methods in (("choose",), ("simplex",), ("ipm",)):
+        lp = checked_daqp.FallbackLP(bounds=(-2.0, 2.0), methods=methods)
+        first = lp.point(A, upper, lower, 1e-9, None, farkas=False)
+        assert first is not None and checked_daqp.violation(A, upper, lower, first) <= 1e-9
+        others = (upper + rng.uniform(0.0, 1.0, 30), upper - 5.0)
+        for other in others:
+            lp.point(A, other, lower, 1e-9, None, farkas=False)
+            dataclasses.replace(lp, margin=True).point(A, other, lower, 0.0, None, farkas=False)
+        again = lp.point(A, upper, lower, 1e-9, None, farkas=False)
+        assert again is not None and np.array_equal(first, again)
+    empty_box = checked_daqp.FallbackLP(bounds=(1.0, -1.0), strict=True)
+    with pytest.raises(RuntimeError, match="HiGHS failed"):
+        empty_box.point(A, upper, lower, 1e-9, None, farkas=False)
+
+
 def test_region_limit_stops_the_solve():
     """``max_regions`` stops the exploration with one clear error, before it is exceeded."""
     settings = SolverSettings(max_regions=20)

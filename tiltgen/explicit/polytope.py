@@ -73,8 +73,10 @@ def _contains_block(
     starts = row_offsets[:-1][rows]
     out[~rows] = True
     for j in range(0, thetas.shape[0], chunk):
-        viol = (A @ thetas[j : j + chunk].T - b[:, None] > tol).astype(np.int32)
-        out[rows, j : j + chunk] = np.add.reduceat(viol, starts, axis=0) == 0
+        excess = A @ thetas[j : j + chunk].T
+        excess -= b[:, None]
+        # a region's largest excess (NaN, from a NaN point, is not within tol)
+        out[rows, j : j + chunk] = np.maximum.reduceat(excess, starts, axis=0) <= tol
     return out
 
 

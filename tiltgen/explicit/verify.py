@@ -386,20 +386,23 @@ def check_samples(
     thetas = rng.uniform(mpqp.theta_lb, mpqp.theta_ub, size=(samples, mpqp.nth))
     offsets = partition.row_offsets
     inside = contains_matrix(partition.A, partition.b, offsets, thetas, locate_tol)
-    outside = np.flatnonzero(~inside.any(axis=0))
+    referee = ReferenceQP(mpqp.H, mpqp.G)
+    refs = [referee.solve(mpqp.F @ theta, mpqp.w + mpqp.S @ theta) for theta in thetas]
+    # The second look (within tol) only where a feasible point is in no region: on the
+    # unreduced tiltrotor M = 2 most of the box is infeasible, and this look cost as much as
+    # the first.
+    outside = [j for j in np.flatnonzero(~inside.any(axis=0)).tolist() if refs[j] is not None]
     near = dict(
         zip(
-            outside.tolist(),
+            outside,
             contains_matrix(partition.A, partition.b, offsets, thetas[outside], tol).T,
             strict=True,
         )
     )
-    referee = ReferenceQP(mpqp.H, mpqp.G)
     max_err, holes, overlaps, claimed, unpolished, feasible, passed_err = 0.0, 0, 0, 0, 0, 0, True
     for j in range(samples):
-        theta = thetas[j]
+        theta, ref = thetas[j], refs[j]
         regions = np.flatnonzero(inside[:, j])
-        ref = referee.solve(mpqp.F @ theta, mpqp.w + mpqp.S @ theta)
         if ref is None:
             claimed += int(regions.size > 0)
             continue
