@@ -10,7 +10,8 @@ serial solves at once, which shows what two processes can gain on this machine a
 (with the 1-minute load average before each solve). Every partition is verified on
 10^4 samples (:func:`tiltgen.explicit.verify.verify`: holes, wrong laws). PPOPT runs its
 combinatorial_graph algorithm (its fastest on the solver bench) with a time limit of ten times
-our serial time (at least 60 s): a timeout proves the ratio. Memory: the peak resident set of the
+our serial time (at least 60 s): a timeout proves the ratio, a failure (PPOPT raises on the
+unreduced M = 2) is printed with its time and reason. Memory: the peak resident set of the
 owner process, and of each worker.
 """
 
