@@ -113,22 +113,15 @@ class FallbackLP:
         cost = np.zeros(n + 1)
         cost[n] = -sign
         values = np.hstack([rows, np.full((m, 1), sign)])
+        options: dict[str, object] = {"output_flag": False}
+        options["presolve"] = "on" if self.presolve else "off"
+        if tolerance is not None:
+            options["primal_feasibility_tolerance"] = tolerance
+            options["dual_feasibility_tolerance"] = tolerance
         for solver in self.methods:
             # A fresh instance per LP (0.08 ms): the answer does not depend on the LPs before.
             highs = highspy.Highs()
-            for option, value in (
-                ("output_flag", False),
-                ("solver", solver),
-                ("presolve", "on" if self.presolve else "off"),
-                *(
-                    ()
-                    if tolerance is None
-                    else (
-                        ("primal_feasibility_tolerance", tolerance),
-                        ("dual_feasibility_tolerance", tolerance),
-                    )
-                ),
-            ):
+            for option, value in {**options, "solver": solver}.items():
                 highs.setOptionValue(option, value)
             highs.passModel(
                 n + 1,
@@ -217,10 +210,10 @@ def _farkas_empty(
 
     With a ``hint`` (a point near the set) in ``_FARKAS_SUBSET_PARAMETERS`` dimensions or more,
     ``y`` is first sought on the rows of least slack there, about ``n / 2`` and then ``3 n / 2``
-    of them: a certificate (``R'y = 0``) has
-    ``y'(d - R x) = d'y < 0`` at every ``x``, so near the set the rows with much slack carry
-    little of ``y``, and a least squares on fewer columns costs less (on the thin candidates of
-    the unreduced tiltrotor M = 1, 2.6x less, and it certifies 10 more of 986).
+    of them: a certificate (``R'y = 0``) has ``y'(d - R x) = d'y < 0`` at every ``x``, so near
+    the set the rows with much slack carry little of ``y``, and a least squares on fewer columns
+    costs less (on the thin candidates of the unreduced tiltrotor M = 1, 2.6x less, and it
+    certifies 10 more of 986).
     """
     if not d.size or not (np.isfinite(lo).all() and np.isfinite(hi).all()) or (lo > hi).any():
         return False  # (an empty box is the LP's to report)
