@@ -112,7 +112,24 @@ class FallbackLP:
         extra = (-np.inf, 1.0) if self.margin else (0.0, np.inf)
         cost = np.zeros(n + 1)
         cost[n] = -sign
-        values = np.hstack([rows, np.full((m, 1), sign)])
+        # min cost'(x, s) s.t. [rows, sign] (x, s) <= rhs, row-wise, every column continuous
+        model = (
+            n + 1,
+            m,
+            m * (n + 1),
+            int(highspy.MatrixFormat.kRowwise),
+            int(highspy.ObjSense.kMinimize),
+            0.0,
+            cost,
+            np.r_[lo, extra[0]],
+            np.r_[hi, extra[1]],
+            np.full(m, -np.inf),
+            rhs,
+            np.arange(0, m * (n + 1), n + 1, dtype=np.int32),
+            np.tile(np.arange(n + 1, dtype=np.int32), m),
+            np.hstack([rows, np.full((m, 1), sign)]).ravel(),
+            np.zeros(n + 1, dtype=np.int32),
+        )
         options: dict[str, object] = {"output_flag": False}
         options["presolve"] = "on" if self.presolve else "off"
         if tolerance is not None:
@@ -123,23 +140,7 @@ class FallbackLP:
             highs = highspy.Highs()
             for option, value in {**options, "solver": solver}.items():
                 highs.setOptionValue(option, value)
-            highs.passModel(
-                n + 1,
-                m,
-                m * (n + 1),
-                int(highspy.MatrixFormat.kRowwise),
-                int(highspy.ObjSense.kMinimize),
-                0.0,
-                cost,
-                np.r_[lo, extra[0]],
-                np.r_[hi, extra[1]],
-                np.full(m, -np.inf),
-                rhs,
-                np.arange(0, m * (n + 1), n + 1, dtype=np.int32),
-                np.tile(np.arange(n + 1, dtype=np.int32), m),
-                values.ravel(),
-                np.zeros(n + 1, dtype=np.int32),  # every column continuous
-            )
+            highs.passModel(*model)
             highs.run()
             if highs.getModelStatus() == highspy.HighsModelStatus.kOptimal:
                 break
