@@ -16,11 +16,17 @@ clock_gettime pair per evaluation (``bench/bench_daqp.c``, -O2), the fastest of 
 the slowest 1 % again up to 100 times. Iterations: DAQP's count, and the active-set search's
 steps from a build with ``-DEMPC_COUNT_STEPS``. Flash: Cortex-M7 objects partially linked with
 ``--gc-sections`` from the solve function.
+
+The worst case: both solvers are timed at *hard states* too, the worst state of the directory's
+certificate (``tiltgen certify``) or, without one, the exact cells of most steps that a bounded
+certification of the double model finds (a lower bound of the worst case: a verdict on it can
+fail the issue's target, not pass it).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -36,7 +42,9 @@ from bench.bench_c import default_problem, draw_states
 from tiltgen.explicit.mpqp import MPQP, load_mpqp
 from tiltgen.explicit.partition import load_partition
 from tiltgen.explicit.qp import ReferenceQP
+from tiltgen.firmware.active_set import active_set_tables
 from tiltgen.firmware.build import compile_executable, read_header, section_sizes
+from tiltgen.firmware.certify import CERTIFICATE_FILE, CertifyOptions, certify, load_certificate
 from tiltgen.firmware.codegen import EmitOptions, emit_c, render_template
 from tiltgen.firmware.status import FirmwareStatus
 
@@ -60,6 +68,13 @@ LIBRARY = "DAQP library (setup once)"
 COUNTED_STATES = 2000
 SOLVE_FUNCTIONS = {"empc": "empc_evaluate", "daqp": "daqp_bench_solve", "daqplib": "daqp_lib_solve"}
 BOX_O2, NEAR_O2, BOX_NATIVE = "box, -O2", "near origin, -O2", "box, -O3 -march=native"
+HARD_O2 = "hard states, -O2"
+# Without a certificate, the hard states come from a bounded search of the double model's
+# full-dimensional cells (about two minutes on the tiltrotor): the exact cells of most steps it
+# finds bound the worst case from below.
+DEEP_NODES = 60_000
+DEEP_OPTIONS = CertifyOptions(margin=0.0, constant_roundoff=False, min_radius=1e-6)
+DEEP_STATES = 50
 
 
 @dataclass(frozen=True)
@@ -277,6 +292,15 @@ def main(argv: list[str] | None = None) -> None:
         help="where DAQP's sdist is downloaded and unpacked (or $TILTGEN_DAQP_CACHE)",
     )
     parser.add_argument("--no-library", action="store_true", help="skip DAQP's library API")
+    parser.add_argument(
+        "--states",
+        help="hard states (.npy, one per row) timed for both solvers beside the box (default: "
+        "the worst state of DIR's certificate.npz, else the states of most steps that a "
+        "search of --deep-nodes nodes finds)",
+    )
+    parser.add_argument(
+        "--deep-nodes", type=int, default=DEEP_NODES, help="0: no search for hard states"
+    )
     args = parser.parse_args([] if argv is None else argv)
 
     if args.partition:
@@ -290,6 +314,9 @@ def main(argv: list[str] | None = None) -> None:
         f"{mpqp.nc} constraints"
     )
     X = draw_states(partition, args.n, None, seed=0)
+    hard_states = find_hard_states(args.states, args.partition, mpqp, partition, args.deep_nodes)
+    if hard_states is not None:
+        print(f"hard states: {hard_states.origin}")
     load = os.getloadavg()
 
     with tempfile.TemporaryDirectory(prefix="tiltgen_bench_daqp_") as tmp:
@@ -301,6 +328,10 @@ def main(argv: list[str] | None = None) -> None:
         box, near = work / "box.f64", work / "near.f64"
         X.astype(np.float64).tofile(box)
         near_origin(partition, NEAR_STATES).tofile(near)
+        hard = None
+        if hard_states is not None:
+            hard = work / "hard.f64"
+            hard_states.X.tofile(hard)
         builds = {
             "ours": Build(
                 [HARNESS, *(c_dir / s for s in info.sources)], c_dir, ("-DBENCH_EMPC",), "empc"
@@ -349,7 +380,7 @@ def main(argv: list[str] | None = None) -> None:
                     ("-DBENCH_DAQPLIB", *inc),
                     "daqplib",
                 )
-        jobs = timing_jobs(builds, box, near, work)
+        jobs = timing_jobs(builds, box, near, work, hard)
         best = time_rounds(jobs, args.rounds, nu)
         counts = {
             key: instructions(exe, states, mode, work, mpqp.nth) for key, exe, states, mode in jobs
@@ -361,13 +392,80 @@ def main(argv: list[str] | None = None) -> None:
             cflags=("-std=c99", "-O2", "-DBENCH_EMPC", "-DEMPC_COUNT_STEPS"),
         )
         counted = run(steps, box, "empc", 0, work / "count.bin", nu)["data"]["iterations"]
+        if hard is not None:
+            best[("ours", HARD_O2)]["data"]["iterations"] = run(
+                steps, hard, "empc", 0, work / "count_hard.bin", nu
+            )["data"]["iterations"]
     rows = {label: best[(label, BOX_O2)] for label in builds}
     rows["ours"]["data"]["iterations"] = counted
     report_rows(rows, X, mpqp, load, os.getloadavg(), args.rounds)
     report_conditions(best, [label for label in builds if label != LIBRARY])
     report_instructions(counts)
     report_flash(flash, report.table_bytes)
-    verdicts(rows, flash, report.table_bytes)
+    hard_rows = {label: best[(label, HARD_O2)] for label in builds if (label, HARD_O2) in best}
+    if hard_rows:
+        report_hard(hard_rows)
+    certified = hard_states is not None and hard_states.certified
+    verdicts(rows, flash, report.table_bytes, hard_rows.get("ours"), certified)
+
+
+@dataclass(frozen=True)
+class HardStates:
+    """States timed beside the box: ``X`` (one per row), where they come from, and whether
+    they are the worst state of a complete certificate of the firmware (else they bound its
+    worst case from below)."""
+
+    X: np.ndarray
+    origin: str
+    certified: bool
+
+
+def find_hard_states(
+    path: str | None, directory: str | None, mpqp: MPQP, partition, nodes: int
+) -> HardStates | None:
+    """The states of ``path`` (``.npy``); else the worst state of ``directory``'s certificate;
+    else the :data:`DEEP_STATES` exact cells of most steps that a certification of the double
+    model's full-dimensional cells finds within ``nodes`` nodes (None if ``nodes`` is 0)."""
+    if path is not None:
+        X = np.atleast_2d(np.load(path)).astype(np.float64)
+        if X.ndim != 2 or X.shape[1] != mpqp.nth or not np.all(np.isfinite(X)):
+            raise SystemExit(f"{path}: expected finite states of {mpqp.nth} entries, got {X.shape}")
+        return HardStates(X, f"{len(X)} from {path}", False)
+    cert_file = Path(directory) / CERTIFICATE_FILE if directory else None
+    if cert_file is not None and cert_file.is_file():
+        cert = load_certificate(cert_file)
+        return HardStates(
+            np.atleast_2d(cert.worst_state).astype(np.float64),
+            f"the worst state of {cert_file} ({cert.max_steps} steps, complete: {cert.complete})",
+            cert.complete,
+        )
+    if nodes <= 0:
+        return None
+    options = dataclasses.replace(DEEP_OPTIONS, max_nodes=nodes)
+    cert = certify(active_set_tables(mpqp, partition), options)
+    exact = np.flatnonzero(cert.interior)
+    deepest = exact[np.lexsort((cert.ops[exact], cert.steps[exact]))[::-1][:DEEP_STATES]]
+    return HardStates(
+        cert.points[deepest].astype(np.float64),
+        f"the {deepest.size} exact cells of most steps ({cert.steps[deepest].min()}-"
+        f"{cert.steps[deepest].max()}) of {cert.n_cells} that {cert.meta['nodes']} nodes of "
+        f"the double model's full-dimensional cells give (complete: {cert.complete})",
+        False,
+    )
+
+
+def report_hard(rows: dict[str, dict[str, object]]) -> None:
+    """Each solver's time and iterations at the hard states."""
+    print(
+        f"\n{int(rows['ours']['n'])} hard states, -O2, ns per solve (fastest of 3, least of "
+        "the rounds):"
+    )
+    for label, r in rows.items():
+        it = r["data"]["iterations"]
+        print(
+            f"  {label:<34} median {r['median']:>8.1f}  max {r['max']:>8.1f}  "
+            f"iterations max {it.max()}"
+        )
 
 
 @dataclass(frozen=True)
@@ -381,11 +479,11 @@ class Build:
 
 
 def timing_jobs(
-    builds: dict[str, Build], box: Path, near: Path, work: Path
+    builds: dict[str, Build], box: Path, near: Path, work: Path, hard: Path | None = None
 ) -> list[tuple[tuple[str, str], Path, Path, str]]:
     """(key, executable, states, mode) for every build on the box at -O2 and, for all but the
     library, the issue's other conditions: near the origin at -O2, the box at -O3
-    -march=native."""
+    -march=native, and the ``hard`` states at -O2."""
     jobs = []
     for label, b in builds.items():
         tag = label.split()[0].lower() + str(len(jobs))
@@ -403,6 +501,8 @@ def timing_jobs(
         )
         jobs.append(((label, NEAR_O2), o2, near, b.mode))
         jobs.append(((label, BOX_NATIVE), native, box, b.mode))
+        if hard is not None:
+            jobs.append(((label, HARD_O2), o2, hard, b.mode))
     return jobs
 
 
@@ -571,22 +671,38 @@ def _flash(sizes: object) -> int | None:
     return s["text"] + s["rodata"] + s["data"]
 
 
-def verdicts(rows: dict[str, dict[str, object]], flash: dict[str, object], table: int) -> None:
-    """The ratios of issue 16."""
+def verdicts(
+    rows: dict[str, dict[str, object]],
+    flash: dict[str, object],
+    table: int,
+    hard: dict[str, object] | None = None,
+    certified: bool = False,
+) -> None:
+    """The ratios of issue 16; the worst case is the slowest of ours over the box and the
+    ``hard`` states (a certified worst case only if they are a complete certificate's worst
+    state, else a lower bound of it)."""
     gen = rows.get(GENERATED)
     if gen is None:
         return
     ours = rows["ours"]
     speed = gen["median"] / max(ours["median"], 1e-9)
-    worst = ours["max"] / max(0.5 * gen["max"], 1e-9)
+    ours_max = max(ours["max"], hard["max"] if hard else 0.0)
+    worst = ours_max / max(0.5 * gen["max"], 1e-9)
     print("\nagainst DAQP's generated C (issue 16):")
     print(
         f"  {'PASS' if speed >= SPEEDUP_MIN else 'FAIL'}  median: DAQP {gen['median']:.1f} ns / "
         f"ours {ours['median']:.1f} ns = {speed:.2f}x (target >= {SPEEDUP_MIN}x)"
     )
+    what = "worst sampled"
+    if hard is not None:
+        what = (
+            "certified worst" if certified else "worst of sampled and hard states (a lower bound)"
+        )
+    # Without a certificate, states only bound the worst case from below: they can fail it.
+    verdict = "FAIL" if worst > 1 else ("PASS" if certified else "OPEN")
     print(
-        f"  {'PASS' if worst <= 1 else 'FAIL'}  worst sampled: ours {ours['max']:.1f} ns vs half "
-        f"DAQP's max {0.5 * gen['max']:.1f} ns: ratio {worst:.2f} (target <= 1)"
+        f"  {verdict}  {what}: ours {ours_max:.1f} ns vs half DAQP's sampled max "
+        f"{0.5 * gen['max']:.1f} ns: ratio {worst:.2f} (target <= 1)"
     )
     ours_flash, daqp_flash = _flash(flash.get("ours")), _flash(flash.get("daqp"))
     if ours_flash is not None and daqp_flash is not None:

@@ -18,7 +18,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench import bench_daqp
 from tiltgen.explicit import examples
 from tiltgen.explicit.solver import solve
+from tiltgen.firmware.active_set import active_set_tables
 from tiltgen.firmware.build import compile_executable, read_header
+from tiltgen.firmware.certify import certify, save_certificate
 from tiltgen.firmware.codegen import EmitOptions, emit_c
 from tiltgen.firmware.status import FirmwareStatus
 
@@ -77,3 +79,41 @@ def test_static_daqp_solves_as_our_c(daqp_csrc: Path, tmp_path: Path) -> None:
     assert not np.any(ok & ~solved)
     np.testing.assert_allclose(data["u"][ok], ours["u"][ok], rtol=0, atol=1e-8)
     assert np.all(data["iterations"][solved] >= 1)
+
+
+def _row(median: float, most: float) -> dict[str, object]:
+    return {"median": median, "max": most}
+
+
+@pytest.mark.parametrize(
+    ("given_max", "certified", "verdict"),
+    [(900.0, False, "FAIL"), (900.0, True, "FAIL"), (400.0, True, "PASS"), (400.0, False, "OPEN")],
+)
+def test_the_worst_case_verdict_needs_a_certificate_to_pass(
+    given_max: float, certified: bool, verdict: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Half of DAQP's sampled max is 500 ns; ours sampled stays below it on the box.
+    rows = {"ours": _row(200.0, 450.0), bench_daqp.GENERATED: _row(400.0, 1000.0)}
+    bench_daqp.verdicts(rows, {}, 0, _row(given_max, given_max), certified)
+    worst = [line for line in capsys.readouterr().out.splitlines() if "half DAQP" in line]
+    assert len(worst) == 1 and worst[0].split()[0] == verdict
+
+
+def test_hard_states_come_from_a_file_the_certificate_or_a_search(tmp_path: Path) -> None:
+    mpqp = examples.double_integrator(3)
+    partition = solve(mpqp, progress=False)
+    tables = active_set_tables(mpqp, partition)
+    assert bench_daqp.find_hard_states(None, str(tmp_path), mpqp, partition, 0) is None
+    searched = bench_daqp.find_hard_states(None, str(tmp_path), mpqp, partition, 10**6)
+    deep = certify(tables, bench_daqp.DEEP_OPTIONS)
+    # The states of most steps come first, and they are not called a certificate.
+    assert not searched.certified and len(searched.X) == min(bench_daqp.DEEP_STATES, deep.n_cells)
+    steps = deep.steps[[int(np.flatnonzero((deep.points == x).all(axis=1))[0]) for x in searched.X]]
+    assert steps[0] == deep.max_steps and np.all(np.diff(steps) <= 0)
+    cert = certify(tables)
+    save_certificate(cert, tmp_path / "certificate.npz", "m", "p")
+    worst = bench_daqp.find_hard_states(None, str(tmp_path), mpqp, partition, 10**6)
+    assert worst.certified == cert.complete and np.array_equal(worst.X[0], cert.worst_state)
+    np.save(tmp_path / "x.npy", np.zeros((3, mpqp.nth + 1)))
+    with pytest.raises(SystemExit, match="expected finite states"):
+        bench_daqp.find_hard_states(str(tmp_path / "x.npy"), None, mpqp, partition, 0)
