@@ -1,12 +1,12 @@
 """Complexity certification of the active-set search: certification time and peak memory, the
 certified maximum of steps against the most steps sampled states take in the instrumented C,
 and the certified worst state's time against the slowest sampled state, timed side by side in
-one run (``bench/bench_c.c``, -O2).
+one run (``bench/bench_c.c``, -O2). An incomplete certificate bounds nothing from above, but
+its cells are real: their most steps and that cell's state bound the worst case from below.
 
 The partition is ``--partition DIR`` (or ``$TILTGEN_BENCH_PARTITION``, a ``tiltgen synth``
 output), by default the 5-step double integrator solved on the spot; ``--max-nodes`` (or
-``$TILTGEN_BENCH_CERTIFY_NODES``) bounds the certification's search (an incomplete certificate
-bounds nothing: then only the sampled figures are printed); without it, a search that the
+``$TILTGEN_BENCH_CERTIFY_NODES``) bounds the certification's search; without it, a search that the
 estimate of ``--probes`` random walks puts beyond 10 minutes is bounded to 10 minutes' nodes.
 ``--margin``, ``--model`` and ``--min-radius`` are
 :class:`~tiltgen.firmware.certify.CertifyOptions`.
@@ -107,12 +107,18 @@ def main(argv: list[str] | None = None) -> None:
                 f"{cert.max_steps / max(steps.max(), 1):.2f}; states beyond the certificate: "
                 f"{int(np.sum(steps > cert.max_steps))}"
             )
-        else:
-            print("no certified maximum (incomplete certificate): the sampled figures alone")
+        deepest = cert.deepest_exact()
+        if not cert.complete and deepest.size:
+            print(
+                f"no certified maximum (incomplete certificate); its exact cells bound it from "
+                f"below: {cert.steps[deepest[0]]} steps (the sampled max {steps.max()})"
+            )
         exe = _harness(work / "c", work / "bench", ("-std=c99", "-O2"))
         files = {"box": X[: args.timed], "most": X[worst]}
         if cert.complete:
             files["certified"] = cert.worst_state
+        elif deepest.size:
+            files["certified"] = cert.points[deepest[0]]
         ns = {}
         for label, states in files.items():
             np.atleast_2d(states).astype(np.float64).tofile(work / f"{label}.f64")
@@ -123,9 +129,10 @@ def main(argv: list[str] | None = None) -> None:
         f"{ns['box']['max']:.0f}; the sampled state of most steps {ns['most']['max']:.0f} "
         f"({ns['most']['max'] / slowest:.2f} of the slowest sampled)"
     )
-    if cert.complete:
+    if "certified" in files:
+        what = "the certified worst state" if cert.complete else "the deepest exact cell's state"
         print(
-            f"the certified worst state: {ns['certified']['max']:.0f} ns "
+            f"{what}: {ns['certified']['max']:.0f} ns "
             f"({ns['certified']['max'] / slowest:.2f} of the slowest sampled)"
         )
 

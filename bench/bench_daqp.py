@@ -443,8 +443,9 @@ def find_hard_states(
         return None
     options = dataclasses.replace(DEEP_OPTIONS, max_nodes=nodes)
     cert = certify(active_set_tables(mpqp, partition), options)
-    exact = np.flatnonzero(cert.interior)
-    deepest = exact[np.lexsort((cert.ops[exact], cert.steps[exact]))[::-1][:DEEP_STATES]]
+    deepest = cert.deepest_exact(DEEP_STATES)
+    if deepest.size == 0:
+        return None
     return HardStates(
         cert.points[deepest].astype(np.float64),
         f"the {deepest.size} exact cells of most steps ({cert.steps[deepest].min()}-"

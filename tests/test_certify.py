@@ -78,6 +78,18 @@ def test_each_cell_is_where_the_model_takes_its_steps(name: str) -> None:
     assert worst == cert.max_steps if cert.interior[cert.worst_cell] else worst <= cert.max_steps
 
 
+def test_an_incomplete_certificates_deepest_exact_cells_bound_the_maximum_from_below() -> None:
+    _, _, tables, full = certified("double_integrator_N5")
+    part = certify(tables, CertifyOptions(max_nodes=40))
+    assert not part.complete and part.n_cells > 3
+    deepest = part.deepest_exact(3)
+    exact_steps = part.steps[part.interior]
+    assert part.steps[deepest[0]] == exact_steps.max() and np.all(np.diff(part.steps[deepest]) <= 0)
+    tol = distance_eps(tables, "double")
+    for k in deepest:
+        assert locate(tables, part.points[k], 1e-8, tol).steps == part.steps[k] <= full.max_steps
+
+
 @pytest.mark.parametrize("name", sorted(PROBLEMS))
 def test_sampled_states_stay_within_the_certificate(name: str) -> None:
     mpqp, _, tables, cert = certified(name)

@@ -156,6 +156,13 @@ class Certificate:
         operations among them."""
         return int(np.lexsort((self.ops, self.interior, self.steps))[-1]) if self.n_cells else -1
 
+    def deepest_exact(self, k: int = 1) -> np.ndarray:
+        """The ``k`` exact cells (``interior``) of most steps, those of most operations first
+        among equals: real states of those steps, so in an incomplete certificate they bound
+        the maximum from below."""
+        exact = np.flatnonzero(self.interior)
+        return exact[np.lexsort((self.ops[exact], self.steps[exact]))[::-1][:k]]
+
     @property
     def worst_state(self) -> np.ndarray:
         return self.points[self.worst_cell]
