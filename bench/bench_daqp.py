@@ -40,7 +40,7 @@ import numpy as np
 
 from bench.bench_c import default_problem, draw_states
 from tiltgen.explicit.mpqp import MPQP, load_mpqp
-from tiltgen.explicit.partition import load_partition
+from tiltgen.explicit.partition import Partition, load_partition
 from tiltgen.explicit.qp import ReferenceQP
 from tiltgen.firmware.active_set import active_set_tables
 from tiltgen.firmware.build import compile_executable, read_header, section_sizes
@@ -421,7 +421,7 @@ class HardStates:
 
 
 def find_hard_states(
-    path: str | None, directory: str | None, mpqp: MPQP, partition, nodes: int
+    path: str | None, directory: str | None, mpqp: MPQP, partition: Partition, nodes: int
 ) -> HardStates | None:
     """The states of ``path`` (``.npy``); else the worst state of ``directory``'s certificate;
     else the :data:`DEEP_STATES` exact cells of most steps that a certification of the double
@@ -433,7 +433,7 @@ def find_hard_states(
         return HardStates(X, f"{len(X)} from {path}", False)
     cert_file = Path(directory) / CERTIFICATE_FILE if directory else None
     if cert_file is not None and cert_file.is_file():
-        cert = load_certificate(cert_file)
+        cert = load_certificate(cert_file, mpqp.content_hash(), partition.content_hash())
         return HardStates(
             np.atleast_2d(cert.worst_state).astype(np.float64),
             f"the worst state of {cert_file} ({cert.max_steps} steps, complete: {cert.complete})",

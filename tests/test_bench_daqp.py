@@ -111,7 +111,9 @@ def test_hard_states_come_from_a_file_the_certificate_or_a_search(tmp_path: Path
     steps = deep.steps[[int(np.flatnonzero((deep.points == x).all(axis=1))[0]) for x in searched.X]]
     assert steps[0] == deep.max_steps and np.all(np.diff(steps) <= 0)
     cert = certify(tables)
-    save_certificate(cert, tmp_path / "certificate.npz", "m", "p")
+    save_certificate(
+        cert, tmp_path / "certificate.npz", mpqp.content_hash(), partition.content_hash()
+    )
     worst = bench_daqp.find_hard_states(None, str(tmp_path), mpqp, partition, 10**6)
     assert worst.certified == cert.complete and np.array_equal(worst.X[0], cert.worst_state)
     np.save(tmp_path / "x.npy", np.zeros((3, mpqp.nth + 1)))
