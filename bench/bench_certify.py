@@ -7,7 +7,7 @@ its cells are real: their most steps and that cell's state bound the worst case 
 The partition is ``--partition DIR`` (or ``$TILTGEN_BENCH_PARTITION``, a ``tiltgen synth``
 output), by default the 5-step double integrator solved on the spot; ``--max-nodes`` (or
 ``$TILTGEN_BENCH_CERTIFY_NODES``) bounds the certification's search; without it, a search that the
-estimate of ``--probes`` random walks puts beyond 10 minutes is bounded to 10 minutes' nodes.
+estimate of ``--probes`` random walks puts beyond 10 minutes is stopped after 10 minutes.
 ``--margin``, ``--model`` and ``--min-radius`` are
 :class:`~tiltgen.firmware.certify.CertifyOptions`.
 """
@@ -35,7 +35,7 @@ from tiltgen.firmware.certify import CertifyOptions, certify, estimate
 from tiltgen.firmware.codegen import emit_c
 
 # Seconds a certification may take here (the target for the tiltrotor); a search estimated
-# (:func:`~tiltgen.firmware.certify.estimate`) to take longer runs within that many seconds' nodes.
+# (:func:`~tiltgen.firmware.certify.estimate`) to take longer stops there.
 TIME_BUDGET = 600.0
 
 
@@ -72,13 +72,16 @@ def main(argv: list[str] | None = None) -> None:
         f"{size.stderr:.2g}, up to {size.deepest} steps), {size.seconds:.3g} s at "
         f"{size.nodes_per_second:.0f} nodes/s"
     )
-    budget = args.max_nodes
-    if budget is None and size.seconds > TIME_BUDGET:
-        budget = int(size.nodes_per_second * TIME_BUDGET)
-        print(f"past the bench's {TIME_BUDGET:.0f} s: certifying within {budget} nodes")
+    limit = None
+    if args.max_nodes is None and size.seconds > TIME_BUDGET:
+        # A time budget, not the estimate's rate in nodes: a walk's nodes are not the search's.
+        limit = TIME_BUDGET
+        print(f"past the bench's {TIME_BUDGET:.0f} s: certifying within {TIME_BUDGET:.0f} s")
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     start = time.perf_counter()
-    cert = certify(tables, dataclasses.replace(options, max_nodes=budget))
+    cert = certify(
+        tables, dataclasses.replace(options, max_nodes=args.max_nodes, max_seconds=limit)
+    )
     seconds = time.perf_counter() - start
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     meta = cert.meta

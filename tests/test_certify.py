@@ -266,6 +266,20 @@ def test_certify_estimate_writes_nothing(tmp_path) -> None:
     assert not (synth / CERTIFICATE_FILE).exists()
 
 
+def test_a_certification_past_its_time_limit_is_incomplete_and_writes_nothing(tmp_path) -> None:
+    _, _, tables, full = certified("double_integrator_N5")
+    late = certify(tables, CertifyOptions(max_seconds=1e-9))
+    assert full.complete and not late.complete and late.meta["open"] >= 1
+    assert late.n_cells < full.n_cells
+    synth = tmp_path / "di5"
+    shutil.copytree(SMALL, synth)
+    result = CliRunner().invoke(main, ["certify", str(synth), "--time-limit", "1e-9"])
+    assert result.exit_code == 3 and "incomplete after" in result.output
+    assert not (synth / CERTIFICATE_FILE).exists()
+    result = CliRunner().invoke(main, ["certify", str(synth), "--time-limit", "nan"])
+    assert result.exit_code == 2 and "positive finite" in result.output
+
+
 def test_the_simulators_firmware_takes_the_certificate_too(tmp_path) -> None:
     """The firmware sim, demo and pil fly is emitted with DIR's certificate as emit-c's is:
     its loop bound is the certified maximum, not the generic MAX_STEPS."""

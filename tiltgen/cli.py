@@ -734,10 +734,16 @@ def pil(
     help="Stop (exit 3, nothing written) past this many search nodes.",
 )
 @click.option(
+    "--time-limit", type=float, callback=_positive_finite,
+    help="Stop (exit 3, nothing written) after this many seconds of search.",
+)  # fmt: skip
+@click.option(
     "--estimate", "probes", type=click.IntRange(min=2), metavar="PROBES",
     help="Only estimate the search's size and time from PROBES random walks; write nothing.",
 )  # fmt: skip
-def certify_cmd(directory: Path, max_nodes: int | None, probes: int | None) -> None:
+def certify_cmd(
+    directory: Path, max_nodes: int | None, time_limit: float | None, probes: int | None
+) -> None:
     """Certify the active-set search's worst case on a synth output: the cells of the box on
     which the firmware takes the same steps, their exact maximum and a state that attains it
     (Cimini & Bemporad, IEEE TAC 2017); writes DIR/certificate.npz, tied to the mp-QP and the
@@ -766,11 +772,12 @@ def certify_cmd(directory: Path, max_nodes: int | None, probes: int | None) -> N
             f"{size.nodes_per_second:.0f} nodes/s here"
         )
         return
-    cert = certify(tables, CertifyOptions(max_nodes=max_nodes))
+    cert = certify(tables, CertifyOptions(max_nodes=max_nodes, max_seconds=time_limit))
     meta = cert.meta
     if not cert.complete:
         _fail(
-            f"certify: incomplete after {meta['nodes']} nodes ({meta['open']} open, "
+            f"certify: incomplete after {meta['nodes']} nodes, {meta['seconds']:.1f} s "
+            f"({meta['open']} open, "
             f"{meta['singular']} joins only round-off could take); nothing written",
             3,
         )

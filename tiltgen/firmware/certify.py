@@ -91,15 +91,16 @@ class CertifyOptions:
     (``constant_roundoff``; False: as double computes them, which certifies the double model,
     not every rounding of it), ``min_radius`` (cells with no ball of this radius, in normalised
     box units, are dropped: a certificate of the full-dimensional cells only, leaving the
-    boundaries between them to ``MAX_STEPS``; 0: none dropped) and a budget of search nodes
-    (None: none) past which the certificate is returned incomplete. emit-c takes only a
-    certificate of the defaults (``constant_roundoff`` and no ``min_radius``)."""
+    boundaries between them to ``MAX_STEPS``; 0: none dropped) and budgets of search nodes
+    and seconds (None: none) past which the certificate is returned incomplete. emit-c takes
+    only a certificate of the defaults (``constant_roundoff`` and no ``min_radius``)."""
 
     enlarge: float = 0.0
     margin: float | None = None
     constant_roundoff: bool = True
     min_radius: float = 0.0
     max_nodes: int | None = None
+    max_seconds: float | None = None
     real: str = "double"
 
 
@@ -413,11 +414,14 @@ def _drop_sets(
 
 
 class _Explorer:
-    """Depth-first enumeration of the search's cells on one piece, within a node budget."""
+    """Depth-first enumeration of the search's cells on one piece, within a node budget and a
+    deadline (``time.perf_counter`` seconds)."""
 
-    def __init__(self, search: _Search, geometry: _Geometry, budget: int | None) -> None:
+    def __init__(
+        self, search: _Search, geometry: _Geometry, budget: int | None, deadline: float | None
+    ) -> None:
         self.s, self.g = search, geometry
-        self.budget = budget
+        self.budget, self.deadline = budget, deadline
         self.nodes = 0
         self.leaves: list[_Leaf] = []
         self.open = 0
@@ -430,7 +434,8 @@ class _Explorer:
             self.nodes += 1
             if self._gives_up(node):
                 continue
-            if self.budget is not None and self.nodes > self.budget:
+            late = self.deadline is not None and time.perf_counter() > self.deadline
+            if late or (self.budget is not None and self.nodes > self.budget):
                 self.open = len(stack) + 1
                 return
             stack += self._children(node)
@@ -615,23 +620,25 @@ def _explorer(
     margin: float,
     options: CertifyOptions,
     budget: int | None,
+    deadline: float | None = None,
 ) -> tuple[_Explorer, _Node | None]:
-    """The search of one piece within ``budget`` nodes, and its root (None if the rows on x
-    alone hold nowhere in the piece)."""
+    """The search of one piece within ``budget`` nodes and ``deadline``, and its root (None if
+    the rows on x alone hold nowhere in the piece)."""
     search = _Search(tables, piece, margin, options.real, options.constant_roundoff)
     geometry = _Geometry(tables.nth, options.min_radius)
-    return _Explorer(search, geometry, budget), search.root(geometry)
+    return _Explorer(search, geometry, budget, deadline), search.root(geometry)
 
 
 def certify(tables: ActiveSetTables, options: CertifyOptions = CertifyOptions()) -> Certificate:
     """The cells of the firmware's search over the pieces of ``options`` (module docstring)."""
     start = time.perf_counter()
+    deadline = None if options.max_seconds is None else start + options.max_seconds
     margin = _margin(tables, options)
     covered = pieces(tables, options.enlarge, options.real)
     cells: list[tuple[int, _Leaf, np.ndarray, bool]] = []
     counters = {"nodes": 0, "ldp": 0, "lp": 0, "open": 0, "roundoff_decisions": 0, "singular": 0}
     for index, piece in enumerate(covered):
-        explorer, root = _explorer(tables, piece, margin, options, options.max_nodes)
+        explorer, root = _explorer(tables, piece, margin, options, options.max_nodes, deadline)
         search, geometry = explorer.s, explorer.g
         if root is not None:
             explorer.run(root)
@@ -713,6 +720,7 @@ def _certificate(
         "constant_roundoff": options.constant_roundoff,
         "min_radius": options.min_radius,
         "max_nodes": options.max_nodes,
+        "max_seconds": options.max_seconds,
         "real": options.real,
         "seconds": seconds,
         "n_pieces": len(covered),
