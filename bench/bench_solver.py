@@ -46,6 +46,7 @@ from tiltgen.explicit.verify import check_samples, verify
 ALGORITHMS = ("geometric", "graph", "combinatorial_graph")
 REPEATS = 20
 REPEAT_BUDGET = 2.0  # seconds
+PROOF_RATIO = 10.0  # a PPOPT run may take this many times our time, at least --timeout
 
 WARM_UP = partial(examples.double_integrator, 3)
 PROBLEMS: dict[str, Callable[[], MPQP]] = {
@@ -184,7 +185,12 @@ def run_ppopt(
 def main(argv: list[str] | None = None) -> None:
     """Print the comparison table."""
     parser = argparse.ArgumentParser(prog="python -m bench.bench_solver", description=__doc__)
-    parser.add_argument("--timeout", type=float, default=120.0, help="seconds per PPOPT run")
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=120.0,
+        help=f"least seconds per PPOPT run (each gets at least {PROOF_RATIO:g} x our time)",
+    )
     parser.add_argument("--problems", nargs="*", default=list(PROBLEMS), choices=list(PROBLEMS))
     parser.add_argument("--verify-samples", type=int, default=5000)
     parser.add_argument(
@@ -215,10 +221,10 @@ def main(argv: list[str] | None = None) -> None:
             part, ours = fastest(partial(solve, p, progress=False))
             report = verify(part, p, samples=args.verify_samples)
             laws = {algo: Path(tmp) / f"{name}-{algo}.npz" for algo in ALGORITHMS}
+            # Long enough that a timeout proves the issue's ratio.
+            limit = max(args.timeout, PROOF_RATIO * ours)
             results = {
-                algo: run_ppopt(path, algo, args.timeout, laws[algo])
-                if have_ppopt
-                else {"status": "n/a"}
+                algo: run_ppopt(path, algo, limit, laws[algo]) if have_ppopt else {"status": "n/a"}
                 for algo in ALGORITHMS
             }
             same = {
@@ -229,7 +235,7 @@ def main(argv: list[str] | None = None) -> None:
             if same and max(ours, min(same.values())) < REPEAT_BUDGET:
                 ours = min(ours, fastest(partial(solve, p, progress=False))[1])
                 algo = min(same, key=same.__getitem__)
-                again = run_ppopt(path, algo, args.timeout)
+                again = run_ppopt(path, algo, limit)
                 if again["status"] == "ok" and again["regions"] == part.n_regions:
                     results[algo]["seconds"] = same[algo] = min(same[algo], again["seconds"])
             row = f"{name:24} {p.nz:>3} {p.nth:>3} {p.nc:>4} | {part.n_regions:>6} {ours:>8.4f}"
@@ -239,7 +245,12 @@ def main(argv: list[str] | None = None) -> None:
                     row += f" | {res['regions']:>12} {res['seconds']:>8.4f}"
                 else:
                     row += f" | {res['status']:>12} {'':>8}"
-            row += f" | {ours / min(same.values()):.3f}" if same else " |   -"
+            if same:
+                row += f" | {ours / min(same.values()):.3f}"
+            elif all(r["status"].startswith(">") for r in results.values()):
+                row += f" | <{ours / limit:.3f}"  # every algorithm timed out
+            else:
+                row += " |   -"
             print(row, flush=True)
             solved = {a: r for a, r in results.items() if r["status"] == "ok"}
             if solved and not same:
