@@ -33,7 +33,10 @@ __all__ = ["Hints", "PairMap", "facet_adjacency"]
 
 _DEFAULT = Tolerances()
 # Speed tuning, not tolerances:
-_ENTRIES = 1 << 18  # (pair, row) entries per vectorised containment test
+# (pair, row) entries per vectorised test, so that the temporaries stay in cache: 2^18 entries
+# (50 MB arrays) took the unreduced M = 1's adjacency 0.74 s against 0.30 s, the default's 2.4 s
+# against 1.2 s.
+_ENTRIES = 1 << 14
 # Beyond this many (pair, row) entries containment is tested by region: one product per region
 # instead of gathering every pair's rows (4-5x faster from the unreduced M = 1's 1.4 million on).
 _GROUPED = 1 << 16

@@ -22,6 +22,9 @@ import numpy as np
 from tiltgen.explicit.mpqp import MPQP
 
 _REFINEMENTS = 2
+# Regions whose KKT systems are solved at a time: their temporaries (extended precision among
+# them) stay in cache; all of one size at once took 53,000 regions 2.6 s against 2.0 s.
+_LAW_BLOCK = 256
 
 
 def region_laws(
@@ -35,10 +38,11 @@ def region_laws(
     K, c = np.zeros((nr, nz, nth)), np.zeros((nr, nz))
     sizes = np.diff(offsets)
     for k in np.unique(sizes).tolist():
-        members = np.flatnonzero(sizes == k)
-        rows = active_sets[offsets[members][:, None] + np.arange(k)]  # (n, k)
-        law = _kkt_laws(mpqp, rows)
-        K[members], c[members] = law[:, :, :nth], law[:, :, nth]
+        same = np.flatnonzero(sizes == k)
+        for members in np.split(same, range(_LAW_BLOCK, same.size, _LAW_BLOCK)):
+            rows = active_sets[offsets[members][:, None] + np.arange(k)]  # (n, k)
+            law = _kkt_laws(mpqp, rows)
+            K[members], c[members] = law[:, :, :nth], law[:, :, nth]
     fixed = ~free
     if fixed.any():
         c += K[:, :, fixed] @ mpqp.theta_lb[fixed]
