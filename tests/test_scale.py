@@ -66,6 +66,9 @@ class _Recording:
                 in_flight.pop(0)
                 return inner.result(handle)
 
+            def active_sets(self, points):
+                return inner.active_sets(points)
+
             def close(self) -> None:
                 pass
 
@@ -93,13 +96,22 @@ def _ldp() -> LDPForm:
 @pytest.mark.parametrize("owner_evaluates", [False, None])
 def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, monkeypatch):
     """Two evaluators on a LocalCluster (two workers, or the owner and one worker), chunks
-    given to whichever is free, the adjacency's pairs split between them: the same regions in
-    the same order."""
-    from tiltgen.explicit.solver import adjacency
-    from tiltgen.explicit.solver.distributed import DaskCluster
+    given to whichever is free, the adjacency's pairs and the coverage checks' QPs at points
+    split between them: the same regions in the same order."""
+    from tiltgen.explicit.solver import adjacency, distributed
+    from tiltgen.explicit.solver.distributed import DaskCluster, DaskEvaluator
 
     monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
-    log_length = _message_log_length()
+    monkeypatch.setattr(distributed, "_SPLIT_POINTS", 1)
+    dealt = []
+    deal = DaskEvaluator._deal
+
+    def recording_deal(self, items, task, here):
+        dealt.append(task[0].__name__)
+        return deal(self, items, task, here)
+
+    monkeypatch.setattr(DaskEvaluator, "_deal", recording_deal)
+    settings = _dask_settings()
     with DaskCluster(jobs=2, owner_evaluates=owner_evaluates) as cluster:
         # By default the owner is one of the two evaluators: one worker process.
         assert cluster.threads == (2 if owner_evaluates is False else 1)
@@ -107,11 +119,15 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
         assert evaluator.pieces == 2
         evaluator.close()
         part = solve(_problem(), progress=False, cluster=cluster)
-        # Messages sent are not kept for debugging (they held the chunks' data).
+        # Messages sent are not kept for debugging (they held the chunks' data), and workers
+        # do not trim their heap at every free.
         assert len(cluster.client.scheduler_comm.recent_message_log) == 0
-    assert _message_log_length() == log_length
+        trim = cluster.client.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_")
+        assert set(trim.values()) == {None}
+    assert _dask_settings() == settings
     assert part.content_hash() == serial.content_hash()
     assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]
+    assert {"_call", "_active_sets"} <= set(dealt)
 
 
 class _InPieces:
@@ -267,22 +283,25 @@ def test_freed_small_blocks_go_back_to_the_system():
 
 
 def test_dask_cluster_that_does_not_come_up_restores_the_configuration():
-    """No scheduler at the address: the error, and the message log's length as it was."""
+    """No scheduler at the address: the error, and Dask's settings as they were."""
     import dask
 
     from tiltgen.explicit.solver.distributed import DaskCluster
 
-    log_length = _message_log_length()
+    settings = _dask_settings()
     with dask.config.set({"distributed.comm.timeouts.connect": "0.5s"}):
         with pytest.raises(OSError):
             DaskCluster(address="tcp://127.0.0.1:9")
-    assert _message_log_length() == log_length
+    assert _dask_settings() == settings
 
 
-def _message_log_length() -> int:
-    """Dask's setting that DaskCluster changes while it is open (distributed imported first:
-    it registers the default)."""
+def _dask_settings() -> tuple:
+    """Dask's settings that DaskCluster changes while it is open (distributed imported first:
+    it registers the defaults)."""
     import dask
     import distributed  # noqa: F401
 
-    return dask.config.get("distributed.admin.low-level-log-length")
+    return (
+        dask.config.get("distributed.admin.low-level-log-length"),
+        dask.config.get("distributed.nanny.pre-spawn-environ"),
+    )

@@ -99,12 +99,11 @@ class Coverage:
         """
         ex = self.ex
         self._search_near([p for p in ex.probes if not p.covered], rings=1)
-        points = self._each_point([p for p in ex.probes if not p.covered and not p.solved])
+        answers = self._each_active([p for p in ex.probes if not p.covered and not p.solved])
         kept, open_probes, solved, new = [], [], [], False
         for probe in ex.probes:
             if not probe.covered and not probe.solved:
-                point = next(points)
-                active = ex.sub.active_set_at(point)
+                point, active = next(answers)
                 if active is None:
                     ex.infeasible_probes.append(probe)
                     continue
@@ -128,10 +127,14 @@ class Coverage:
         """The witnesses' points (rows)."""
         return witness_points(self.ex.store, probes, self.ex.settings.tolerances.witness)
 
-    def _each_point(self, probes: list[Probe]) -> Iterator[np.ndarray]:
-        """The witnesses' points one by one (computed in blocks)."""
+    def _each_active(
+        self, probes: list[Probe]
+    ) -> Iterator[tuple[np.ndarray, tuple[int, ...] | None]]:
+        """The witnesses' points one by one with the QP's active set there (None: infeasible),
+        computed in blocks."""
         for lo in range(0, len(probes), _PROBE_BLOCK):
-            yield from self.points(probes[lo : lo + _PROBE_BLOCK])
+            points = self.points(probes[lo : lo + _PROBE_BLOCK])
+            yield from zip(points, self.ex.active_sets_at(points), strict=True)
 
     def _search_near(self, probes: list[Probe], rings: int) -> None:
         """Mark the ``probes`` that a region of their ``near`` set or its neighbours (``rings``
@@ -156,9 +159,9 @@ class Coverage:
             # either (they are ~1e-5 or more outside it, see .cuts).
             points = points[~self.infeasible_beyond(points)]
             rest = points[~containment.in_any(points)]
-            feasible = [ex.sub.active_set_at(t) is not None for t in rest]
+            feasible = [a is not None for a in ex.active_sets_at(rest)]
             return rest[np.asarray(feasible, dtype=bool)]
-        actives = [ex.sub.active_set_at(t) for t in points]
+        actives = ex.active_sets_at(points)
         feasible = [i for i, a in enumerate(actives) if a is not None]
         rest = points[feasible]
         near = [actives[i] for i in feasible]

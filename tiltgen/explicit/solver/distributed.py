@@ -13,11 +13,17 @@ from __future__ import annotations
 import threading
 import uuid
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from tiltgen.explicit.solver.evaluation import ChunkResult, Evaluator, evaluate_chunk
+from tiltgen.explicit.solver.evaluation import (
+    ChunkResult,
+    Evaluator,
+    active_sets_at,
+    evaluate_chunk,
+)
 from tiltgen.explicit.solver.ldp import LDPForm
 from tiltgen.explicit.solver.subproblems import Subproblems
 from tiltgen.explicit.tolerances import Tolerances
@@ -33,6 +39,9 @@ _IN_FLIGHT = 3
 _LOCAL = threading.local()
 # The owner's own slot among the evaluators' (DaskCluster(owner_evaluates=True)).
 _OWNER = "owner"
+# Points per worker thread below which the QPs at points are solved in the owner (a QP takes
+# tens of microseconds, a task a few milliseconds).
+_SPLIT_POINTS = 256
 
 
 class Cluster(Protocol):
@@ -59,11 +68,21 @@ class DaskCluster:
         import dask
         from distributed import Client, LocalCluster
 
+        # A worker's environment as Dask sets it, but without MALLOC_TRIM_THRESHOLD_: a trim at
+        # every free of more than 64 kB made each temporary array a fresh mapping, and the same
+        # adjacency pairs took a worker 1.2-1.3 s against 0.8 s without it.
+        environ = dask.config.get("distributed.nanny.pre-spawn-environ", {})
+        environ = {k: v for k, v in environ.items() if k != "MALLOC_TRIM_THRESHOLD_"}
         # Every connection's sender keeps its last messages under 1 MB for debugging (1000 by
         # default): here the chunks' candidates and their hints, which pinned about a GB of the
         # owner's memory on the M = 2 tiltrotor (the LocalCluster's scheduler runs in it too).
-        # Restored on close (or if no cluster comes up).
-        self._config = dask.config.set({"distributed.admin.low-level-log-length": 0})
+        # Both restored on close (or if no cluster comes up).
+        self._config = dask.config.set(
+            {
+                "distributed.admin.low-level-log-length": 0,
+                "distributed.nanny.pre-spawn-environ": environ,
+            }
+        )
         self._local = None
         if owner_evaluates is None:
             owner_evaluates = address is None and jobs >= 2
@@ -124,10 +143,13 @@ class DaskEvaluator:
         owner_evaluates: bool = False,
     ) -> None:
         self.client = client
-        self.local = Subproblems(ldp, tol) if owner_evaluates else None
-        self.threads = threads + (self.local is not None)
+        # The owner's subproblems: for its share of the chunks where it evaluates them too, and
+        # for QPs at too few points to send out.
+        self.local = Subproblems(ldp, tol)
+        self.owner_evaluates = owner_evaluates
+        self.threads = threads + int(owner_evaluates)
         self.depth = _IN_FLIGHT * self.threads
-        self.batch = Subproblems(ldp, tol).batch
+        self.batch = self.local.batch
         self.problem = client.scatter((uuid.uuid4().hex, ldp, tol), broadcast=True)
         workers = client.scheduler_info()["workers"]
         # Free threads per worker; the chunks running, by the worker they were given to.
@@ -152,7 +174,6 @@ class DaskEvaluator:
         """Evaluate the owner's chunk if one waits; whether one did."""
         for handle in self.running:
             if isinstance(handle, _LocalChunk):
-                assert self.local is not None
                 handle.evaluate(self.local)
                 self._collect()
                 return True
@@ -206,22 +227,36 @@ class DaskEvaluator:
     def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list:
         """``fn(*common, *item)`` per item, the items dealt out to the worker threads in turn
         (the owner's share last, evaluated here meanwhile), ``common`` sent once to each."""
-        mine = len(items) // self.threads if self.local is not None else 0
-        remote, local = items[: len(items) - mine], items[len(items) - mine :]
         shared = self.client.scatter(common, broadcast=True)
+        try:
+            return self._deal(items, (_call, fn, shared), lambda *item: fn(*common, *item))
+        finally:
+            self.client.cancel([shared])
+
+    def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
+        pieces = min(self.threads, points.shape[0] // _SPLIT_POINTS)
+        if pieces <= 1:
+            return active_sets_at(self.local, points)
+        items = [(part,) for part in np.array_split(points, pieces)]
+        parts = self._deal(items, (_active_sets, self.problem), partial(active_sets_at, self.local))
+        return [a for actives, _ in parts for a in actives], sum(n for _, n in parts)
+
+    def _deal(self, items: Sequence[tuple], task: tuple, here: Callable[..., Any]) -> list:
+        """Per item ``task[0](*task[1:], *item)`` on the worker threads in turn, and for the
+        owner's share (the last items, where it evaluates too) ``here(*item)`` meanwhile; the
+        results in the order of the items."""
+        mine = len(items) // self.threads if self.owner_evaluates else 0
+        remote, local = items[: len(items) - mine], items[len(items) - mine :]
         threads = [w for w, n in self.nthreads.items() for _ in range(n)] or [None]
         futures = [
             self.client.submit(
-                _call, fn, shared, *item, pure=False, allow_other_workers=True,
+                *task, *item, pure=False, allow_other_workers=True,
                 workers=None if (w := threads[k % len(threads)]) is None else [w],
             )
             for k, item in enumerate(remote)
         ]  # fmt: skip
-        try:
-            here = [fn(*common, *item) for item in local]
-            return [*self.client.gather(futures), *here]
-        finally:
-            self.client.cancel([shared])
+        done = [here(*item) for item in local]
+        return [*self.client.gather(futures), *done]
 
     def close(self) -> None:
         self.client.cancel(self.problem)
@@ -256,9 +291,20 @@ def _evaluate(
     actives: list[tuple[int, ...]],
     hints: list[np.ndarray],
 ) -> ChunkResult:
-    """On a worker: :func:`~.evaluation.evaluate_chunk` with this thread's subproblems of the
-    problem (set up on its first chunk)."""
+    """On a worker: :func:`~.evaluation.evaluate_chunk` with this thread's subproblems."""
+    return evaluate_chunk(_subproblems(problem), actives, hints)
+
+
+def _active_sets(
+    problem: tuple[str, LDPForm, Tolerances], points: np.ndarray
+) -> tuple[list[tuple[int, ...] | None], int]:
+    """On a worker: :func:`~.evaluation.active_sets_at` with this thread's subproblems."""
+    return active_sets_at(_subproblems(problem), points)
+
+
+def _subproblems(problem: tuple[str, LDPForm, Tolerances]) -> Subproblems:
+    """This worker thread's subproblems of the problem (set up on its first task)."""
     token, ldp, tol = problem
     if getattr(_LOCAL, "token", None) != token:
         _LOCAL.token, _LOCAL.sub = token, Subproblems(ldp, tol)
-    return evaluate_chunk(_LOCAL.sub, actives, hints)
+    return _LOCAL.sub

@@ -92,6 +92,15 @@ def evaluate_chunk(
     return ChunkResult(outcomes, Counts(sub.n_ldp - ldp0, sub.n_fallback - lp0))
 
 
+def active_sets_at(
+    sub: Subproblems, points: np.ndarray
+) -> tuple[list[tuple[int, ...] | None], int]:
+    """The QP's optimal active set at each point (rows; None where it is infeasible), and how
+    many of those QPs the reference solver decided (see :meth:`.Subproblems.active_set_at`)."""
+    before = sub.n_qp_fallback
+    return [sub.active_set_at(t) for t in points], sub.n_qp_fallback - before
+
+
 class Evaluator(Protocol):
     """Evaluates chunks of candidates, up to ``depth`` of them in flight at once (submitted and
     not yet collected by :meth:`result`)."""
@@ -118,6 +127,11 @@ class Evaluator(Protocol):
 
     def result(self, handle: object) -> ChunkResult:
         """The result of a submitted chunk (waits for it)."""
+        ...
+
+    def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
+        """:func:`active_sets_at` of the points (each QP on its own: the answers do not depend
+        on where they are computed)."""
         ...
 
     def close(self) -> None:
@@ -150,6 +164,9 @@ class SerialEvaluator:
     def result(self, handle: object) -> ChunkResult:
         actives, hints = handle  # type: ignore[misc]
         return evaluate_chunk(self.sub, actives, hints)
+
+    def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
+        return active_sets_at(self.sub, points)
 
     def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list:
         return [fn(*common, *item) for item in items]

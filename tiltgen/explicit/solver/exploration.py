@@ -112,6 +112,7 @@ class Explorer:
         self.infeasible_probes: list[Probe] = []  # witnesses where the QP is infeasible
         self.status_counts = {s.value: 0 for s in Status}
         self.n_ldp = self.n_lp = 0
+        self.n_qp_fallback = 0  # QPs at points decided by the reference solver, on the evaluator
         self.seconds_owner = 0.0  # applying outcomes, between chunks
         # What a checkpoint must match (the mp-QP, the settings) and what it needs beyond the
         # explorer (the coverage loop's state, once it began).
@@ -162,6 +163,13 @@ class Explorer:
             self.control.after_chunk(len(self.store), self.frontier, self.save_checkpoint)
             # The owner's own work per chunk: what bounds the speed-up of many workers.
             self.seconds_owner += time.perf_counter() - t0
+
+    def active_sets_at(self, points: np.ndarray) -> list[tuple[int, ...] | None]:
+        """The QP's optimal active set at each point (rows; None where it is infeasible),
+        computed by the evaluator (on its workers, where there are many points)."""
+        actives, fallbacks = self.evaluator.active_sets(points)
+        self.n_qp_fallback += fallbacks
+        return actives
 
     @property
     def frontier(self) -> int:
@@ -322,7 +330,7 @@ def _meta(
         "candidate_status": ex.status_counts,
         "ldp_solves": ex.n_ldp,
         "ldp_fallbacks": ex.n_lp,
-        "qp_fallbacks": ex.sub.n_qp_fallback,
+        "qp_fallbacks": ex.sub.n_qp_fallback + ex.n_qp_fallback,
         "repair_rounds": rounds,
         "unresolved_witnesses": open_probes,
         "unresolved_samples": open_samples,
