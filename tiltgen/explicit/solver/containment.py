@@ -31,9 +31,10 @@ _GATHERED_ROWS = 1 << 16
 # The graph search of covered_near goes through the points in blocks of this many (bounded
 # pair arrays: a point meets a few hundred regions within three steps).
 _RING_POINTS = 2048
-# Beyond this many gathered row entries per region, batched pairs are tested region by region
-# (one product per region costs about as much as gathering 8000 entries).
-_GATHER_PER_REGION = 8000
+# Beyond this many gathered row entries per region met, batched pairs are tested region by
+# region: one product per region costs about as much as gathering 2000-4000 entries (measured
+# on the default problem's and the unreduced M = 2's coverage checks).
+_GATHER_PER_REGION = 3000
 
 
 class Pairs(NamedTuple):
@@ -94,7 +95,8 @@ class TunedContainment(PlainContainment):
             return super().in_pairs(points, pairs)
         rows, offsets = self.store.rows()
         gathered = int(np.diff(offsets)[pairs.regions].sum()) * rows.shape[1]
-        if gathered > _GATHER_PER_REGION * len(self.store):
+        met = np.count_nonzero(np.bincount(pairs.regions, minlength=len(self.store)))
+        if gathered > _GATHER_PER_REGION * met:
             return pairs_by_region(self.store, points, pairs, self.tol)
         return pairs_gathered(self.store, points, pairs, self.tol)
 
