@@ -192,10 +192,11 @@ def main(argv: list[str] | None = None) -> None:
         path = tmp / "tiltrotor_M2.npz"
         save_mpqp(tiltrotor(2, unreduced=False), path)
         two = run_child(path, JOBS, tmp / "m2")
-        peak = two["peak"] + sum(two["workers_peak"])
+        workers = ", ".join(f"{w / 1e9:.2f}" for w in two["workers_peak"])
         print(
             f"tiltrotor M = 2 ({JOBS} jobs): {two['regions']} regions in "
-            f"{two['seconds'] / 60:.1f} min, peak {peak / 1e9:.2f} GB (owner + workers); "
+            f"{two['seconds'] / 60:.1f} min, peak of the owner {two['peak'] / 1e9:.2f} GB "
+            f"(target 4), of the workers {workers} GB; "
             f"verify {verdict(path, tmp / 'm2')}",
             flush=True,
         )
