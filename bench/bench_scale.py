@@ -89,6 +89,7 @@ def child(mpqp_path: str, jobs: int, out: str) -> None:
         "grown": peak_memory_bytes() - before,
         "workers_peak": sorted(workers.values()),
         "owner": part.meta["seconds_owner_bookkeeping"],
+        "phases": [part.meta[f"seconds_{k}"] for k in ("exploration", "coverage", "adjacency")],
         "reduction": part.meta["row_reduction"],
     }
     print(json.dumps(figures))
@@ -160,7 +161,9 @@ def compare(name: str, p: MPQP, tmp: Path, have_ppopt: bool) -> None:
         f"{name}: nz {p.nz}, nth {p.nth}, nc {p.nc} (kept {one['reduction']}); "
         f"{one['regions']} regions; serial {one['seconds']:.1f} s (load {one['load']:.1f}), "
         f"{JOBS} jobs {two['seconds']:.1f} s (load {two['load']:.1f}; {same}), speed-up "
-        f"{one['seconds'] / two['seconds']:.2f} (two serial solves at once: {ceiling:.2f}); "
+        f"{one['seconds'] / two['seconds']:.2f} (two serial solves at once: {ceiling:.2f}; "
+        f"exploration / coverage checks / adjacency {_phases(one)} s serial, {_phases(two)} s "
+        f"with {JOBS} jobs); "
         f"peak {one['peak'] / 1e6:.0f} MB serial ({per_region / 1e3:.1f} kB/region grown), "
         f"owner {two['peak'] / 1e6:.0f} MB + workers "
         f"{', '.join(f'{w / 1e6:.0f}' for w in two['workers_peak'])} MB; owner bookkeeping "
@@ -171,6 +174,10 @@ def compare(name: str, p: MPQP, tmp: Path, have_ppopt: bool) -> None:
         f"PPOPT {PPOPT_ALGORITHM}: {ppopt}",
         flush=True,
     )
+
+
+def _phases(figures: dict) -> str:
+    return " / ".join(f"{t:.1f}" for t in figures["phases"])
 
 
 def main(argv: list[str] | None = None) -> None:
