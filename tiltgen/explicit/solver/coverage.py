@@ -82,10 +82,13 @@ class Coverage:
         """The cuts made so far, from a checkpoint."""
         self.n_cut_probes, self.cuts.cuts = n_cut_probes, cuts
 
-    def seed_point(self, t: np.ndarray) -> bool:
-        """Queue the QP's active set at ``t``; whether that set is new (False if infeasible)."""
-        active = self.ex.sub.active_set_at(t)
-        return active is not None and self.ex.push(active, t)
+    def seed_points(self, points: np.ndarray) -> bool:
+        """Queue the QP's active set at each point (rows, in order; none where the QP is
+        infeasible); whether a set was new."""
+        new = False
+        for t, active in zip(points, self.ex.active_sets_at(points), strict=True):
+            new |= active is not None and self.ex.push(active, t)
+        return new
 
     def resolve_probes(self) -> tuple[list[Probe], bool]:
         """Match witnesses to the regions containing them.
@@ -197,8 +200,10 @@ class Coverage:
                     new |= ex.push(tuple(x for x in active if x != i), point)
                 else:
                     new |= ex.push(tuple(sorted((*active, i))), point)
-        for t in [*witnesses, *points]:
-            for radius in _REPAIR_RADII:
-                for d in rng.standard_normal((4, ex.ldp.nf)):
-                    new |= self.seed_point(np.clip(t + radius * d / np.linalg.norm(d), -1.0, 1.0))
-        return new
+        seeds = [
+            np.clip(t + radius * d / np.linalg.norm(d), -1.0, 1.0)
+            for t in [*witnesses, *points]
+            for radius in _REPAIR_RADII
+            for d in rng.standard_normal((4, ex.ldp.nf))
+        ]
+        return self.seed_points(np.reshape(seeds, (-1, ex.ldp.nf))) | new

@@ -402,8 +402,7 @@ class _CoverLoop:
             )
             open_probes, new = coverage.resolve_probes()
             self.open_samples = coverage.uncovered(self.open_samples)
-            for t in self.open_samples:
-                new |= coverage.seed_point(t)
+            new |= coverage.seed_points(self.open_samples)
             if not new and (open_probes or self.open_samples.size):
                 if self.rounds < settings.repair_rounds:
                     self.rounds += 1
