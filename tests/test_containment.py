@@ -34,7 +34,8 @@ def _store(part: Partition) -> RegionStore:
     for i in range(part.n_regions):
         A, b = part.region(i)
         box, on = np.zeros(0, dtype=np.int16), np.full_like(A, np.nan)
-        store.add(Region(part.active_set(i), A, b, box, on, part.interior_points[i]))
+        toggle = np.full(b.size, -1, dtype=np.int32)  # not known from the partition
+        store.add(Region(part.active_set(i), A, b, toggle, box, on, part.interior_points[i]))
     return store
 
 
@@ -142,9 +143,8 @@ def test_a_region_without_rows_besides_the_box_contains_every_point():
     part = solve(examples.double_integrator(5), progress=False)
     store = _store(part)
     empty = np.zeros((0, part.theta_lb.size))
-    store.add(
-        Region((99,), empty, np.zeros(0), np.zeros(0, np.int16), empty, part.interior_points[0])
-    )
+    toggle, box = np.zeros(0, np.int32), np.zeros(0, np.int16)
+    store.add(Region((99,), empty, np.zeros(0), toggle, box, empty, part.interior_points[0]))
     points = _points(part, 300, seed=4)
     last = len(store) - 1
     for strategy in (containment.any_by_region, containment.any_all_rows):
@@ -153,3 +153,73 @@ def test_a_region_without_rows_besides_the_box_contains_every_point():
     for strategy in (containment.pairs_gathered, containment.pairs_by_region):
         assert strategy(store, points, pairs, TOL).all(), strategy.__name__
     assert PlainContainment(store, TOL).in_pairs(points, pairs).all()
+
+
+@pytest.fixture(scope="module", params=["double_integrator_N5", "random_4x2_unstable"])
+def explored(request) -> RegionStore:
+    """The regions as an exploration stored them (with the constraint across each facet)."""
+    from tiltgen.explicit.solver import exploration
+
+    kept = {}
+    release = exploration.Explorer.release
+
+    def keeping(self):
+        kept["store"] = self.store
+        release(self)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(exploration.Explorer, "release", keeping)
+        solve(PROBLEMS[request.param](), progress=False)
+    return kept["store"]
+
+
+def test_across_is_the_region_with_the_rows_constraint_exchanged(explored: RegionStore) -> None:
+    across, (_, offsets) = explored.across(), explored.rows()
+    assert across.size == offsets[-1] and (across >= 0).any()
+    for j, region in enumerate(explored.regions):
+        for row, c in enumerate(region.toggle.tolist()):
+            other = tuple(sorted(set(region.active) ^ {c})) if c >= 0 else None
+            expected = explored.by_active.get(other, -1) if other is not None else -1
+            assert across[offsets[j] + row] == expected
+
+
+def test_walk_across_finds_points_only_where_they_are_and_steps_to_neighbours(
+    explored: RegionStore,
+) -> None:
+    """From region 0, a walk of s steps finds a point only if a region within s - 1 graph steps
+    contains it (each step crosses to a neighbour), and reaches nearly all regions' interior
+    points."""
+    store = explored
+    rng = np.random.default_rng(5)
+    interior = np.array([r.center for r in store.regions])
+    points = np.vstack([interior, rng.uniform(-1.0, 1.0, size=(500, store.nf))])
+    plain = PlainContainment(store, TOL)
+    steps = _graph_steps(store, 0)
+    far = max(steps.values())
+    # Per point, the fewest graph steps from region 0 to a region containing it.
+    every, nearest = np.arange(len(store)), np.full(points.shape[0], far + 9)
+    for k in range(points.shape[0]):
+        inside = plain.in_pairs(points, Pairs(np.full(len(store), k), every))
+        nearest[k] = min((steps.get(j, far + 9) for j in every[inside]), default=far + 9)
+    start = np.zeros(points.shape[0], dtype=np.intp)
+    found = {}
+    for walk in (1, 2, 3, far + 1, 16):
+        found[walk] = containment.walk_across(store, TOL, points, start, walk)
+        assert not (found[walk] & (nearest >= walk)).any(), walk
+    assert far >= 3 and found[2].sum() < found[far + 1].sum()
+    assert found[16][: len(store)].sum() >= 0.9 * len(store)
+
+
+def test_covered_near_with_a_walk_finds_more_and_only_containing_regions(
+    explored: RegionStore,
+) -> None:
+    store = explored
+    rng = np.random.default_rng(6)
+    points = rng.uniform(-1.0, 1.0, size=(800, store.nf))
+    actives = [store.regions[0].active] * points.shape[0]
+    test = TunedContainment(store, TOL)
+    plain = containment.covered_near(store, test, points, actives, rings=1)
+    walked = containment.covered_near(store, test, points, actives, rings=1, walk=16)
+    assert not (plain & ~walked).any()
+    assert walked.sum() > plain.sum()
+    assert not (walked & ~PlainContainment(store, TOL).in_any(points)).any()

@@ -182,6 +182,36 @@ def test_stop_and_resume_gives_the_uninterrupted_partition(serial, tmp_path):
     assert part.meta["resumed"]
 
 
+def test_a_checkpoint_keeps_the_constraint_across_each_facet(tmp_path, monkeypatch):
+    """The regions read back from a checkpoint know per facet the constraint exchanged across
+    it, as the stopped exploration did (the coverage checks' walk follows them)."""
+    from tiltgen.explicit.solver import exploration
+
+    saved, loaded = [], []
+    save, load = exploration.save_checkpoint, exploration.load_checkpoint
+
+    def saving(path, ex, cover):
+        saved[:] = [r.toggle.copy() for r in ex.store.regions]
+        save(path, ex, cover)
+
+    def loading(path, ex):
+        state = load(path, ex)
+        loaded[:] = [r.toggle for r in ex.store.regions]
+        return state
+
+    monkeypatch.setattr(exploration, "save_checkpoint", saving)
+    monkeypatch.setattr(exploration, "load_checkpoint", loading)
+    checkpoint = tmp_path / "checkpoint.npz"
+    with pytest.raises(SolveStopped):
+        solve(_problem(), control=RunControl(max_regions=50, checkpoint=checkpoint,
+                                             progress=False))  # fmt: skip
+    solve(_problem(), control=RunControl(checkpoint=checkpoint, resume=True, progress=False))
+    assert len(saved) == len(loaded) >= 20 and any((t >= 0).any() for t in saved)
+    for before, after in zip(saved, loaded, strict=True):
+        assert after.dtype == before.dtype
+        np.testing.assert_array_equal(after, before)
+
+
 class _StopAfterCoverageRound(RunControl):
     """Stops at the first time check outside the exploration's chunks: after a coverage round."""
 

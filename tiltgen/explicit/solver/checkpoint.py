@@ -2,14 +2,15 @@
 a stopped or interrupted solve resumes to the partition an uninterrupted one gives.
 
 The file (``OUT/checkpoint.npz`` for ``tiltgen synth``) holds arrays and a JSON ``meta``
-(format ``tiltgen-checkpoint/2``): the mp-QP's hash and the solver settings it belongs to, the
+(format ``tiltgen-checkpoint/3``): the mp-QP's hash and the solver settings it belongs to, the
 counters, and the coverage loop's scalars (repair rounds, the random generator's state). Ragged
 lists are stored flat with offsets, as in the partition: the regions (active sets in LDP rows,
-facet rows ``[A | -b]`` in the normalised parameters and per row the point its witness was
-taken from, box facets, central points), the queue (chunks that were in flight first, then the
-queue; active sets, hints, the LICQ expansion flag), the sets already queued (bit masks, one row
-of bytes each), the witnesses (source region, facet, the set searched, solved and covered flags;
-those found infeasible apart), and the coverage samples still open and the cuts.
+facet rows ``[A | -b]`` in the normalised parameters and per row the constraint exchanged
+across it and the point its witness was taken from, box facets, central points), the queue
+(chunks that were in flight first, then the queue; active sets, hints, the LICQ expansion
+flag), the sets already queued (bit masks, one row of bytes each), the witnesses (source region,
+facet, the set searched, solved and covered flags; those found infeasible apart), and the
+coverage samples still open and the cuts.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from tiltgen.explicit.solver.region_store import Region
 if TYPE_CHECKING:
     from tiltgen.explicit.solver.exploration import Explorer
 
-FORMAT = "tiltgen-checkpoint/2"
+FORMAT = "tiltgen-checkpoint/3"
 CHECKPOINT_FILE = "checkpoint.npz"  # its name in a synth output
 _CUTS = tuple(f"cuts_{name}" for name in Cuts._fields)
 
@@ -64,6 +65,7 @@ def save_checkpoint(path: Path | None, ex: Explorer, cover: CoverState | None) -
         **_ragged("region_active", [r.active for r in regions]),
         **_ragged("region_rows", [np.hstack([r.A, -r.b[:, None]]) for r in regions], nf + 1),
         **_ragged("region_box", [r.box for r in regions]),
+        "region_toggle": np.concatenate([r.toggle for r in regions] or [np.zeros(0, np.int32)]),
         "region_on": np.vstack([r.on for r in regions]) if regions else np.zeros((0, nf)),
         "region_center": np.array([r.center for r in regions]).reshape(-1, nf),
         **_ragged("queue_active", [q.active for q in queued]),
@@ -103,7 +105,7 @@ def load_checkpoint(path: Path | None, ex: Explorer) -> CheckpointState:
     for key, value in ex.key.items():
         if meta.get(key) != value:
             raise MPQPError(f"{path}: the checkpoint is for another mp-QP or settings ({key})")
-    on = arrays["region_on"]
+    on, toggle = arrays["region_on"], arrays["region_toggle"].astype(np.int32)
     for active, rows, box, center, lo, hi in zip(
         _unragged(arrays, "region_active", tuple), _unragged(arrays, "region_rows", np.asarray),
         _unragged(arrays, "region_box", np.asarray), arrays["region_center"],
@@ -111,7 +113,7 @@ def load_checkpoint(path: Path | None, ex: Explorer) -> CheckpointState:
         strict=True,
     ):  # fmt: skip
         A, b, box = rows[:, :-1].copy(), -rows[:, -1], box.astype(np.int16)
-        ex.store.add(Region(active, A, b, box, on[lo:hi].copy(), center))
+        ex.store.add(Region(active, A, b, toggle[lo:hi].copy(), box, on[lo:hi].copy(), center))
     for active, hint, expand in zip(
         _unragged(arrays, "queue_active", tuple), arrays["queue_hint"], arrays["queue_expand"],
         strict=True,

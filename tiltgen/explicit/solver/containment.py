@@ -47,6 +47,8 @@ class Pairs(NamedTuple):
 class Containment(Protocol):
     """Containment of points (rows) in the regions of a store, within a tolerance."""
 
+    tol: float
+
     def in_any(self, points: np.ndarray) -> np.ndarray:
         """Per point: whether a region contains it."""
         ...
@@ -107,36 +109,85 @@ def covered_near(
     points: np.ndarray,
     actives: Sequence[tuple[int, ...]],
     rings: int = 1,
+    walk: int = 0,
 ) -> np.ndarray:
     """Per point (rows): whether a region contains it among those of its active set
     ``actives[k]`` (the QP's, or the set across a facet), of the sets differing from it by
-    one constraint (:meth:`RegionStore.near`) and, for ``rings`` > 1, of the regions up to
-    ``rings - 1`` further steps away along :meth:`RegionStore.graph`.
+    one constraint (:meth:`RegionStore.near`), of a walk of up to ``walk`` steps from its set's
+    region (:func:`walk_across`) and, for ``rings`` > 1, of the regions up to ``rings - 1``
+    further steps away along :meth:`RegionStore.graph`.
 
     Witnesses and samples nearly always lie there, which saves scanning every region: the region
-    of the set itself is tried for all points at once, then the others ring by ring for the
-    points still open. The work is the pairs tried, whatever the number of regions.
+    of the set itself is tried for all points at once, then the others for the points still
+    open. The work is the pairs tried, whatever the number of regions.
     """
     out = np.zeros(points.shape[0], dtype=bool)
-    own = [store.by_active.get(active, -1) for active in actives]
-    index = [k for k, j in enumerate(own) if j >= 0]
-    tried_index, tried_regions = list(index), [own[k] for k in index]
-    if index:
-        _mark(out, containment, points, index, tried_regions)
-    index, regions = [], []
-    for k, (active, hit) in enumerate(zip(actives, out.tolist(), strict=True)):
-        if not hit:
-            near = store.near(active)
-            index.extend([k] * len(near))
-            regions.extend(near)
-    if index:
-        _mark(out, containment, points, index, regions)
+    own = np.array([store.by_active.get(active, -1) for active in actives], dtype=np.intp)
+    tried = Pairs(np.flatnonzero(own >= 0), own[own >= 0])
+    _mark(out, containment, points, tried)
+    # The neighbours of a set's region are its links in the graph; those of a set without one
+    # are looked up.
+    indptr, indices = store.graph()
+    by_graph = np.flatnonzero((own >= 0) & ~out)
+    degree = indptr[own[by_graph] + 1] - indptr[own[by_graph]]
+    step, _starts = concatenated_ranges(indptr[own[by_graph]], degree)
+    index, regions = [np.repeat(by_graph, degree)], [indices[step]]
+    for k in np.flatnonzero(own < 0).tolist():
+        near = store.near(actives[k])
+        index.append(np.full(len(near), k, dtype=np.intp))
+        regions.append(np.array(near, dtype=np.intp))
+    near_pairs = Pairs(np.concatenate(index), np.concatenate(regions))
+    _mark(out, containment, points, near_pairs)
+    if walk:
+        start = np.flatnonzero((own >= 0) & ~out)
+        out[start] = walk_across(store, containment.tol, points[start], own[start], walk)
     if rings > 1:
-        tried = Pairs(
-            np.array(tried_index + index, dtype=np.intp),
-            np.array(tried_regions + regions, dtype=np.intp),
-        )
+        tried = Pairs(*(np.concatenate(x) for x in zip(tried, near_pairs, strict=True)))
         _search_rings(out, store, containment, points, tried, rings - 1)
+    return out
+
+
+def walk_across(
+    store: RegionStore, tol: float, points: np.ndarray, start: np.ndarray, steps: int
+) -> np.ndarray:
+    """Per point (rows): whether a walk from region ``start[k]`` finds a region containing it
+    (within ``tol``), each step crossing the most violated facet that has a region across it
+    (:meth:`RegionStore.across`), at most ``steps`` steps.
+
+    A point a few regions away costs a few regions' rows, where the rings of
+    :func:`covered_near` test all regions that many graph steps away (62.5 million pairs for
+    the witnesses of the tiltrotor's M = 2 partition). The walk stops where no violated facet
+    leads on: a facet of the feasible set, or a degenerate one whose neighbour has another set.
+    """
+    rows, offsets = store.rows()
+    across, sizes = store.across(), np.diff(offsets)
+    lifted = np.hstack((points, np.ones((points.shape[0], 1))))  # (t; 1)
+    out = np.zeros(points.shape[0], dtype=bool)
+    k, j = np.arange(points.shape[0]), start.astype(np.intp)
+    for _ in range(steps):
+        # A region without rows (besides the box's) contains every point of the box.
+        empty = sizes[j] == 0
+        out[k[empty]] = True
+        k, j = k[~empty], j[~empty]
+        if not k.size:
+            break
+        nxt = np.empty_like(j)
+        chunk = max(1, _GATHERED_ROWS // int(sizes[j].max()))
+        for lo in range(0, k.size, chunk):
+            excess, row, starts = _gathered_excess(
+                rows, offsets, lifted, k[lo : lo + chunk], j[lo : lo + chunk]
+            )
+            inside = np.maximum.reduceat(excess, starts) <= tol
+            out[k[lo : lo + chunk][inside]] = True
+            # The most violated row with a region across it, where one is violated.
+            leads = np.where(across[row] >= 0, excess, -np.inf)
+            worst = np.maximum.reduceat(leads, starts)
+            is_worst = leads == np.repeat(worst, np.diff(np.append(starts, row.size)))
+            first = np.minimum.reduceat(
+                np.where(is_worst, np.arange(row.size), row.size - 1), starts
+            )
+            nxt[lo : lo + chunk] = np.where(~inside & (worst > tol), across[row[first]], -1)
+        k, j = k[nxt >= 0], nxt[nxt >= 0]
     return out
 
 
@@ -181,16 +232,10 @@ def _search_rings(
             k, j = k[still], j[still]
 
 
-def _mark(
-    out: np.ndarray,
-    containment: Containment,
-    points: np.ndarray,
-    index: list[int],
-    regions: list[int],
-) -> None:
-    """Set ``out[index[k]]`` where region ``regions[k]`` contains ``points[index[k]]``."""
-    pairs = Pairs(np.array(index), np.array(regions))
-    out[pairs.index[containment.in_pairs(points, pairs)]] = True
+def _mark(out: np.ndarray, containment: Containment, points: np.ndarray, pairs: Pairs) -> None:
+    """Set ``out[pairs.index[k]]`` where region ``pairs.regions[k]`` contains that point."""
+    if pairs.index.size:
+        out[pairs.index[containment.in_pairs(points, pairs)]] = True
 
 
 def any_by_region(store: RegionStore, points: np.ndarray, tol: float) -> np.ndarray:
@@ -243,13 +288,21 @@ def pairs_gathered(store: RegionStore, points: np.ndarray, pairs: Pairs, tol: fl
     for lo in range(0, index_.size, step):
         k, j = index_[lo : lo + step], regions_[lo : lo + step]
         some = region_sizes[j] > 0
-        k, j, sizes = k[some], j[some], region_sizes[j[some]]
-        if not k.size:
+        if not some.any():
             continue
-        row, starts = concatenated_ranges(offsets[j], sizes)
-        excess = np.einsum("ij,ij->i", rows[row], lifted[np.repeat(k, sizes)])
+        excess, _row, starts = _gathered_excess(rows, offsets, lifted, k[some], j[some])
         out[lo : lo + step][some] = np.maximum.reduceat(excess, starts) <= tol
     return out
+
+
+def _gathered_excess(
+    rows: np.ndarray, offsets: np.ndarray, lifted: np.ndarray, k: np.ndarray, j: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For the pairs (point ``k``, region ``j``, which has rows), ``a' t - b`` of each of the
+    region's rows at the point, one pair after the other; the rows and where each pair begins."""
+    sizes = offsets[j + 1] - offsets[j]
+    row, starts = concatenated_ranges(offsets[j], sizes)
+    return np.einsum("ij,ij->i", rows[row], lifted[np.repeat(k, sizes)]), row, starts
 
 
 def pairs_by_region(store: RegionStore, points: np.ndarray, pairs: Pairs, tol: float) -> np.ndarray:

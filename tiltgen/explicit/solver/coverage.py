@@ -31,6 +31,10 @@ _REPAIR_RADII = (1e-6, 1e-5, 1e-4, 1e-3)
 # across their facet also miss the QP's region and its neighbours; three steps further leave
 # 0.6 % of them to the scan over all regions.
 _RINGS = 4
+# Before the rings, a walk of at most this many steps across facets from the QP's region: it
+# finds 73 % of the points the rings would (of 109,490 such witnesses of that partition, 79,492
+# in 0.8 s, where the rings took 64 s); one of them needed more than 16 steps.
+_WALK_STEPS = 16
 # Witnesses are searched in blocks of this many (their points are recomputed, not kept).
 _PROBE_BLOCK = 1 << 15
 
@@ -141,11 +145,13 @@ class Coverage:
 
     def _search_near(self, probes: list[Probe], rings: int) -> None:
         """Mark the ``probes`` that a region of their ``near`` set or its neighbours (``rings``
-        of them, see :func:`.containment.covered_near`) contains, in blocks."""
+        of them, and a walk across facets before more than one, see
+        :func:`.containment.covered_near`) contains, in blocks."""
+        walk = _WALK_STEPS if rings > 1 else 0
         for lo in range(0, len(probes), _PROBE_BLOCK):
             block = probes[lo : lo + _PROBE_BLOCK]
-            near = [p.near for p in block]
-            hits = covered_near(self.ex.store, self.containment, self.points(block), near, rings)
+            near, points = [p.near for p in block], self.points(block)
+            hits = covered_near(self.ex.store, self.containment, points, near, rings, walk)
             for probe, hit in zip(block, hits.tolist(), strict=True):
                 probe.covered = hit
 
@@ -168,7 +174,7 @@ class Coverage:
         feasible = [i for i, a in enumerate(actives) if a is not None]
         rest = points[feasible]
         near = [actives[i] for i in feasible]
-        rest = rest[~covered_near(ex.store, containment, rest, near, _RINGS)]
+        rest = rest[~covered_near(ex.store, containment, rest, near, _RINGS, _WALK_STEPS)]
         return rest[~containment.in_any(rest)]
 
     def infeasible_beyond(self, points: np.ndarray) -> np.ndarray:

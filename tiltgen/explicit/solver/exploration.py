@@ -225,16 +225,17 @@ class Explorer:
     def _add_region(self, active: tuple[int, ...], facets: RegionFacets) -> None:
         """Record a region (``active`` with its facets) and queue the sets across its facets."""
         n = int(np.count_nonzero(facets.kinds != BOX))  # the box facets come last
+        kinds = facets.kinds[:n]
+        toggle = np.where((kinds == PRIMAL) | (kinds == DUAL), facets.index[:n], -1)
         # Copies, not views: a view would keep the evaluation's whole arrays alive.
         region = Region(
-            active, facets.A[:n].copy(), facets.b[:n].copy(), facets.index[n:].astype(np.int16),
-            facets.on[:n].copy(), facets.center.copy(),
+            active, facets.A[:n].copy(), facets.b[:n].copy(), toggle.astype(np.int32),
+            facets.index[n:].astype(np.int16), facets.on[:n].copy(), facets.center.copy(),
         )  # fmt: skip
         index = self.store.add(region)
         # Beyond each facet the set differing by the facet's constraint; the witness is checked
         # against it later, and only where it is not inside that region is the QP solved there.
-        kinds, indices = facets.kinds[:n].tolist(), facets.index[:n].tolist()
-        for facet, (kind, i) in enumerate(zip(kinds, indices, strict=True)):
+        for facet, (kind, i) in enumerate(zip(kinds.tolist(), toggle.tolist(), strict=True)):
             if kind == PRIMAL:
                 neighbour = tuple(sorted((*active, i)))
             elif kind == DUAL:

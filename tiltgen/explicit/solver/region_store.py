@@ -17,12 +17,14 @@ import numpy as np
 class Region:
     """A critical region in the normalised parameters ``t``: ``A t <= b`` and the box facets
     ``box`` (indices into the box rows ``[I; -I] t <= 1``), in the order of its facets (the box
-    facets last). ``on`` holds per row of ``A`` the point on that facet its witness was taken
-    from (see :mod:`.facets`)."""
+    facets last). ``toggle`` holds per row of ``A`` the LDP row whose exchange crosses that
+    facet (dropped from ``active`` if in it, else added; -1 for a parameter constraint), ``on``
+    the point on that facet its witness was taken from (see :mod:`.facets`)."""
 
     active: tuple[int, ...]  # LDP rows
     A: np.ndarray
     b: np.ndarray
+    toggle: np.ndarray
     box: np.ndarray
     on: np.ndarray
     center: np.ndarray
@@ -42,7 +44,7 @@ def box_rows(box: np.ndarray, nf: int) -> tuple[np.ndarray, np.ndarray]:
 class RegionStore:
     """The regions in the order found, by active set and by the subsets one constraint smaller,
     and all their rows ``[A | -b]`` (``[A | -b] (t; 1) <= 0`` inside; box facets left out, so
-    only for points in the box) stacked in region order."""
+    only for points in the box) stacked in region order, with the region across each row."""
 
     def __init__(self, nf: int) -> None:
         self.nf = nf
@@ -53,11 +55,14 @@ class RegionStore:
         # The first _offsets[-1] rows of a buffer that grows geometrically, and their offsets.
         self._rows = np.zeros((0, nf + 1))
         self._offsets = np.zeros(1, dtype=np.intp)
-        # The pairs of regions whose active sets differ by one constraint (both orders), for the
-        # regions up to _linked, and their adjacency lists (CSR) once asked for.
-        self._links = (np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
+        # The pairs of regions whose active sets differ by one constraint (both orders) and
+        # that constraint, for the regions up to _linked, and their adjacency lists (CSR) once
+        # asked for; the region across each row, for the rows of the first _across_done regions.
+        empty = np.zeros(0, dtype=np.intp)
+        self._links = (empty, empty, empty)
         self._linked = 0
-        self._graph = (np.zeros(1, dtype=np.intp), np.zeros(0, dtype=np.intp))
+        self._graph = (np.zeros(1, dtype=np.intp), empty)
+        self._across, self._across_done = empty, 0
 
     def __len__(self) -> int:
         return len(self.regions)
@@ -75,12 +80,16 @@ class RegionStore:
     def near(self, active: tuple[int, ...]) -> list[int]:
         """The regions whose active set differs from ``active`` by one constraint: the subsets
         first (in the order of the dropped constraint), then the supersets (in the order found)."""
+        return [j for _, j in self._toggled(active)]
+
+    def _toggled(self, active: tuple[int, ...]) -> list[tuple[int, int]]:
+        """:meth:`near` with the constraint each region's set differs by: (constraint, region)."""
         near = []
-        for m in range(len(active)):
+        for m, i in enumerate(active):
             j = self.by_active.get(active[:m] + active[m + 1 :], -1)
             if j >= 0:
-                near.append(j)
-        near.extend(j for _, j in self.by_subset.get(active, ()))
+                near.append((i, j))
+        near.extend(self.by_subset.get(active, ()))
         return near
 
     def rows(self) -> tuple[np.ndarray, np.ndarray]:
@@ -105,18 +114,40 @@ class RegionStore:
         ``indices[indptr[j] : indptr[j + 1]]``; regions added since the last call are linked."""
         done = self._linked
         if done < len(self.regions):
-            first, second = [], []
+            links: list[tuple[int, int, int]] = []
             for j in range(done, len(self.regions)):
-                for k in self.near(self.regions[j].active):
-                    first.append(j)
-                    second.append(k)
+                for i, k in self._toggled(self.regions[j].active):
+                    links.append((j, k, i))
                     if k < done:  # a new region's old neighbour (new ones link themselves)
-                        first.append(k)
-                        second.append(j)
-            source = np.concatenate((self._links[0], np.array(first, dtype=np.intp)))
-            target = np.concatenate((self._links[1], np.array(second, dtype=np.intp)))
-            self._links, self._linked = (source, target), len(self.regions)
+                        links.append((k, j, i))
+            new = np.array(links, dtype=np.intp).reshape(-1, 3).T
+            joined = zip(self._links, new, strict=True)
+            source, target, toggled = (np.concatenate(x) for x in joined)
+            self._links, self._linked = (source, target, toggled), len(self.regions)
             indptr = np.zeros(len(self.regions) + 1, dtype=np.intp)
             np.cumsum(np.bincount(source, minlength=len(self.regions)), out=indptr[1:])
             self._graph = (indptr, target[np.argsort(source, kind="stable")])
         return self._graph
+
+    def across(self) -> np.ndarray:
+        """Per row of :meth:`rows`, the region across it: the one whose active set is the row's
+        region's with the row's ``toggle`` exchanged, or -1 (a parameter constraint, or no such
+        region found)."""
+        if self._across_done < len(self.regions):
+            self.graph()
+            _, offsets = self.rows()
+            source, target, toggled = self._links
+            toggle = np.concatenate([r.toggle for r in self.regions]).astype(np.intp)
+            # Rows and links keyed by (region, constraint), matched by binary search.
+            shift = np.intp(max(int(toggle.max(initial=0)), int(toggled.max(initial=0))) + 1)
+            owner = np.repeat(np.arange(len(self.regions)), np.diff(offsets))
+            row_key, link_key = owner * shift + toggle, source * shift + toggled
+            self._across = np.full(toggle.size, -1, dtype=np.intp)
+            if link_key.size:
+                order = np.argsort(link_key)
+                at = np.searchsorted(link_key, row_key, sorter=order)
+                at = order[np.minimum(at, order.size - 1)]
+                found = (toggle >= 0) & (link_key[at] == row_key)
+                self._across[found] = target[at[found]]
+            self._across_done = len(self.regions)
+        return self._across
