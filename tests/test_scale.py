@@ -130,6 +130,26 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
     assert {"_call", "_active_sets"} <= set(dealt)
 
 
+def test_an_evaluator_closed_beside_another_of_the_same_problem_leaves_it_working():
+    """Two solves of one problem on one cluster (a warm-up, repeated runs, a shared scheduler):
+    closing the first evaluator must not cancel what the second sent to the workers, though the
+    problem is the same (content-addressed keys would be shared and cancelled with the first:
+    'lost dependencies', seen in 2 of 6 runs of a warm-up then the default problem)."""
+    from tiltgen.explicit.solver.distributed import DaskCluster
+
+    ldp = _ldp()
+    with DaskCluster(jobs=2, owner_evaluates=False) as cluster:
+        first = cluster.evaluator(ldp, Tolerances())
+        second = cluster.evaluator(ldp, Tolerances())
+        first.close()
+        handle = second.submit([()], [np.zeros(ldp.nf)])
+        assert len(second.result(handle).outcomes) == 1
+        common = (np.arange(3.0),)
+        for _ in range(5):  # each call sends and then cancels the same common arguments
+            assert second.map(np.add, common, [(1.0,), (2.0,)])[1].tolist() == [2.0, 3.0, 4.0]
+        second.close()
+
+
 class _InPieces:
     """A cluster evaluating in this process whose adjacency pairs come in ``pieces`` parts."""
 

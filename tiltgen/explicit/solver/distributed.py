@@ -150,7 +150,7 @@ class DaskEvaluator:
         self.threads = threads + int(owner_evaluates)
         self.depth = _IN_FLIGHT * self.threads
         self.batch = self.local.batch
-        self.problem = client.scatter((uuid.uuid4().hex, ldp, tol), broadcast=True)
+        self.problem = _scatter(client, (uuid.uuid4().hex, ldp, tol))
         workers = client.scheduler_info()["workers"]
         # Free threads per worker; the chunks running, by the worker they were given to.
         # (None: no worker known yet, the scheduler places the chunks.) Where the owner
@@ -227,7 +227,7 @@ class DaskEvaluator:
     def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list:
         """``fn(*common, *item)`` per item, the items dealt out to the worker threads in turn
         (the owner's share last, evaluated here meanwhile), ``common`` sent once to each."""
-        shared = self.client.scatter(common, broadcast=True)
+        shared = _scatter(self.client, common)
         try:
             return self._deal(items, (_call, fn, shared), lambda *item: fn(*common, *item))
         finally:
@@ -279,6 +279,13 @@ class _LocalChunk:
     def result(self) -> ChunkResult:
         assert self.out is not None
         return self.out
+
+
+def _scatter(client: Client, items: tuple) -> Any:
+    """``items`` on every worker, under keys of their own: Dask's default keys are the content's
+    hash, so a second evaluator of the same problem would share them and lose its data when
+    the first one cancels them."""
+    return client.scatter(items, broadcast=True, hash=False)
 
 
 def _call(fn: Callable[..., Any], common: tuple, *item: Any) -> Any:
