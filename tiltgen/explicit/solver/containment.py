@@ -5,7 +5,8 @@
 strategies below (one matrix product per region, all rows at once, gathered rows of given
 (point, region) pairs, ...). Both answer "is a point in any region" (:meth:`in_any`) and "is each
 point in its given region" (:meth:`in_pairs`); :func:`covered_near` looks for each point only
-among the regions of an active set and its neighbours.
+among the regions of an active set and its neighbours, and :func:`walk_across` from a region
+across the facets the point violates.
 """
 
 from __future__ import annotations
