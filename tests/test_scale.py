@@ -150,6 +150,24 @@ def test_an_evaluator_closed_beside_another_of_the_same_problem_leaves_it_workin
         second.close()
 
 
+def test_items_dealt_to_workers_go_straight_to_them():
+    """Large items (the adjacency's pairs and hint points: 100 MB pieces on the M = 2 tiltrotor)
+    are sent to their workers, not inside the task graph through the scheduler (which warns)."""
+    import warnings
+
+    from tiltgen.explicit.solver.distributed import DaskCluster
+
+    big = np.ones(3_000_000)  # 24 MB, above Dask's 10 MB warning threshold
+    with DaskCluster(jobs=2, owner_evaluates=False) as cluster:
+        evaluator = cluster.evaluator(_ldp(), Tolerances())
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            out = evaluator.map(np.add, (1.0,), [(big,), (2 * big,)])
+        evaluator.close()
+    assert [float(x[-1]) for x in out] == [2.0, 3.0]
+    assert not [w for w in caught if "large graph" in str(w.message)]
+
+
 class _InPieces:
     """A cluster evaluating in this process whose adjacency pairs come in ``pieces`` parts."""
 

@@ -248,15 +248,23 @@ class DaskEvaluator:
         mine = len(items) // self.threads if self.owner_evaluates else 0
         remote, local = items[: len(items) - mine], items[len(items) - mine :]
         threads = [w for w, n in self.nthreads.items() for _ in range(n)] or [None]
-        futures = [
-            self.client.submit(
-                *task, *item, pure=False, allow_other_workers=True,
-                workers=None if (w := threads[k % len(threads)]) is None else [w],
+        sent, futures = [], []
+        for k, item in enumerate(remote):
+            workers = None if (w := threads[k % len(threads)]) is None else [w]
+            # The item straight to its worker (held here until its result is in): as a task's
+            # argument it would travel in the task graph through the scheduler (the M = 2
+            # tiltrotor's adjacency: 100 MB pieces).
+            sent.append(self.client.scatter(list(item), workers=workers, hash=False))
+            futures.append(
+                self.client.submit(
+                    *task, *sent[-1], pure=False, workers=workers, allow_other_workers=True
+                )
             )
-            for k, item in enumerate(remote)
-        ]  # fmt: skip
         done = [here(*item) for item in local]
-        return [*self.client.gather(futures), *done]
+        try:
+            return [*self.client.gather(futures), *done]
+        finally:
+            self.client.cancel([f for item in sent for f in item])
 
     def close(self) -> None:
         self.client.cancel(self.problem)
