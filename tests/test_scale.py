@@ -250,6 +250,26 @@ def test_a_checkpoint_keeps_the_constraint_across_each_facet(tmp_path, monkeypat
         np.testing.assert_array_equal(after, before)
 
 
+def test_resume_refuses_a_checkpoint_of_an_earlier_format(tmp_path):
+    """A checkpoint written by an earlier release (format 2: no constraint per facet row) is
+    refused with one line naming the format, not half read."""
+    from tiltgen.artifacts import save_npz
+    from tiltgen.explicit.mpqp import MPQPError
+
+    checkpoint = tmp_path / "checkpoint.npz"
+    with pytest.raises(SolveStopped):
+        solve(_problem(), control=RunControl(max_regions=20, checkpoint=checkpoint,
+                                             progress=False))  # fmt: skip
+    arrays, meta = load_npz(checkpoint, None, "a checkpoint", Exception)
+    del arrays["region_toggle"]
+    save_npz(checkpoint, arrays, {**meta, "format": "tiltgen-checkpoint/2"})
+    resume = RunControl(checkpoint=checkpoint, resume=True, progress=False)
+    with pytest.raises(
+        MPQPError, match=r"not a checkpoint of this version \(tiltgen-checkpoint/3\)"
+    ):
+        solve(_problem(), control=resume)
+
+
 class _StopAfterCoverageRound(RunControl):
     """Stops at the first time check outside the exploration's chunks: after a coverage round."""
 
