@@ -175,15 +175,14 @@ def walk_across(
         nxt = np.empty_like(j)
         chunk = max(1, _GATHERED_ROWS // int(sizes[j].max()))
         for lo in range(0, k.size, chunk):
-            excess, row, starts = _gathered_excess(
-                rows, offsets, lifted, k[lo : lo + chunk], j[lo : lo + chunk]
-            )
+            kc, jc = k[lo : lo + chunk], j[lo : lo + chunk]
+            excess, row, starts = _gathered_excess(rows, offsets, lifted, kc, jc)
             inside = np.maximum.reduceat(excess, starts) <= tol
-            out[k[lo : lo + chunk][inside]] = True
+            out[kc[inside]] = True
             # The most violated row with a region across it, where one is violated.
             leads = np.where(across[row] >= 0, excess, -np.inf)
             worst = np.maximum.reduceat(leads, starts)
-            is_worst = leads == np.repeat(worst, np.diff(np.append(starts, row.size)))
+            is_worst = leads == np.repeat(worst, sizes[jc])
             first = np.minimum.reduceat(
                 np.where(is_worst, np.arange(row.size), row.size - 1), starts
             )
