@@ -7,6 +7,7 @@ import io
 import os
 import platform
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -69,6 +70,9 @@ class _Recording:
             def active_sets(self, points):
                 return inner.active_sets(points)
 
+            def beside(self, fn, args, here):
+                return inner.beside(fn, args, here)
+
             def close(self) -> None:
                 pass
 
@@ -97,26 +101,26 @@ def _ldp() -> LDPForm:
 def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, monkeypatch):
     """Two evaluators on a LocalCluster (two workers, or the owner and one worker), chunks
     given to whichever is free, the adjacency's pairs and the coverage checks' QPs at points
-    split between them: the same regions in the same order."""
+    split between them, the laws on a worker: the same regions in the same order."""
     from tiltgen.explicit.solver import adjacency, distributed
     from tiltgen.explicit.solver.distributed import DaskCluster, DaskEvaluator
 
     monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
     monkeypatch.setattr(distributed, "_SPLIT_POINTS", 1)
-    dealt = []
-    deal = DaskEvaluator._deal
+    sent = []
+    send = DaskEvaluator._send
 
-    def recording_deal(self, items, task, here):
-        dealt.append(task[0].__name__)
-        return deal(self, items, task, here)
+    def recording_send(self, task, item, worker):
+        sent.append(task[0].__name__)
+        return send(self, task, item, worker)
 
-    monkeypatch.setattr(DaskEvaluator, "_deal", recording_deal)
+    monkeypatch.setattr(DaskEvaluator, "_send", recording_send)
     settings = _dask_settings()
     with DaskCluster(jobs=2, owner_evaluates=owner_evaluates) as cluster:
         # By default the owner is one of the two evaluators: one worker process.
         assert cluster.threads == (2 if owner_evaluates is False else 1)
         evaluator = cluster.evaluator(_ldp(), Tolerances())
-        assert evaluator.pieces == 2
+        assert evaluator.pieces == 8
         evaluator.close()
         part = solve(_problem(), progress=False, cluster=cluster)
         # Messages sent are not kept for debugging (they held the chunks' data), and workers
@@ -127,7 +131,7 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
     assert _dask_settings() == settings
     assert part.content_hash() == serial.content_hash()
     assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]
-    assert {"_call", "_active_sets"} <= set(dealt)
+    assert {"_call", "_active_sets", "region_laws"} <= set(sent)
 
 
 def test_an_evaluator_closed_beside_another_of_the_same_problem_leaves_it_working():
@@ -166,6 +170,35 @@ def test_items_dealt_to_workers_go_straight_to_them():
         evaluator.close()
     assert [float(x[-1]) for x in out] == [2.0, 3.0]
     assert not [w for w in caught if "large graph" in str(w.message)]
+
+
+def _piece_and_process(slow_pid: int, k: int) -> tuple[int, int]:
+    time.sleep(0.1 if os.getpid() == slow_pid else 0.02)
+    return k, os.getpid()
+
+
+def test_map_deals_items_to_whichever_of_the_worker_and_the_owner_is_free():
+    """The items of a map go to the worker from the front and to the owner from the back as
+    each finishes one: where the worker's take five times as long, the owner takes most; the
+    results come in the items' order, and the items are released."""
+    from tiltgen.explicit.solver.distributed import DaskCluster
+
+    with DaskCluster(jobs=2) as cluster:
+        evaluator = cluster.evaluator(_ldp(), Tolerances())
+        worker_pid = next(iter(cluster.client.run(os.getpid).values()))
+        out = evaluator.map(_piece_and_process, (worker_pid,), [(k,) for k in range(24)])
+        # The items and the tasks released (cancelling is asynchronous): the problem is left.
+        problem = {future.key for future in evaluator.problem}
+        for _ in range(100):
+            if set(cluster.client.who_has()) == problem:
+                break
+            time.sleep(0.05)
+        assert set(cluster.client.who_has()) == problem
+        evaluator.close()
+    assert [k for k, _ in out] == list(range(24))
+    by_worker = [pid == worker_pid for _, pid in out]
+    assert by_worker[0] and not by_worker[-1]  # the worker from the front, the owner the back
+    assert sum(by_worker) <= 8 and by_worker == sorted(by_worker, reverse=True)
 
 
 class _InPieces:

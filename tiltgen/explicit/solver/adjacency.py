@@ -95,30 +95,22 @@ def facet_adjacency(
                                                   theta_lb, theta_ub)  # fmt: skip
     law_keys = None if laws is None else _LawKeys(laws, center, half, free, tol.adjacency)
     u, v = _candidate_pairs(At, bt, region, candidates, tol.adjacency, law_keys)
-    if law_keys is not None and u.size:
-        keep = law_keys.agree(u, region[u], region[v], At, bt)
-        u, v = u[keep], v[keep]
-    del law_keys  # the laws in the normalised parameters: a copy of K
     facets = _FacetRows(At, bt, region, row_offsets)
     if At.shape[1] <= 2:
+        keep = _agreeing(facets, law_keys, u, v)
+        u, v = u[keep], v[keep]
         adjacent = _overlap_on_line(facets, u, v, tol)
     else:
-        hu = hv = None
-        if hints is not None:  # normalised, for the rows of the pairs only (NaN where none)
-            where = np.full(b.size, -1, dtype=np.intp)
-            where[np.asarray(hints.rows, dtype=np.intp)] = np.arange(len(hints.rows))
-            hu, hv = (_hint_points(hints, where[rows], center, half, free) for rows in (u, v))
+        at = None if hints is None else _HintPoints(hints, b.size, center, half, free)
         grouped = _grouped(facets, u, v)
         pieces = 1 if pair_map is None else min(pair_map.pieces, u.size // _SPLIT_PAIRS)
+        common = (facets, tol, law_keys, at)
         if pieces <= 1:
-            adjacent = _shared_facets(facets, tol, u, v, hu, hv, grouped)
+            adjacent = _adjacent_pairs(*common, u, v, grouped)
         else:
             # Pairs dealt out in turn: neighbouring pairs (of neighbouring regions) cost alike.
-            items = [
-                (u[k::pieces], v[k::pieces], _part(hu, k, pieces), _part(hv, k, pieces), grouped)
-                for k in range(pieces)
-            ]
-            parts = pair_map.map(_shared_facets, (facets, tol), items)
+            items = [(u[k::pieces], v[k::pieces], grouped) for k in range(pieces)]
+            parts = pair_map.map(_adjacent_pairs, common, items)
             adjacent = np.zeros(u.size, dtype=bool)
             for k, part in enumerate(parts):
                 adjacent[k::pieces] = part
@@ -132,18 +124,53 @@ def facet_adjacency(
     return flat, offsets
 
 
-def _hint_points(
-    hints: Hints, k: np.ndarray, center: np.ndarray, half: np.ndarray, free: np.ndarray
+class _HintPoints:
+    """The hints in the normalised free parameters, by row (NaN for rows without one)."""
+
+    def __init__(
+        self, hints: Hints, n_rows: int, center: np.ndarray, half: np.ndarray, free: np.ndarray
+    ) -> None:
+        self.where = np.full(n_rows, -1, dtype=np.intp)
+        self.where[np.asarray(hints.rows, dtype=np.intp)] = np.arange(len(hints.rows))
+        with np.errstate(invalid="ignore"):
+            scaled = (np.asarray(hints.points, float) - center) / np.where(free, half, 1.0)
+        self.points = scaled[:, free]
+
+    def at(self, rows: np.ndarray) -> np.ndarray:
+        """The hints of ``rows`` (points as rows)."""
+        k = self.where[rows]
+        out = np.full((rows.size, self.points.shape[1]), np.nan)
+        out[k >= 0] = self.points[k[k >= 0]]
+        return out
+
+
+def _agreeing(
+    facets: _FacetRows, law_keys: _LawKeys | None, u: np.ndarray, v: np.ndarray
 ) -> np.ndarray:
-    """The hints ``k`` (-1: none, then NaN) in the normalised free parameters."""
-    points = np.full((k.size, center.size), np.nan)
-    points[k >= 0] = np.asarray(hints.points, float)[k[k >= 0]]
-    with np.errstate(invalid="ignore"):
-        return ((points - center) / np.where(free, half, 1.0))[:, free]
+    """Per candidate pair, whether the laws agree on the common hyperplane (all, without laws)."""
+    if law_keys is None or not u.size:
+        return np.ones(u.size, dtype=bool)
+    return law_keys.agree(u, facets.region[u], facets.region[v], facets.At, facets.bt)
 
 
-def _part(points: np.ndarray | None, k: int, pieces: int) -> np.ndarray | None:
-    return None if points is None else points[k::pieces]
+def _adjacent_pairs(
+    facets: _FacetRows,
+    tol: Tolerances,
+    law_keys: _LawKeys | None,
+    at: _HintPoints | None,
+    u: np.ndarray,
+    v: np.ndarray,
+    grouped: bool,
+) -> np.ndarray:
+    """Per candidate pair, for three or more free parameters: whether the laws agree
+    (:meth:`_LawKeys.agree`) and the facets share a ball (:func:`_shared_facets`, tried at
+    the hints ``at`` first). A pair's verdict is its own: the pairs may be split anyhow."""
+    keep = _agreeing(facets, law_keys, u, v)
+    u, v = u[keep], v[keep]
+    hu, hv = (None, None) if at is None else (at.at(u), at.at(v))
+    out = np.zeros(keep.size, dtype=bool)
+    out[keep] = _shared_facets(facets, tol, u, v, hu, hv, grouped)
+    return out
 
 
 class _Normalised(NamedTuple):

@@ -39,7 +39,12 @@ _IN_FLIGHT = 3
 _LOCAL = threading.local()
 # The owner's own slot among the evaluators' (DaskCluster(owner_evaluates=True)).
 _OWNER = "owner"
-# Points per worker thread below which the QPs at points are solved in the owner (a QP takes
+# Pieces of a map (the adjacency's pairs, the QPs at points) per evaluator, and those sent to a
+# worker thread at a time: the workers and the owner take them as they finish the last, so that
+# they end together (the owner has the phase's serial work to do first).
+_PIECES_PER_THREAD = 4
+_ITEMS_IN_FLIGHT = 2
+# Points per piece below which the QPs at points are solved in the owner (a QP takes
 # tens of microseconds, a task a few milliseconds).
 _SPLIT_POINTS = 256
 
@@ -222,11 +227,11 @@ class DaskEvaluator:
 
     @property
     def pieces(self) -> int:
-        return self.threads
+        return _PIECES_PER_THREAD * self.threads
 
     def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list:
-        """``fn(*common, *item)`` per item, the items dealt out to the worker threads in turn
-        (the owner's share last, evaluated here meanwhile), ``common`` sent once to each."""
+        """``fn(*common, *item)`` per item, the items dealt out to the worker threads and the
+        owner (see :meth:`_deal`), ``common`` sent once to each worker."""
         shared = _scatter(self.client, common)
         try:
             return self._deal(items, (_call, fn, shared), lambda *item: fn(*common, *item))
@@ -234,7 +239,7 @@ class DaskEvaluator:
             self.client.cancel([shared])
 
     def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
-        pieces = min(self.threads, points.shape[0] // _SPLIT_POINTS)
+        pieces = min(self.pieces, points.shape[0] // _SPLIT_POINTS)
         if pieces <= 1:
             return active_sets_at(self.local, points)
         items = [(part,) for part in np.array_split(points, pieces)]
@@ -242,29 +247,65 @@ class DaskEvaluator:
         return [a for actives, _ in parts for a in actives], sum(n for _, n in parts)
 
     def _deal(self, items: Sequence[tuple], task: tuple, here: Callable[..., Any]) -> list:
-        """Per item ``task[0](*task[1:], *item)`` on the worker threads in turn, and for the
-        owner's share (the last items, where it evaluates too) ``here(*item)`` meanwhile; the
-        results in the order of the items."""
-        mine = len(items) // self.threads if self.owner_evaluates else 0
-        remote, local = items[: len(items) - mine], items[len(items) - mine :]
-        threads = [w for w, n in self.nthreads.items() for _ in range(n)] or [None]
-        sent, futures = [], []
-        for k, item in enumerate(remote):
-            workers = None if (w := threads[k % len(threads)]) is None else [w]
-            # The item straight to its worker (held here until its result is in): as a task's
-            # argument it would travel in the task graph through the scheduler (the M = 2
-            # tiltrotor's adjacency: 100 MB pieces).
-            sent.append(self.client.scatter(list(item), workers=workers, hash=False))
-            futures.append(
-                self.client.submit(
-                    *task, *sent[-1], pure=False, workers=workers, allow_other_workers=True
-                )
-            )
-        done = [here(*item) for item in local]
+        """Per item ``task[0](*task[1:], *item)`` on the worker threads, and where the owner
+        evaluates too, ``here(*item)`` in this process; the results in the order of the items.
+
+        The workers take items from the front, ``_ITEMS_IN_FLIGHT`` per thread at most, and
+        the owner takes them from the back whenever it would wait: whoever is faster takes
+        more, and all end together to within about one item (the owner has the phase's serial
+        work to do first, and the items differ in cost).
+        """
+        out: list[Any] = [None] * len(items)
+        front, back = 0, len(items)
+        slots = dict.fromkeys(self.nthreads, 0)  # items in flight per worker
+        running: dict[Any, tuple[int, list, str | None]] = {}
         try:
-            return [*self.client.gather(futures), *done]
+            while front < back or running:
+                while front < back:
+                    w = min(slots, key=slots.__getitem__)
+                    if slots[w] >= _ITEMS_IN_FLIGHT * self.nthreads[w]:
+                        break
+                    args, future = self._send(task, items[front], w)
+                    running[future] = (front, args, w)
+                    slots[w] += 1
+                    front += 1
+                if self.owner_evaluates and front < back:
+                    back -= 1
+                    out[back] = here(*items[back])
+                else:
+                    from distributed import wait
+
+                    wait(list(running), return_when="FIRST_COMPLETED")
+                for future in [f for f in running if f.done()]:
+                    k, args, w = running.pop(future)
+                    out[k] = future.result()
+                    slots[w] -= 1
+                    self.client.cancel(args)
         finally:
-            self.client.cancel([f for item in sent for f in item])
+            self.client.cancel([f for _, args, _ in running.values() for f in args])
+            self.client.cancel(list(running))
+        return out
+
+    def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
+        worker = next(iter(self.nthreads))
+        sent, future = self._send((fn,), args, worker)
+        try:
+            mine = here()
+            return future.result(), mine
+        finally:
+            self.client.cancel(sent)
+
+    def _send(self, task: tuple, item: tuple, worker: str | None) -> tuple[list, Any]:
+        """``task[0](*task[1:], *item)`` submitted to ``worker`` (None: any), the item sent
+        straight to it (held here until its result is in: as a task's argument it would travel
+        in the task graph through the scheduler, the M = 2 tiltrotor's adjacency: 100 MB
+        pieces); the item's futures and the task's."""
+        workers = None if worker is None else [worker]
+        args = self.client.scatter(list(item), workers=workers, hash=False)
+        future = self.client.submit(
+            *task, *args, pure=False, workers=workers, allow_other_workers=True
+        )
+        return args, future
 
     def close(self) -> None:
         self.client.cancel(self.problem)

@@ -134,6 +134,11 @@ class Evaluator(Protocol):
         on where they are computed)."""
         ...
 
+    def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
+        """``(fn(*args), here())``: ``fn`` on a worker while ``here`` runs in this process (the
+        partition's assembly: the laws on a worker, the rows in theta here)."""
+        ...
+
     def close(self) -> None:
         """Release what the evaluator holds (workers' copies of the problem)."""
         ...
@@ -170,6 +175,9 @@ class SerialEvaluator:
 
     def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list:
         return [fn(*common, *item) for item in items]
+
+    def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
+        return fn(*args), here()
 
     def close(self) -> None:
         pass

@@ -28,6 +28,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from typing import TYPE_CHECKING
 
 import daqp
@@ -451,10 +452,15 @@ def _assemble(ex: Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
     row_offsets = _offsets([r.b.size + r.box.size for r in regions])
     active_offsets = _offsets([len(r.active) for r in regions])
     if nr:
-        A, b = _theta_rows(regions, ldp, row_offsets)
         rows = ldp.rows[np.concatenate([r.active for r in regions]).astype(np.intp)]
         actives = rows.astype(np.int64)
-        K, c = region_laws(mpqp, actives, active_offsets, ldp.free)
+        # The laws on a worker while the rows are mapped here (both a few seconds on the
+        # unreduced M = 2, whose owner works alone in the assembly).
+        (K, c), (A, b) = ex.evaluator.beside(
+            region_laws,
+            (mpqp, actives, active_offsets, ldp.free),
+            partial(_theta_rows, regions, ldp, row_offsets),
+        )
     else:
         A, b = np.zeros((0, nth)), np.zeros(0)
         K, c = np.zeros((0, nz, nth)), np.zeros((0, nz))
