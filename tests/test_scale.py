@@ -126,6 +126,7 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
         # Messages sent are not kept for debugging (they held the chunks' data), and workers
         # do not trim their heap at every free.
         assert len(cluster.client.scheduler_comm.recent_message_log) == 0
+        assert cluster.client.direct_to_workers  # data not copied through the scheduler
         trim = cluster.client.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_")
         assert set(trim.values()) == {None}
     assert _dask_settings() == settings

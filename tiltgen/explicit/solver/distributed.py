@@ -101,7 +101,11 @@ class DaskCluster:
                     processes=True,
                     dashboard_address=None,
                 )
-                self.client: Client = Client(self._local)
+                # Data straight to the workers, not through the scheduler, which runs in this
+                # process and holds a second copy of what it forwards (the adjacency's rows and
+                # laws: GBs on the M = 2 tiltrotor) and takes longer (400 MB scattered: the
+                # owner's peak +383 MB and 5.96 s, against +1 MB and 3.35 s direct).
+                self.client: Client = Client(self._local, direct_to_workers=True)
             else:
                 self.client = Client(address)
         except BaseException:
