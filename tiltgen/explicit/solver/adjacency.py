@@ -41,7 +41,10 @@ _ENTRIES = 1 << 14
 # instead of gathering every pair's rows (4-5x faster from the unreduced M = 1's 1.4 million on).
 _GROUPED = 1 << 16
 _LAW_PAIRS = 1 << 14  # candidate pairs per vectorised law comparison
-_SPLIT_PAIRS = 256  # candidate pairs below which they are tested in this process
+# Candidate pairs per piece at least where the pairs are dealt out (fewer: tested in this
+# process). Every worker gets the facets' rows first: the unreduced M = 1's 7,803 pairs (0.15 s)
+# took two jobs 0.23-0.27 s in 8 pieces against 0.18-0.23 s here, alternately in one cluster.
+_SPLIT_PAIRS = 8192
 _BALL_PAIRS = 1 << 17  # candidate pairs per containment test at the hint points
 
 

@@ -44,9 +44,11 @@ _OWNER = "owner"
 # they end together (the owner has the phase's serial work to do first).
 _PIECES_PER_THREAD = 4
 _ITEMS_IN_FLIGHT = 2
-# Points per piece below which the QPs at points are solved in the owner (a QP takes
-# tens of microseconds, a task a few milliseconds).
-_SPLIT_POINTS = 256
+# Points per piece at least where the QPs at points are dealt out (fewer: solved in the owner;
+# a QP takes tens of microseconds, a task with its points sent a few milliseconds): the
+# unreduced M = 1's coverage checks took two jobs 0.15-0.16 s in pieces of 256 against
+# 0.12-0.13 s here (alternately in one cluster).
+_SPLIT_POINTS = 1024
 
 
 class Cluster(Protocol):
