@@ -120,7 +120,7 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
         # By default the owner is one of the two evaluators: one worker process.
         assert cluster.threads == (2 if owner_evaluates is False else 1)
         evaluator = cluster.evaluator(_ldp(), Tolerances())
-        assert evaluator.pieces == 8
+        assert evaluator.pieces == 2 * distributed._PIECES_PER_THREAD
         evaluator.close()
         part = solve(_problem(), progress=False, cluster=cluster)
         # Messages sent are not kept for debugging (they held the chunks' data), and workers
@@ -133,6 +133,29 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
     assert part.content_hash() == serial.content_hash()
     assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]
     assert {"_call", "_active_sets", "region_laws"} <= set(sent)
+
+
+def test_synth_on_a_running_scheduler_gives_the_serial_partition(serial, tmp_path, monkeypatch):
+    """``tiltgen synth --scheduler ADDRESS`` on a cluster started elsewhere (its own scheduler
+    and worker processes; the owner only hands out work): the serial partition, and the
+    cluster still up afterwards (synth closes its client, not the user's cluster)."""
+    from distributed import Client, LocalCluster
+
+    from tiltgen.explicit.partition import load_partition
+    from tiltgen.explicit.solver import adjacency, distributed
+
+    monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
+    monkeypatch.setattr(distributed, "_SPLIT_POINTS", 1)
+    path, out = tmp_path / "p.npz", tmp_path / "out"
+    save_mpqp(_problem(), path)
+    with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
+        args = ["synth", "--mpqp", str(path), "--out", str(out)]
+        result = CliRunner().invoke(main, [*args, "--scheduler", cluster.scheduler_address])
+        assert result.exit_code == 0, result.output
+        with Client(cluster.scheduler_address) as client:
+            assert len(client.scheduler_info()["workers"]) == 2
+    part = load_partition(out / "partition.npz")
+    assert part.content_hash() == serial.content_hash()
 
 
 def test_an_evaluator_closed_beside_another_of_the_same_problem_leaves_it_working():

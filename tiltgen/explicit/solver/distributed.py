@@ -41,8 +41,10 @@ _LOCAL = threading.local()
 _OWNER = "owner"
 # Pieces of a map (the adjacency's pairs, the QPs at points) per evaluator, and those sent to a
 # worker thread at a time: the workers and the owner take them as they finish the last, so that
-# they end together (the owner has the phase's serial work to do first).
-_PIECES_PER_THREAD = 4
+# they end together (the owner has the phase's serial work to do first) to within about the
+# pieces a worker holds: with four per evaluator the unreduced M = 2's adjacency left the owner
+# idle for the last 22.8 s (the worker's two last pieces of 12 s), with 16 for 0.3 s.
+_PIECES_PER_THREAD = 16
 _ITEMS_IN_FLIGHT = 2
 # Points per piece at least where the QPs at points are dealt out (fewer: solved in the owner;
 # a QP takes tens of microseconds, a task with its points sent a few milliseconds): the
