@@ -158,6 +158,28 @@ def test_synth_on_a_running_scheduler_gives_the_serial_partition(serial, tmp_pat
     assert part.content_hash() == serial.content_hash()
 
 
+def _chunk_or_error(fail: bool) -> str:
+    if fail:
+        raise ValueError("no such chunk")
+    return "outcomes"
+
+
+def test_a_workers_chunk_comes_to_the_owner_before_it_asks():
+    """A chunk's outcomes are fetched as soon as the worker is done (while the owner is busy
+    with its own chunk), and a worker's error is raised where the owner asks for them."""
+    from tiltgen.explicit.solver.distributed import DaskCluster, _Fetched
+
+    with DaskCluster(jobs=1) as cluster:
+        handles = [_Fetched(cluster.client.submit(_chunk_or_error, f, pure=False)) for f in (0, 1)]
+        deadline = time.monotonic() + 60.0
+        while not all(h.done() for h in handles) and time.monotonic() < deadline:
+            time.sleep(0.01)  # nothing asks for the outcomes meanwhile
+        assert all(h.done() for h in handles)
+        assert handles[0].result() == "outcomes"
+        with pytest.raises(ValueError, match="no such chunk"):
+            handles[1].result()
+
+
 def test_an_evaluator_closed_beside_another_of_the_same_problem_leaves_it_working():
     """Two solves of one problem on one cluster (a warm-up, repeated runs, a shared scheduler):
     closing the first evaluator must not cancel what the second sent to the workers, though the

@@ -33,8 +33,10 @@ if TYPE_CHECKING:
 
 __all__ = ["Cluster", "DaskCluster"]
 
-# Chunks out per worker thread: running, or done and waiting to be applied in queue order.
-_IN_FLIGHT = 3
+# Chunks out per worker thread: running, or done and waiting to be applied in queue order. With
+# 3 the owner, its own chunks done, waited 3.2-4.3 s of the unreduced M = 2's 70-72 s of
+# exploration for the worker's chunk at the head; with 6, 0.3-0.4 s (it takes more chunks).
+_IN_FLIGHT = 6
 # Per worker thread: the token of the problem it holds and its subproblems (one solve at a time).
 _LOCAL = threading.local()
 # The owner's own slot among the evaluators' (DaskCluster(owner_evaluates=True)).
@@ -176,12 +178,12 @@ class DaskEvaluator:
         self.free = {w: per_thread * n for w, n in self.nthreads.items()}
         if owner_evaluates:
             self.free[_OWNER] = 1
-        self.running: dict[Any, str | None] = {}
+        self.running: dict[_LocalChunk | _Fetched, str | None] = {}
 
     def _collect(self) -> None:
         """Free the threads of the chunks that finished."""
-        for future in [f for f in self.running if f.done()]:
-            self.free[self.running.pop(future)] += 1
+        for handle in [h for h in self.running if h.finished()]:
+            self.free[self.running.pop(handle)] += 1
 
     def _run_local(self) -> bool:
         """Evaluate the owner's chunk if one waits; whether one did."""
@@ -213,14 +215,19 @@ class DaskEvaluator:
             _evaluate, self.problem, actives, hints, pure=False,
             workers=None if worker is None else [worker], allow_other_workers=True,
         )  # fmt: skip
-        self.running[future] = worker
-        return future
+        handle = _Fetched(future)
+        self.running[handle] = worker
+        return handle
 
     def wait(self, head: Any) -> bool:
         if not head.done() and not self._run_local():
-            from distributed import wait
+            if isinstance(head, _Fetched) and head.finished():
+                head.fetched.wait()  # its outcomes on their way here
+            else:
+                from distributed import wait
 
-            wait(list(self.running), return_when="FIRST_COMPLETED")
+                futures = [h.future for h in self.running if isinstance(h, _Fetched)]
+                wait(futures, return_when="FIRST_COMPLETED")
         self._collect()
         return head.done()
 
@@ -319,6 +326,43 @@ class DaskEvaluator:
         self.client.cancel(self.problem)
 
 
+class _Fetched:
+    """A chunk on a worker whose outcomes come here as soon as it is done, in Dask's callback
+    thread while the owner goes on with its own chunk. Fetched when the owner asked for them,
+    they kept it waiting 9-15 ms a chunk (the worker's reply waits on its busy thread; 44
+    regions' outcomes are 1.3 MB), 8.4 s of the unreduced M = 2's exploration with two jobs."""
+
+    def __init__(self, future: Any) -> None:
+        self.future = future
+        self.fetched = threading.Event()
+        self._out: ChunkResult | None = None
+        self._error: BaseException | None = None
+        future.add_done_callback(self._fetch)
+
+    def _fetch(self, future: Any) -> None:
+        try:
+            self._out = future.result()
+        except BaseException as exc:  # raised where the owner asks for the result
+            self._error = exc
+        finally:
+            self.fetched.set()
+
+    def finished(self) -> bool:
+        """Whether the worker is done with it (its thread is free)."""
+        return self.future.done()
+
+    def done(self) -> bool:
+        """Whether its outcomes are here."""
+        return self.fetched.is_set()
+
+    def result(self) -> ChunkResult:
+        self.fetched.wait()
+        if self._error is not None:
+            raise self._error
+        assert self._out is not None
+        return self._out
+
+
 class _LocalChunk:
     """A chunk the owner evaluates itself, when it would wait otherwise."""
 
@@ -332,6 +376,8 @@ class _LocalChunk:
 
     def done(self) -> bool:
         return self.out is not None
+
+    finished = done
 
     def result(self) -> ChunkResult:
         assert self.out is not None
