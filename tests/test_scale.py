@@ -91,6 +91,15 @@ def test_frontier_in_bounded_chunks_gives_the_same_partition(serial, size, depth
     assert 1 < rec.most_in_flight <= size * depth or size * depth == 1
 
 
+@pytest.fixture
+def deal_every_map(monkeypatch):
+    """The adjacency's pairs and the QPs at points dealt out however few there are."""
+    from tiltgen.explicit.solver import adjacency, distributed
+
+    monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
+    monkeypatch.setattr(distributed, "_SPLIT_POINTS", 1)
+
+
 def _ldp() -> LDPForm:
     from tiltgen.explicit.solver.ldp import to_ldp
 
@@ -98,15 +107,15 @@ def _ldp() -> LDPForm:
 
 
 @pytest.mark.parametrize("owner_evaluates", [False, None])
-def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, monkeypatch):
+def test_dask_local_cluster_gives_the_serial_partition(
+    serial, owner_evaluates, monkeypatch, deal_every_map
+):
     """Two evaluators on a LocalCluster (two workers, or the owner and one worker), chunks
     given to whichever is free, the adjacency's pairs and the coverage checks' QPs at points
     split between them, the laws on a worker: the same regions in the same order."""
-    from tiltgen.explicit.solver import adjacency, distributed
+    from tiltgen.explicit.solver import distributed
     from tiltgen.explicit.solver.distributed import DaskCluster, DaskEvaluator
 
-    monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
-    monkeypatch.setattr(distributed, "_SPLIT_POINTS", 1)
     sent = []
     send = DaskEvaluator._send
 
@@ -135,17 +144,14 @@ def test_dask_local_cluster_gives_the_serial_partition(serial, owner_evaluates, 
     assert {"_call", "_active_sets", "region_laws"} <= set(sent)
 
 
-def test_synth_on_a_running_scheduler_gives_the_serial_partition(serial, tmp_path, monkeypatch):
+def test_synth_on_a_running_scheduler_gives_the_serial_partition(serial, tmp_path, deal_every_map):
     """``tiltgen synth --scheduler ADDRESS`` on a cluster started elsewhere (its own scheduler
     and worker processes; the owner only hands out work): the serial partition, and the
     cluster still up afterwards (synth closes its client, not the user's cluster)."""
     from distributed import Client, LocalCluster
 
     from tiltgen.explicit.partition import load_partition
-    from tiltgen.explicit.solver import adjacency, distributed
 
-    monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
-    monkeypatch.setattr(distributed, "_SPLIT_POINTS", 1)
     path, out = tmp_path / "p.npz", tmp_path / "out"
     save_mpqp(_problem(), path)
     with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None) as cluster:
