@@ -253,6 +253,31 @@ def test_map_deals_items_to_whichever_of_the_worker_and_the_owner_is_free():
     assert sum(by_worker) <= 8 and by_worker == sorted(by_worker, reverse=True)
 
 
+def _fails_at(bad: int, k: int) -> int:
+    if k == bad:
+        raise ValueError(f"no piece {k}")
+    return k
+
+
+def test_a_workers_failing_piece_is_raised_by_the_map_and_releases_the_rest():
+    """A piece that fails on a worker (its result fetched in Dask's callback thread) raises in
+    the owner's map, and the other pieces and their items are released."""
+    from tiltgen.explicit.solver.distributed import DaskCluster
+
+    with DaskCluster(jobs=2, owner_evaluates=False) as cluster:
+        evaluator = cluster.evaluator(_ldp(), Tolerances())
+        assert evaluator.map(_fails_at, (-1,), [(k,) for k in range(6)]) == list(range(6))
+        with pytest.raises(ValueError, match="no piece 3"):
+            evaluator.map(_fails_at, (3,), [(k,) for k in range(6)])
+        problem = {future.key for future in evaluator.problem}
+        for _ in range(100):
+            if set(cluster.client.who_has()) == problem:
+                break
+            time.sleep(0.05)
+        assert set(cluster.client.who_has()) == problem
+        evaluator.close()
+
+
 class _InPieces:
     """A cluster evaluating in this process whose adjacency pairs come in ``pieces`` parts."""
 

@@ -35,8 +35,11 @@ _RINGS = 4
 # finds 73 % of the points the rings would (of 109,490 such witnesses of that partition, 79,492
 # in 0.8 s, where the rings took 64 s); one of them needed more than 16 steps.
 _WALK_STEPS = 16
-# Witnesses are searched in blocks of this many (their points are recomputed, not kept).
-_PROBE_BLOCK = 1 << 15
+# Witnesses are searched in blocks of this many (their points are recomputed, not kept: 25 MB
+# a block); each block's QPs are dealt out to the workers and end together: in blocks of 32,768
+# the unreduced M = 2's coverage checks took two jobs 16.4-18.2 s, in blocks of 131,072 14.5-14.7
+# s (serially 15.9-16.5 against 16.2-16.8 s).
+_PROBE_BLOCK = 1 << 17
 
 
 @dataclass(slots=True)

@@ -49,10 +49,10 @@ _OWNER = "owner"
 _PIECES_PER_THREAD = 16
 _ITEMS_IN_FLIGHT = 2
 # Points per piece at least where the QPs at points are dealt out (fewer: solved in the owner;
-# a QP takes tens of microseconds, a task with its points sent a few milliseconds): the
-# unreduced M = 1's coverage checks took two jobs 0.15-0.16 s in pieces of 256 against
-# 0.12-0.13 s here (alternately in one cluster).
-_SPLIT_POINTS = 1024
+# a QP takes about 13 microseconds, a task with its points sent and its result back 10-15 ms
+# from a busy worker): 32,768 points took two jobs 0.36-0.41 s in pieces of 1,024, 0.24-0.26 s
+# in pieces of 4,096, against 0.40-0.47 s in the owner alone.
+_SPLIT_POINTS = 4096
 
 
 class Cluster(Protocol):
@@ -221,13 +221,8 @@ class DaskEvaluator:
 
     def wait(self, head: Any) -> bool:
         if not head.done() and not self._run_local():
-            if isinstance(head, _Fetched) and head.finished():
-                head.fetched.wait()  # its outcomes on their way here
-            else:
-                from distributed import wait
-
-                futures = [h.future for h in self.running if isinstance(h, _Fetched)]
-                wait(futures, return_when="FIRST_COMPLETED")
+            on_workers = [h for h in self.running if isinstance(h, _Fetched)]
+            _wait_any([head] if head in on_workers and head.finished() else on_workers)
         self._collect()
         return head.done()
 
@@ -272,8 +267,11 @@ class DaskEvaluator:
         """
         out: list[Any] = [None] * len(items)
         front, back = 0, len(items)
-        slots = dict.fromkeys(self.nthreads, 0)  # items in flight per worker
-        running: dict[Any, tuple[int, list, str | None]] = {}
+        slots = dict.fromkeys(self.nthreads, 0)  # items on each worker's threads
+        # Items sent out, by handle: their index, their scattered arguments and their worker
+        # (its slot freed once the worker is done, the item kept here until its result is).
+        running: dict[_Fetched, tuple[int, list, str | None]] = {}
+        holding: set[_Fetched] = set()  # those still taking a slot
         try:
             while front < back or running:
                 while front < back:
@@ -281,24 +279,27 @@ class DaskEvaluator:
                     if slots[w] >= _ITEMS_IN_FLIGHT * self.nthreads[w]:
                         break
                     args, future = self._send(task, items[front], w)
-                    running[future] = (front, args, w)
+                    handle = _Fetched(future)
+                    running[handle] = (front, args, w)
+                    holding.add(handle)
                     slots[w] += 1
                     front += 1
                 if self.owner_evaluates and front < back:
                     back -= 1
                     out[back] = here(*items[back])
                 else:
-                    from distributed import wait
-
-                    wait(list(running), return_when="FIRST_COMPLETED")
-                for future in [f for f in running if f.done()]:
-                    k, args, w = running.pop(future)
-                    out[k] = future.result()
-                    slots[w] -= 1
+                    _wait_any(list(running))
+                for handle in [h for h in holding if h.finished()]:
+                    holding.discard(handle)
+                    slots[running[handle][2]] -= 1
+                for handle in [h for h in running if h.done()]:
+                    k, args, _ = running[handle]
+                    out[k] = handle.result()  # a worker's error: its items released below
+                    del running[handle]
                     self.client.cancel(args)
         finally:
             self.client.cancel([f for _, args, _ in running.values() for f in args])
-            self.client.cancel(list(running))
+            self.client.cancel([h.future for h in running])
         return out
 
     def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
@@ -327,15 +328,17 @@ class DaskEvaluator:
 
 
 class _Fetched:
-    """A chunk on a worker whose outcomes come here as soon as it is done, in Dask's callback
-    thread while the owner goes on with its own chunk. Fetched when the owner asked for them,
-    they kept it waiting 9-15 ms a chunk (the worker's reply waits on its busy thread; 44
-    regions' outcomes are 1.3 MB), 8.4 s of the unreduced M = 2's exploration with two jobs."""
+    """A task on a worker (a chunk, a piece of a map) whose result comes here as soon as it is
+    done, in Dask's callback thread while the owner goes on with its own work. Fetched when the
+    owner asked for them, a chunk's outcomes kept it waiting 9-15 ms (the worker's reply waits
+    on its busy thread; 44 regions' outcomes are 1.3 MB), 8.4 s of the unreduced M = 2's
+    exploration with two jobs; the QPs at 32,768 points, in pieces of 1,024, gained nothing
+    from the worker (0.37-0.39 s against 0.42 s in the owner alone)."""
 
     def __init__(self, future: Any) -> None:
         self.future = future
         self.fetched = threading.Event()
-        self._out: ChunkResult | None = None
+        self._out: Any = None
         self._error: BaseException | None = None
         future.add_done_callback(self._fetch)
 
@@ -352,15 +355,28 @@ class _Fetched:
         return self.future.done()
 
     def done(self) -> bool:
-        """Whether its outcomes are here."""
+        """Whether its result is here."""
         return self.fetched.is_set()
 
-    def result(self) -> ChunkResult:
+    def result(self) -> Any:
         self.fetched.wait()
         if self._error is not None:
             raise self._error
-        assert self._out is not None
         return self._out
+
+
+def _wait_any(handles: Sequence[_Fetched]) -> None:
+    """Until the result of one of ``handles`` that a worker is done with is here, or else until
+    one still running is done (its thread free)."""
+    fetching = [h for h in handles if h.finished() and not h.done()]
+    if fetching:
+        fetching[0].fetched.wait()
+        return
+    running = [h.future for h in handles if not h.finished()]
+    if running:
+        from distributed import wait
+
+        wait(running, return_when="FIRST_COMPLETED")
 
 
 class _LocalChunk:
