@@ -67,8 +67,8 @@ class _Recording:
                 in_flight.pop(0)
                 return inner.result(handle)
 
-            def active_sets(self, points):
-                return inner.active_sets(points)
+            def active_sets(self, points, meanwhile=None):
+                return inner.active_sets(points, meanwhile)
 
             def beside(self, fn, args, here):
                 return inner.beside(fn, args, here)
@@ -251,6 +251,31 @@ def test_map_deals_items_to_whichever_of_the_worker_and_the_owner_is_free():
     by_worker = [pid == worker_pid for _, pid in out]
     assert by_worker[0] and not by_worker[-1]  # the worker from the front, the owner the back
     assert sum(by_worker) <= 8 and by_worker == sorted(by_worker, reverse=True)
+
+
+@pytest.mark.parametrize("n_points", [3, 9000])
+def test_qps_at_points_let_the_owner_work_meanwhile(n_points, monkeypatch):
+    """The QPs at points dealt out (or, for few, solved here) give the serial answers, and the
+    owner's own work given with them runs once, before it takes any of their pieces."""
+    from tiltgen.explicit.solver import distributed
+    from tiltgen.explicit.solver.distributed import DaskCluster
+    from tiltgen.explicit.solver.evaluation import SerialEvaluator
+
+    monkeypatch.setattr(distributed, "_SPLIT_POINTS", 256)  # 9000 points: 32 pieces
+    ldp = _ldp()
+    points = np.random.default_rng(3).uniform(-1.0, 1.0, size=(n_points, ldp.nf))
+    expected = SerialEvaluator(ldp, Tolerances()).active_sets(points)
+    events = []
+    with DaskCluster(jobs=2) as cluster:
+        evaluator = cluster.evaluator(ldp, Tolerances())
+        owners = evaluator.local.active_set_at
+        evaluator.local.active_set_at = lambda t: events.append("qp") or owners(t)
+        got = evaluator.active_sets(points, lambda: events.append("meanwhile"))
+        evaluator.close()
+    assert got == expected
+    assert events.count("meanwhile") == 1
+    assert events.index("meanwhile") == 0
+    assert events.count("qp") > (0 if n_points > 256 else 2)  # the owner took pieces too
 
 
 def _fails_at(bad: int, k: int) -> int:

@@ -8,8 +8,8 @@ A sample outside every region that a witness beyond the feasible set shows infea
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -104,30 +104,35 @@ class Coverage:
         thin regions jumped over) gets the QP solved there: it is dropped if the QP is
         infeasible (the facet bounds the feasible set), else the QP's active set is queued and
         its region searched, with the regions up to ``_RINGS`` steps from it; only what is still
-        open is tested against all regions. Returns the feasible witnesses that no region
+        open is tested against all regions. The witnesses go in blocks, the next block searched
+        here while workers solve this one's QPs. Returns the feasible witnesses that no region
         contains and whose set was not just queued, and whether a set was queued.
         """
         ex = self.ex
-        self._search_near([p for p in ex.probes if not p.covered], rings=1)
-        answers = self._each_active([p for p in ex.probes if not p.covered and not p.solved])
-        kept, open_probes, solved, new = [], [], [], False
-        for probe in ex.probes:
-            if not probe.covered and not probe.solved:
-                point, active = next(answers)
+        todo = [p for p in ex.probes if not p.covered]
+        blocks = [todo[lo : lo + _PROBE_BLOCK] for lo in range(0, len(todo), _PROBE_BLOCK)]
+        if blocks:
+            self._search_near(blocks[0], rings=1)
+        dropped, queued, solved, new = set(), set(), [], False
+        for k, block in enumerate(blocks):
+            ask = [p for p in block if not p.covered and not p.solved]
+            points = self.points(ask)
+            following = blocks[k + 1] if k + 1 < len(blocks) else []
+            actives = ex.active_sets_at(points, partial(self._search_near, following, 1))
+            for probe, point, active in zip(ask, points, actives, strict=True):
                 if active is None:
                     ex.infeasible_probes.append(probe)
+                    dropped.add(id(probe))
                     continue
                 probe.near, probe.solved = active, True
                 if ex.push(active, point):
                     new = True
-                    kept.append(probe)
+                    queued.add(id(probe))
                     continue
                 solved.append(probe)
-            kept.append(probe)
-            open_probes.append(probe)
-        ex.probes = kept
+        ex.probes = [p for p in ex.probes if id(p) not in dropped]
         self._search_near(solved, rings=_RINGS)
-        open_probes = [p for p in open_probes if not p.covered]
+        open_probes = [p for p in ex.probes if not p.covered and id(p) not in queued]
         hits = self.containment.in_any(self.points(open_probes))
         for probe, hit in zip(open_probes, hits.tolist(), strict=True):
             probe.covered = hit
@@ -136,15 +141,6 @@ class Coverage:
     def points(self, probes: list[Probe]) -> np.ndarray:
         """The witnesses' points (rows)."""
         return witness_points(self.ex.store, probes, self.ex.settings.tolerances.witness)
-
-    def _each_active(
-        self, probes: list[Probe]
-    ) -> Iterator[tuple[np.ndarray, tuple[int, ...] | None]]:
-        """The witnesses' points one by one with the QP's active set there (None: infeasible),
-        computed in blocks."""
-        for lo in range(0, len(probes), _PROBE_BLOCK):
-            points = self.points(probes[lo : lo + _PROBE_BLOCK])
-            yield from zip(points, self.ex.active_sets_at(points), strict=True)
 
     def _search_near(self, probes: list[Probe], rings: int) -> None:
         """Mark the ``probes`` that a region of their ``near`` set or its neighbours (``rings``

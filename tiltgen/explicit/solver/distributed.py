@@ -248,22 +248,34 @@ class DaskEvaluator:
         finally:
             self.client.cancel([shared])
 
-    def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
+    def active_sets(
+        self, points: np.ndarray, meanwhile: Callable[[], None] | None = None
+    ) -> tuple[list[tuple[int, ...] | None], int]:
         pieces = min(self.pieces, points.shape[0] // _SPLIT_POINTS)
         if pieces <= 1:
+            if meanwhile is not None:
+                meanwhile()
             return active_sets_at(self.local, points)
         items = [(part,) for part in np.array_split(points, pieces)]
-        parts = self._deal(items, (_active_sets, self.problem), partial(active_sets_at, self.local))
+        here = partial(active_sets_at, self.local)
+        parts = self._deal(items, (_active_sets, self.problem), here, meanwhile)
         return [a for actives, _ in parts for a in actives], sum(n for _, n in parts)
 
-    def _deal(self, items: Sequence[tuple], task: tuple, here: Callable[..., Any]) -> list:
+    def _deal(
+        self,
+        items: Sequence[tuple],
+        task: tuple,
+        here: Callable[..., Any],
+        meanwhile: Callable[[], None] | None = None,
+    ) -> list:
         """Per item ``task[0](*task[1:], *item)`` on the worker threads, and where the owner
         evaluates too, ``here(*item)`` in this process; the results in the order of the items.
 
         The workers take items from the front, ``_ITEMS_IN_FLIGHT`` per thread at most, and
         the owner takes them from the back whenever it would wait: whoever is faster takes
         more, and all end together to within about one item (the owner has the phase's serial
-        work to do first, and the items differ in cost).
+        work to do first, and the items differ in cost). ``meanwhile()`` runs here once the
+        first items are out, before the owner takes any.
         """
         out: list[Any] = [None] * len(items)
         front, back = 0, len(items)
@@ -284,7 +296,10 @@ class DaskEvaluator:
                     holding.add(handle)
                     slots[w] += 1
                     front += 1
-                if self.owner_evaluates and front < back:
+                if meanwhile is not None:
+                    meanwhile()
+                    meanwhile = None
+                elif self.owner_evaluates and front < back:
                     back -= 1
                     out[back] = here(*items[back])
                 else:
@@ -300,6 +315,8 @@ class DaskEvaluator:
         finally:
             self.client.cancel([f for _, args, _ in running.values() for f in args])
             self.client.cancel([h.future for h in running])
+        if meanwhile is not None:  # no items
+            meanwhile()
         return out
 
     def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:

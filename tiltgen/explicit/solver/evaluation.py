@@ -129,9 +129,12 @@ class Evaluator(Protocol):
         """The result of a submitted chunk (waits for it)."""
         ...
 
-    def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
+    def active_sets(
+        self, points: np.ndarray, meanwhile: Callable[[], None] | None = None
+    ) -> tuple[list[tuple[int, ...] | None], int]:
         """:func:`active_sets_at` of the points (each QP on its own: the answers do not depend
-        on where they are computed)."""
+        on where they are computed); ``meanwhile()`` runs in this process while workers solve
+        the first of them (the coverage checks' containment tests of the next block)."""
         ...
 
     def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
@@ -170,7 +173,11 @@ class SerialEvaluator:
         actives, hints = handle  # type: ignore[misc]
         return evaluate_chunk(self.sub, actives, hints)
 
-    def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
+    def active_sets(
+        self, points: np.ndarray, meanwhile: Callable[[], None] | None = None
+    ) -> tuple[list[tuple[int, ...] | None], int]:
+        if meanwhile is not None:
+            meanwhile()
         return active_sets_at(self.sub, points)
 
     def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list:

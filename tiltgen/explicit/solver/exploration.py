@@ -165,10 +165,13 @@ class Explorer:
             # The owner's own work per chunk: what bounds the speed-up of many workers.
             self.seconds_owner += time.perf_counter() - t0
 
-    def active_sets_at(self, points: np.ndarray) -> list[tuple[int, ...] | None]:
+    def active_sets_at(
+        self, points: np.ndarray, meanwhile: Callable[[], None] | None = None
+    ) -> list[tuple[int, ...] | None]:
         """The QP's optimal active set at each point (rows; None where it is infeasible),
-        computed by the evaluator (on its workers, where there are many points)."""
-        actives, fallbacks = self.evaluator.active_sets(points)
+        computed by the evaluator (on its workers, where there are many points, while this
+        process runs ``meanwhile()``)."""
+        actives, fallbacks = self.evaluator.active_sets(points, meanwhile)
         self.n_qp_fallback += fallbacks
         return actives
 
