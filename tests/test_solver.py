@@ -662,12 +662,11 @@ def test_batched_subproblems_match_one_by_one():
             np.testing.assert_array_equal(c.index, d.index)
     regions = [c for c in together if c.status is subproblems.Status.REGION]
     assert len(regions) > 50
-    for (rows_b, wit_b, on_b, t_b), c in zip(batch.facets_batch(regions), regions, strict=True):
-        rows_s, wit_s, on_s, t_s = single.facets_batch([c])[0]
+    for (rows_b, on_b, t_b), c in zip(batch.facets_batch(regions), regions, strict=True):
+        rows_s, on_s, t_s = single.facets_batch([c])[0]
         np.testing.assert_array_equal(rows_b, rows_s)
         np.testing.assert_allclose(t_b, t_s, atol=1e-12)
         np.testing.assert_allclose(on_b, on_s, atol=1e-9)
-        np.testing.assert_allclose(wit_b, wit_s, atol=1e-9)
 
 
 def test_front_facet_bound_drops_only_redundant_rows():
@@ -810,19 +809,25 @@ def test_region_limit_stops_the_solve():
 
 
 def test_witnesses_recomputed_from_the_store_are_the_evaluations(monkeypatch):
-    """The exploration keeps per facet its row and the point on it, not the witness, and the box
-    facets as indices: recomputed, both are exactly what the evaluation found."""
-    from tiltgen.explicit.solver import exploration
-    from tiltgen.explicit.solver.coverage import witness_points
-    from tiltgen.explicit.solver.region_rows import BOX
+    """Neither the box facets' rows nor the witnesses come back from an evaluation, and the
+    exploration keeps per facet its row and the point on it: recomputed, the rows (the box's
+    included) are exactly the candidate's, and each witness the one beyond its own facet's
+    point."""
+    from tiltgen.explicit.solver import exploration, subproblems
+    from tiltgen.explicit.solver.coverage import beyond_facets, witness_points
 
-    found, seen = [], {}
-    add = exploration.Explorer._add_region
+    found, full, seen = [], [], {}
+    add, facets_batch = exploration.Explorer._add_region, subproblems.Subproblems.facets_batch
 
     def recording(self, active, region_facets):
         found.append(region_facets)
         seen["ex"] = self
         add(self, active, region_facets)
+
+    def candidates_rows(self, cands):
+        out = facets_batch(self, cands)
+        full.extend((c.A[f.rows], c.b[f.rows]) for c, f in zip(cands, out, strict=True))
+        return out
 
     release = exploration.Explorer.release
 
@@ -831,15 +836,17 @@ def test_witnesses_recomputed_from_the_store_are_the_evaluations(monkeypatch):
         release(self)
 
     monkeypatch.setattr(exploration.Explorer, "_add_region", recording)
+    monkeypatch.setattr(subproblems.Subproblems, "facets_batch", candidates_rows)
     monkeypatch.setattr(exploration.Explorer, "release", keeping)
     solve(examples.double_integrator(5), progress=False)
     (store, probes), step = seen["state"], seen["ex"].settings.tolerances.witness
-    assert len(found) == len(store) and probes
-    for j, (region, evaluated) in enumerate(zip(store.regions, found, strict=True)):
-        A, b = region.all_facets(store.nf)
-        np.testing.assert_array_equal(A, evaluated.A)
-        np.testing.assert_array_equal(b, evaluated.b)
-        assert region.box.size == np.count_nonzero(evaluated.kinds == BOX)
+    assert len(found) == len(full) == len(store) and probes
+    assert any(region.box.size for region in store.regions)  # box rows rebuilt too
+    for j, (region, evaluated, (A, b)) in enumerate(zip(store.regions, found, full, strict=True)):
+        assert region.box.size == evaluated.box.size < A.shape[0]
+        np.testing.assert_array_equal(region.all_facets(store.nf)[0], A)
+        np.testing.assert_array_equal(region.all_facets(store.nf)[1], b)
         mine = [p for p in probes if p.source == j]
-        expected = evaluated.witnesses[[p.facet for p in mine]]
+        facets = [p.facet for p in mine]
+        expected = beyond_facets(evaluated.on[facets], evaluated.A[facets], step)
         np.testing.assert_array_equal(witness_points(store, mine, step), expected)

@@ -65,12 +65,17 @@ def on_facets(store: RegionStore, probes: list[Probe]) -> np.ndarray:
     return np.array([regions[p.source].on[p.facet] for p in probes]).reshape(-1, store.nf)
 
 
+def beyond_facets(on: np.ndarray, A: np.ndarray, step: float) -> np.ndarray:
+    """The witnesses beyond facets (rows): ``step`` beyond each point ``on`` a facet along the
+    facet's unit normal (the row of ``A``), clipped to the box."""
+    return np.clip(on + step * A, -1.0, 1.0)
+
+
 def witness_points(store: RegionStore, probes: list[Probe], step: float) -> np.ndarray:
-    """The witnesses of ``probes`` (rows): ``step`` beyond the facet along its unit normal,
-    clipped to the box, as :mod:`.facets` took them."""
+    """The witnesses of ``probes`` (rows), as the exploration queued the sets across them."""
     regions = store.regions
     normals = np.array([regions[p.source].A[p.facet] for p in probes]).reshape(-1, store.nf)
-    return np.clip(on_facets(store, probes) + step * normals, -1.0, 1.0)
+    return beyond_facets(on_facets(store, probes), normals, step)
 
 
 class Coverage:

@@ -18,6 +18,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from tiltgen.explicit.solver.ldp import LDPForm
+from tiltgen.explicit.solver.region_rows import BOX
 from tiltgen.explicit.solver.subproblems import Status, Subproblems
 from tiltgen.explicit.tolerances import Tolerances
 
@@ -32,16 +33,21 @@ class Queued(NamedTuple):
 
 
 class RegionFacets(NamedTuple):
-    """A region's facets: rows ``A t <= b`` (unit), their ``kinds`` and ``index`` (LDP row, or
-    parameter/box row number), per facet the witness beyond it (NaN for box facets) and the
-    point on it that witness was taken from, and a central interior point."""
+    """A region's facets but the box's: rows ``A t <= b`` (unit), their ``kinds`` and ``index``
+    (LDP or parameter row), per facet the point on it that its witness is taken from; the box
+    facets as indices into ``[I; -I] t <= 1``; a central interior point.
+
+    Only what the owner cannot rebuild cheaply: not the box facets' rows (:func:`.region_store.
+    box_rows` of ``box``), nor the witnesses (:func:`.coverage.beyond_facets` of ``on``). With
+    both, a chunk of the unreduced M = 2 came to 1.3 MB, three quarters of it for nothing.
+    """
 
     A: np.ndarray
     b: np.ndarray
     kinds: np.ndarray
     index: np.ndarray
-    witnesses: np.ndarray
     on: np.ndarray
+    box: np.ndarray
     center: np.ndarray
 
 
@@ -81,10 +87,12 @@ def evaluate_chunk(
     for cand in cands:
         if cand.status is Status.REGION:
             f = next(facets)
-            rows = f.rows
+            # Copies (fancy indexing), not views: a view would keep the stacks alive.
+            on_box = cand.kinds[f.rows] == BOX
+            rows, box = f.rows[~on_box], f.rows[on_box]
             region = RegionFacets(
-                cand.A[rows], cand.b[rows], cand.kinds[rows], cand.index[rows],
-                f.witnesses, f.on, f.center,
+                cand.A[rows], cand.b[rows], cand.kinds[rows], cand.index[rows], f.on[~on_box],
+                cand.index[box].astype(np.int16), f.center.copy(),
             )  # fmt: skip
             outcomes.append(Outcome(cand.status, region=region))
         else:

@@ -44,7 +44,7 @@ from tiltgen.explicit.solver.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from tiltgen.explicit.solver.coverage import Coverage, Probe, on_facets
+from tiltgen.explicit.solver.coverage import Coverage, Probe, beyond_facets, on_facets
 from tiltgen.explicit.solver.evaluation import (
     ChunkResult,
     Evaluator,
@@ -56,7 +56,7 @@ from tiltgen.explicit.solver.evaluation import (
 from tiltgen.explicit.solver.laws import region_laws
 from tiltgen.explicit.solver.ldp import LDPForm, to_ldp
 from tiltgen.explicit.solver.reduction import RowReduction, reduce_rows
-from tiltgen.explicit.solver.region_rows import BOX, DUAL, PRIMAL
+from tiltgen.explicit.solver.region_rows import DUAL, PRIMAL
 from tiltgen.explicit.solver.region_store import Region, RegionStore
 from tiltgen.explicit.solver.run_control import RunControl, return_freed_memory
 from tiltgen.explicit.solver.subproblems import Status, Subproblems
@@ -228,17 +228,16 @@ class Explorer:
 
     def _add_region(self, active: tuple[int, ...], facets: RegionFacets) -> None:
         """Record a region (``active`` with its facets) and queue the sets across its facets."""
-        n = int(np.count_nonzero(facets.kinds != BOX))  # the box facets come last
-        kinds = facets.kinds[:n]
-        toggle = np.where((kinds == PRIMAL) | (kinds == DUAL), facets.index[:n], -1)
-        # Copies, not views: a view would keep the evaluation's whole arrays alive.
+        kinds = facets.kinds
+        toggle = np.where((kinds == PRIMAL) | (kinds == DUAL), facets.index, -1)
         region = Region(
-            active, facets.A[:n].copy(), facets.b[:n].copy(), toggle.astype(np.int32),
-            facets.index[n:].astype(np.int16), facets.on[:n].copy(), facets.center.copy(),
+            active, facets.A, facets.b, toggle.astype(np.int32), facets.box, facets.on,
+            facets.center,
         )  # fmt: skip
         index = self.store.add(region)
         # Beyond each facet the set differing by the facet's constraint; the witness is checked
         # against it later, and only where it is not inside that region is the QP solved there.
+        witnesses = beyond_facets(region.on, region.A, self.settings.tolerances.witness)
         for facet, (kind, i) in enumerate(zip(kinds.tolist(), toggle.tolist(), strict=True)):
             if kind == PRIMAL:
                 neighbour = tuple(sorted((*active, i)))
@@ -247,7 +246,7 @@ class Explorer:
             else:
                 continue
             self.probes.append(Probe(index, neighbour, facet))
-            self.push(neighbour, facets.witnesses[facet])
+            self.push(neighbour, witnesses[facet])
 
 
 def solve(

@@ -37,12 +37,11 @@ _KKT_MU = 1e3  # largest multiplier of a closed-form answer (its round-off stays
 
 
 class Facets(NamedTuple):
-    """The facets of one region: their row indices (into the candidate's ``A``), per facet a point
-    in the box just beyond it (NaN for box facets) and the point of the region's closure on it
-    that witness was taken from, and a central interior point of the region."""
+    """The facets of one region: their row indices (into the candidate's ``A``), per facet the
+    point of the region's closure on it that its witness is taken from (see
+    :func:`.coverage.beyond_facets`), and a central interior point of the region."""
 
     rows: np.ndarray
-    witnesses: np.ndarray
     on: np.ndarray
     center: np.ndarray
 
@@ -99,13 +98,10 @@ def _stack_facets(
         for r, x in _facet_ldps(points, A[i], b[i], upper[i], t0[i], row_todo, twinned[i], tol):
             is_facet[i, r] = True
             on[i, r] = x
-    witnesses = on + tol.witness * A
-    np.minimum(np.maximum(witnesses, -1.0, out=witnesses), 1.0, out=witnesses)  # np.clip
-    witnesses[:, -n_box:] = np.nan
     out = []
     for i in range(len(chunk)):
         rows = is_facet[i].nonzero()[0]
-        out.append(Facets(rows, witnesses[i, rows], on[i, rows], t0[i]))
+        out.append(Facets(rows, on[i, rows], t0[i]))
     return out
 
 
