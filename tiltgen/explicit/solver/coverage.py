@@ -59,10 +59,17 @@ class Probe:
     covered: bool = False  # a region contains the point
 
 
+def _facet_points(store: RegionStore, probes: list[Probe]) -> tuple[np.ndarray, np.ndarray]:
+    """The normals of the facets the witnesses of ``probes`` were taken from and the points on
+    them (rows)."""
+    source = np.fromiter((p.source for p in probes), dtype=np.intp, count=len(probes))
+    facet = np.fromiter((p.facet for p in probes), dtype=np.intp, count=len(probes))
+    return store.facet_points(source, facet)
+
+
 def on_facets(store: RegionStore, probes: list[Probe]) -> np.ndarray:
     """The points on the facets the witnesses of ``probes`` were taken from (rows)."""
-    regions = store.regions
-    return np.array([regions[p.source].on[p.facet] for p in probes]).reshape(-1, store.nf)
+    return _facet_points(store, probes)[1]
 
 
 def beyond_facets(on: np.ndarray, A: np.ndarray, step: float) -> np.ndarray:
@@ -73,9 +80,8 @@ def beyond_facets(on: np.ndarray, A: np.ndarray, step: float) -> np.ndarray:
 
 def witness_points(store: RegionStore, probes: list[Probe], step: float) -> np.ndarray:
     """The witnesses of ``probes`` (rows), as the exploration queued the sets across them."""
-    regions = store.regions
-    normals = np.array([regions[p.source].A[p.facet] for p in probes]).reshape(-1, store.nf)
-    return beyond_facets(on_facets(store, probes), normals, step)
+    normals, on = _facet_points(store, probes)
+    return beyond_facets(on, normals, step)
 
 
 class Coverage:

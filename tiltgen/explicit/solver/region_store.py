@@ -35,6 +35,16 @@ class Region:
         return np.vstack((self.A, A_box)), np.concatenate((self.b, b_box))
 
 
+def _room_for(buffer: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """``buffer`` with room for rows up to ``hi`` (its first ``lo`` kept): doubled when full,
+    so that each row is copied O(1) times over all rounds."""
+    if hi <= buffer.shape[0]:
+        return buffer
+    grown = np.empty((2 * hi, *buffer.shape[1:]))
+    grown[:lo] = buffer[:lo]
+    return grown
+
+
 def box_rows(box: np.ndarray, nf: int) -> tuple[np.ndarray, np.ndarray]:
     """The rows ``A t <= b`` of the box facets ``box`` (indices into ``[I; -I] t <= 1``)."""
     eye = np.eye(nf)
@@ -52,9 +62,11 @@ class RegionStore:
         self.by_active: dict[tuple[int, ...], int] = {}
         # Regions whose active set is the key plus one constraint: (that constraint, region).
         self.by_subset: dict[tuple[int, ...], list[tuple[int, int]]] = {}
-        # The first _offsets[-1] rows of a buffer that grows geometrically, and their offsets.
+        # The first _offsets[-1] rows of a buffer that grows geometrically, and their offsets;
+        # the points on the facets the same way, for the first _on_done regions.
         self._rows = np.zeros((0, nf + 1))
         self._offsets = np.zeros(1, dtype=np.intp)
+        self._on, self._on_done = np.zeros((0, nf)), 0
         # The pairs of regions whose active sets differ by one constraint (both orders) and
         # that constraint, for the regions up to _linked, and their adjacency lists (CSR) once
         # asked for; the region across each row, for the rows of the first _across_done regions.
@@ -100,14 +112,24 @@ class RegionStore:
             new = self.regions[done:]
             ends = np.cumsum([r.b.size for r in new]) + lo
             hi = int(ends[-1])
-            if hi > self._rows.shape[0]:  # each row is copied O(1) times over all rounds
-                grown = np.empty((2 * hi, self._rows.shape[1]))
-                grown[:lo] = self._rows[:lo]
-                self._rows = grown
+            self._rows = _room_for(self._rows, lo, hi)
             self._rows[lo:hi, :-1] = np.vstack([r.A for r in new])
             np.negative(np.concatenate([r.b for r in new]), out=self._rows[lo:hi, -1])
             self._offsets = np.concatenate((self._offsets, ends))
         return self._rows[: self._offsets[-1]], self._offsets
+
+    def facet_points(self, source: np.ndarray, facet: np.ndarray) -> np.ndarray:
+        """The rows of ``A`` and the points on the facets ``facet[k]`` (rows of region
+        ``source[k]``'s ``A``) the witnesses are taken from: ``(normals, points)``."""
+        rows, offsets = self.rows()
+        done = self._on_done
+        if done < len(self.regions):
+            lo, hi = int(offsets[done]), int(offsets[-1])
+            self._on = _room_for(self._on, lo, hi)
+            self._on[lo:hi] = np.vstack([r.on for r in self.regions[done:]])
+            self._on_done = len(self.regions)
+        at = offsets[source] + facet
+        return rows[at, :-1], self._on[at]
 
     def graph(self) -> tuple[np.ndarray, np.ndarray]:
         """The regions' :meth:`near` relation as adjacency lists: region ``j``'s neighbours are
