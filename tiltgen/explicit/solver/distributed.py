@@ -279,22 +279,21 @@ class DaskEvaluator:
         """
         out: list[Any] = [None] * len(items)
         front, back = 0, len(items)
-        slots = dict.fromkeys(self.nthreads, 0)  # items on each worker's threads
         # Items sent out, by handle: their index, their scattered arguments and their worker
-        # (its slot freed once the worker is done, the item kept here until its result is).
+        # (a worker's slot free once it is done, the item kept here until its result is).
         running: dict[_Fetched, tuple[int, list, str | None]] = {}
-        holding: set[_Fetched] = set()  # those still taking a slot
+
+        def busy(worker: str | None) -> int:
+            return sum(w == worker and not h.finished() for h, (_, _, w) in running.items())
+
         try:
             while front < back or running:
                 while front < back:
-                    w = min(slots, key=slots.__getitem__)
-                    if slots[w] >= _ITEMS_IN_FLIGHT * self.nthreads[w]:
+                    w = min(self.nthreads, key=busy)
+                    if busy(w) >= _ITEMS_IN_FLIGHT * self.nthreads[w]:
                         break
                     args, future = self._send(task, items[front], w)
-                    handle = _Fetched(future)
-                    running[handle] = (front, args, w)
-                    holding.add(handle)
-                    slots[w] += 1
+                    running[_Fetched(future)] = (front, args, w)
                     front += 1
                 if meanwhile is not None:
                     meanwhile()
@@ -304,9 +303,6 @@ class DaskEvaluator:
                     out[back] = here(*items[back])
                 else:
                     _wait_any(list(running))
-                for handle in [h for h in holding if h.finished()]:
-                    holding.discard(handle)
-                    slots[running[handle][2]] -= 1
                 for handle in [h for h in running if h.done()]:
                     k, args, _ = running[handle]
                     out[k] = handle.result()  # a worker's error: its items released below
