@@ -323,7 +323,8 @@ def test_reverse_row_pairs_finds_all(window, monkeypatch):
 @pytest.mark.parametrize("max_entries", [256, 256 * 7, 256 * 40, 10**9])
 def test_contains_matrix_in_blocks_of_regions(max_entries):
     """Regions in blocks of rows (one region per block up to all at once), regions without rows
-    (the box) among them: the containment of all at once."""
+    (the box) among them, many points and a few (larger blocks): the containment of all at
+    once."""
     from tiltgen.explicit.polytope import _contains_block, contains_matrix
 
     rng = np.random.default_rng(5)
@@ -339,5 +340,6 @@ def test_contains_matrix_in_blocks_of_regions(max_entries):
         lo, hi = offsets[i], offsets[i + 1]
         inside = (A[lo:hi] @ thetas.T - b[lo:hi, None] <= 1e-9).all(axis=0)
         np.testing.assert_array_equal(whole[i], inside, err_msg=f"region {i}")
-    blocked = contains_matrix(A, b, offsets, thetas, 1e-9, max_entries=max_entries)
-    np.testing.assert_array_equal(blocked, whole)
+    for n in (500, 3):
+        blocked = contains_matrix(A, b, offsets, thetas[:n], 1e-9, max_entries=max_entries)
+        np.testing.assert_array_equal(blocked, whole[:, :n])

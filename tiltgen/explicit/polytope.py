@@ -11,7 +11,8 @@ import numpy as np
 __all__ = ["concatenated_ranges", "contains_matrix", "reverse_row_pairs"]
 
 
-# contains_matrix multiplies blocks of rows by at least this many points at a time.
+# contains_matrix multiplies blocks of rows by at least this many points at a time (or all the
+# points, where there are fewer).
 _MIN_COLUMNS = 256
 
 
@@ -31,11 +32,13 @@ def contains_matrix(
     point) pairs, to bound memory (or to keep each product on one BLAS thread). Beyond
     ``max_entries / _MIN_COLUMNS`` rows the regions go in blocks of that many rows: each
     product then has that many points or more (a partition of millions of rows is read once per
-    chunk of points, not once per few of them).
+    chunk of points, not once per few of them); with fewer points than that, blocks of
+    ``max_entries`` entries (3 points against the 768,000 rows of 53,000 regions took 0.45 s in
+    blocks of 40 rows).
     """
     thetas = np.atleast_2d(thetas)
     nr = row_offsets.shape[0] - 1
-    cap = max(1, max_entries // _MIN_COLUMNS)
+    cap = max(1, max_entries // max(1, min(thetas.shape[0], _MIN_COLUMNS)))
     if A.shape[0] <= cap:
         return _contains_block(A, b, row_offsets, thetas, tol, max_entries)
     out = np.zeros((nr, thetas.shape[0]), dtype=bool)
