@@ -255,27 +255,64 @@ def test_map_deals_items_to_whichever_of_the_worker_and_the_owner_is_free():
 
 @pytest.mark.parametrize("n_points", [3, 9000])
 def test_qps_at_points_let_the_owner_work_meanwhile(n_points, monkeypatch):
-    """The QPs at points dealt out (or, for few, solved here) give the serial answers, and the
-    owner's own work given with them runs once, before it takes any of their pieces."""
+    """The QPs at points dealt out (or, for few, solved here) give the serial answers; the
+    owner's own work given with them runs once, while the workers go on taking pieces (more than
+    they hold at a time), and the owner takes pieces only once it is done."""
     from tiltgen.explicit.solver import distributed
     from tiltgen.explicit.solver.distributed import DaskCluster
-    from tiltgen.explicit.solver.evaluation import SerialEvaluator
 
     monkeypatch.setattr(distributed, "_SPLIT_POINTS", 256)  # 9000 points: 32 pieces
     ldp = _ldp()
     points = np.random.default_rng(3).uniform(-1.0, 1.0, size=(n_points, ldp.nf))
     expected = SerialEvaluator(ldp, Tolerances()).active_sets(points)
-    events = []
+    events, sent = [], []
+    dealt_out = n_points > 256
     with DaskCluster(jobs=2) as cluster:
         evaluator = cluster.evaluator(ldp, Tolerances())
-        owners = evaluator.local.active_set_at
+        owners, sends = evaluator.local.active_set_at, evaluator._send
         evaluator.local.active_set_at = lambda t: events.append("qp") or owners(t)
-        got = evaluator.active_sets(points, lambda: events.append("meanwhile"))
+        evaluator._send = lambda *args: sent.append(1) or sends(*args)
+
+        def meanwhile() -> None:
+            events.append("meanwhile")
+            deadline = time.monotonic() + 60.0
+            while dealt_out and len(sent) <= 2 * len(evaluator.nthreads):
+                assert time.monotonic() < deadline, "no pieces sent while the owner worked"
+                time.sleep(0.01)
+            events.append("done")
+
+        got = evaluator.active_sets(points, meanwhile)
         evaluator.close()
     assert got == expected
     assert events.count("meanwhile") == 1
-    assert events.index("meanwhile") == 0
-    assert events.count("qp") > (0 if n_points > 256 else 2)  # the owner took pieces too
+    assert events[:2] == ["meanwhile", "done"]
+    assert events.count("qp") > (0 if dealt_out else 2)  # the owner took pieces too
+
+
+def test_an_error_of_the_owners_work_meanwhile_is_raised_by_the_map(monkeypatch):
+    """The owner's work beside the workers' pieces raises where the QPs were asked for, and
+    the pieces sent are released."""
+    from tiltgen.explicit.solver import distributed
+    from tiltgen.explicit.solver.distributed import DaskCluster
+
+    monkeypatch.setattr(distributed, "_SPLIT_POINTS", 256)
+    ldp = _ldp()
+    points = np.random.default_rng(4).uniform(-1.0, 1.0, size=(2000, ldp.nf))
+
+    def meanwhile() -> None:
+        raise ArithmeticError("the owner's search failed")
+
+    with DaskCluster(jobs=2) as cluster:
+        evaluator = cluster.evaluator(ldp, Tolerances())
+        with pytest.raises(ArithmeticError, match="search failed"):
+            evaluator.active_sets(points, meanwhile)
+        problem = {future.key for future in evaluator.problem}
+        for _ in range(100):
+            if set(cluster.client.who_has()) == problem:
+                break
+            time.sleep(0.05)
+        assert set(cluster.client.who_has()) == problem
+        evaluator.close()
 
 
 def _fails_at(bad: int, k: int) -> int:

@@ -274,8 +274,11 @@ class DaskEvaluator:
         The workers take items from the front, ``_ITEMS_IN_FLIGHT`` per thread at most, and
         the owner takes them from the back whenever it would wait: whoever is faster takes
         more, and all end together to within about one item (the owner has the phase's serial
-        work to do first, and the items differ in cost). ``meanwhile()`` runs here once the
-        first items are out, before the owner takes any.
+        work to do first, and the items differ in cost). ``meanwhile()`` runs in a thread of
+        its own from when the first items are out, and the owner takes items only once it is
+        done: run in its place, it left the workers idle once their first items were done
+        (the unreduced M = 2's coverage checks: a block's QPs and the next block's search near
+        their regions, 0.76 s of it, took two jobs 1.49 s where the owner alone took 1.91 s).
         """
         out: list[Any] = [None] * len(items)
         front, back = 0, len(items)
@@ -286,6 +289,7 @@ class DaskEvaluator:
         def busy(worker: str | None) -> int:
             return sum(w == worker and not h.finished() for h, (_, _, w) in running.items())
 
+        side: _Beside | None = None
         try:
             while front < back or running:
                 while front < back:
@@ -295,10 +299,9 @@ class DaskEvaluator:
                     args, future = self._send(task, items[front], w)
                     running[_Fetched(future)] = (front, args, w)
                     front += 1
-                if meanwhile is not None:
-                    meanwhile()
-                    meanwhile = None
-                elif self.owner_evaluates and front < back:
+                if side is None and meanwhile is not None:
+                    side = _Beside(meanwhile)
+                if self.owner_evaluates and front < back and (side is None or side.done()):
                     back -= 1
                     out[back] = here(*items[back])
                 else:
@@ -311,7 +314,9 @@ class DaskEvaluator:
         finally:
             self.client.cancel([f for _, args, _ in running.values() for f in args])
             self.client.cancel([h.future for h in running])
-        if meanwhile is not None:  # no items
+            if side is not None:
+                side.join()  # its error raised, unless the workers' is
+        if side is None and meanwhile is not None:  # no items
             meanwhile()
         return out
 
@@ -376,6 +381,29 @@ class _Fetched:
         if self._error is not None:
             raise self._error
         return self._out
+
+
+class _Beside:
+    """``fn()`` in a thread of its own, started at once; its error raised where it is joined."""
+
+    def __init__(self, fn: Callable[[], None]) -> None:
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(fn,), daemon=True)
+        self._thread.start()
+
+    def _run(self, fn: Callable[[], None]) -> None:
+        try:
+            fn()
+        except BaseException as exc:  # raised in the thread that joins
+            self._error = exc
+
+    def done(self) -> bool:
+        return not self._thread.is_alive()
+
+    def join(self) -> None:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
 
 
 def _wait_any(handles: Sequence[_Fetched]) -> None:
