@@ -20,6 +20,7 @@ unit rows, as in the solver.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, NamedTuple, Protocol
 
@@ -111,12 +112,14 @@ def facet_adjacency(
         if pieces <= 1:
             adjacent = _adjacent_pairs(*common, u, v, grouped)
         else:
-            # Pairs dealt out in turn: neighbouring pairs (of neighbouring regions) cost alike.
-            items = [(u[k::pieces], v[k::pieces], grouped) for k in range(pieces)]
-            parts = pair_map.map(_adjacent_pairs, common, items)
-            adjacent = np.zeros(u.size, dtype=bool)
-            for k, part in enumerate(parts):
-                adjacent[k::pieces] = part
+            # Consecutive pairs (sorted by u: those of a few hundred regions) in each piece, as
+            # in one serial pass: the hint tests go region by region over the regions a piece
+            # meets, and pieces dealt out in turn met nearly all of them (the unreduced M = 2's
+            # pairs took 48 such pieces 105 s against 82 s in one pass; consecutive, 83 s).
+            # The pieces differ in cost (0.8-2.6 s there); the map evens out their dealing.
+            ends = [k * u.size // pieces for k in range(pieces + 1)]
+            items = [(u[lo:hi], v[lo:hi], grouped) for lo, hi in itertools.pairwise(ends)]
+            adjacent = np.concatenate(pair_map.map(_adjacent_pairs, common, items))
     neighbours: list[set[int]] = [set() for _ in range(nr)]
     for i, j in zip(region[u[adjacent]].tolist(), region[v[adjacent]].tolist(), strict=True):
         neighbours[i].add(j)
