@@ -141,8 +141,9 @@ class Evaluator(Protocol):
         self, points: np.ndarray, meanwhile: Callable[[], None] | None = None
     ) -> tuple[list[tuple[int, ...] | None], int]:
         """:func:`active_sets_at` of the points (each QP on its own: the answers do not depend
-        on where they are computed); ``meanwhile()`` runs in this process while workers solve
-        the first of them (the coverage checks' containment tests of the next block)."""
+        on where they are computed); ``meanwhile()`` runs in this process (in a thread of its
+        own while workers solve them, before this process takes any) once: the coverage checks'
+        containment tests of the next block."""
         ...
 
     def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
