@@ -91,6 +91,17 @@ def test_frontier_in_bounded_chunks_gives_the_same_partition(serial, size, depth
     assert 1 < rec.most_in_flight <= size * depth or size * depth == 1
 
 
+def _assert_only_the_problem_held(cluster, evaluator) -> None:
+    """The items and tasks of the maps released (cancelling is asynchronous): the cluster holds
+    only the evaluator's problem."""
+    problem = {future.key for future in evaluator.problem}
+    for _ in range(100):
+        if set(cluster.client.who_has()) == problem:
+            break
+        time.sleep(0.05)
+    assert set(cluster.client.who_has()) == problem
+
+
 @pytest.fixture
 def deal_every_map(monkeypatch):
     """The adjacency's pairs and the QPs at points dealt out however few there are."""
@@ -239,13 +250,7 @@ def test_map_deals_items_to_whichever_of_the_worker_and_the_owner_is_free():
         evaluator = cluster.evaluator(_ldp(), Tolerances())
         worker_pid = next(iter(cluster.client.run(os.getpid).values()))
         out = evaluator.map(_piece_and_process, (worker_pid,), [(k,) for k in range(24)])
-        # The items and the tasks released (cancelling is asynchronous): the problem is left.
-        problem = {future.key for future in evaluator.problem}
-        for _ in range(100):
-            if set(cluster.client.who_has()) == problem:
-                break
-            time.sleep(0.05)
-        assert set(cluster.client.who_has()) == problem
+        _assert_only_the_problem_held(cluster, evaluator)
         evaluator.close()
     assert [k for k, _ in out] == list(range(24))
     by_worker = [pid == worker_pid for _, pid in out]
@@ -306,12 +311,7 @@ def test_an_error_of_the_owners_work_meanwhile_is_raised_by_the_map(monkeypatch)
         evaluator = cluster.evaluator(ldp, Tolerances())
         with pytest.raises(ArithmeticError, match="search failed"):
             evaluator.active_sets(points, meanwhile)
-        problem = {future.key for future in evaluator.problem}
-        for _ in range(100):
-            if set(cluster.client.who_has()) == problem:
-                break
-            time.sleep(0.05)
-        assert set(cluster.client.who_has()) == problem
+        _assert_only_the_problem_held(cluster, evaluator)
         evaluator.close()
 
 
@@ -331,12 +331,7 @@ def test_a_workers_failing_piece_is_raised_by_the_map_and_releases_the_rest():
         assert evaluator.map(_fails_at, (-1,), [(k,) for k in range(6)]) == list(range(6))
         with pytest.raises(ValueError, match="no piece 3"):
             evaluator.map(_fails_at, (3,), [(k,) for k in range(6)])
-        problem = {future.key for future in evaluator.problem}
-        for _ in range(100):
-            if set(cluster.client.who_has()) == problem:
-                break
-            time.sleep(0.05)
-        assert set(cluster.client.who_has()) == problem
+        _assert_only_the_problem_held(cluster, evaluator)
         evaluator.close()
 
 
