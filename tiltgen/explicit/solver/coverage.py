@@ -59,12 +59,18 @@ class Probe:
     covered: bool = False  # a region contains the point
 
 
+def probe_facets(probes: list[Probe]) -> tuple[np.ndarray, np.ndarray]:
+    """The regions the witnesses of ``probes`` were taken from and their facets (rows of the
+    regions' ``A``): ``(source, facet)``."""
+    source = np.fromiter((p.source for p in probes), dtype=np.intp, count=len(probes))
+    facet = np.fromiter((p.facet for p in probes), dtype=np.intp, count=len(probes))
+    return source, facet
+
+
 def _facet_points(store: RegionStore, probes: list[Probe]) -> tuple[np.ndarray, np.ndarray]:
     """The normals of the facets the witnesses of ``probes`` were taken from and the points on
     them (rows)."""
-    source = np.fromiter((p.source for p in probes), dtype=np.intp, count=len(probes))
-    facet = np.fromiter((p.facet for p in probes), dtype=np.intp, count=len(probes))
-    return store.facet_points(source, facet)
+    return store.facet_points(*probe_facets(probes))
 
 
 def on_facets(store: RegionStore, probes: list[Probe]) -> np.ndarray:

@@ -275,10 +275,10 @@ class DaskEvaluator:
         the owner takes them from the back whenever it would wait: whoever is faster takes
         more, and all end together to within about one item (the owner has the phase's serial
         work to do first, and the items differ in cost). ``meanwhile()`` runs in a thread of
-        its own from when the first items are out, and the owner takes items only once it is
-        done: run in its place, it left the workers idle once their first items were done
-        (the unreduced M = 2's coverage checks: a block's QPs and the next block's search near
-        their regions, 0.76 s of it, took two jobs 1.49 s where the owner alone took 1.91 s).
+        its own beside the dealing, and the owner takes items only once it is done: run in its
+        place, it left the workers idle once their first items were done (the unreduced M = 2's
+        coverage checks: a block's QPs and the next block's search near their regions, 0.76 s
+        of it, took two jobs 1.49 s where the owner alone took 1.91 s).
         """
         out: list[Any] = [None] * len(items)
         front, back = 0, len(items)
@@ -289,7 +289,7 @@ class DaskEvaluator:
         def busy(worker: str | None) -> int:
             return sum(w == worker and not h.finished() for h, (_, _, w) in running.items())
 
-        side: _Beside | None = None
+        side = None if meanwhile is None else _Beside(meanwhile)
         try:
             while front < back or running:
                 while front < back:
@@ -299,8 +299,6 @@ class DaskEvaluator:
                     args, future = self._send(task, items[front], w)
                     running[_Fetched(future)] = (front, args, w)
                     front += 1
-                if side is None and meanwhile is not None:
-                    side = _Beside(meanwhile)
                 if self.owner_evaluates and front < back and (side is None or side.done()):
                     back -= 1
                     out[back] = here(*items[back])
@@ -316,8 +314,6 @@ class DaskEvaluator:
             self.client.cancel([h.future for h in running])
             if side is not None:
                 side.join()  # its error raised, unless the workers' is
-        if side is None and meanwhile is not None:  # no items
-            meanwhile()
         return out
 
     def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:

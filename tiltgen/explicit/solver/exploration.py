@@ -44,7 +44,7 @@ from tiltgen.explicit.solver.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from tiltgen.explicit.solver.coverage import Coverage, Probe, beyond_facets, on_facets
+from tiltgen.explicit.solver.coverage import Coverage, Probe, beyond_facets, probe_facets
 from tiltgen.explicit.solver.evaluation import (
     ChunkResult,
     Evaluator,
@@ -529,12 +529,11 @@ def _adjacency(
     regions; the points the facet witnesses were taken from certify most pairs. The explorer's
     state is released first (the partition's arrays hold what is needed of it).
     """
-    probes = ex.probes + ex.infeasible_probes
-    shared = np.array([row_offsets[p.source] + p.facet for p in probes], dtype=np.intp)
+    source, facet = probe_facets(ex.probes + ex.infeasible_probes)
+    shared = row_offsets[source] + facet
     candidates = np.zeros(b.size, dtype=bool)
     candidates[shared] = True
-    hints = Hints(shared, ldp.theta(on_facets(ex.store, probes)))
-    del probes
+    hints = Hints(shared, ldp.theta(ex.store.facet_points(source, facet)[1]))
     ex.release()
     return facet_adjacency(
         A,

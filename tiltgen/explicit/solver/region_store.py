@@ -118,7 +118,7 @@ class RegionStore:
             self._offsets = np.concatenate((self._offsets, ends))
         return self._rows[: self._offsets[-1]], self._offsets
 
-    def facet_points(self, source: np.ndarray, facet: np.ndarray) -> np.ndarray:
+    def facet_points(self, source: np.ndarray, facet: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The rows of ``A`` and the points on the facets ``facet[k]`` (rows of region
         ``source[k]``'s ``A``) the witnesses are taken from: ``(normals, points)``."""
         rows, offsets = self.rows()
