@@ -91,6 +91,23 @@ def test_frontier_in_bounded_chunks_gives_the_same_partition(serial, size, depth
     assert 1 < rec.most_in_flight <= size * depth or size * depth == 1
 
 
+def test_witnesses_in_growing_blocks_give_the_same_partition(serial, monkeypatch):
+    """The coverage checks' witnesses in blocks of 2, 4, 8, 8, ... (the first searched alone,
+    each next one beside the QPs of the one before): the partition of a single block."""
+    from tiltgen.explicit.solver import coverage
+
+    monkeypatch.setattr(coverage, "_FIRST_PROBE_BLOCK", 2)
+    monkeypatch.setattr(coverage, "_PROBE_BLOCK", 8)
+    assert [len(b) for b in coverage._growing_blocks(list(range(29)))] == [2, 4, 8, 8, 7]
+    blocks, growing = [], coverage._growing_blocks
+    monkeypatch.setattr(
+        coverage, "_growing_blocks", lambda probes: blocks.append(growing(probes)) or blocks[-1]
+    )
+    part = solve(_problem(), progress=False)
+    assert len(blocks[0]) > 3
+    assert part.content_hash() == serial.content_hash()
+
+
 def _assert_only_the_problem_held(cluster, evaluator) -> None:
     """The items and tasks of the maps released (cancelling is asynchronous): the cluster holds
     only the evaluator's problem."""

@@ -40,6 +40,11 @@ _WALK_STEPS = 16
 # the unreduced M = 2's coverage checks took two jobs 16.4-18.2 s, in blocks of 131,072 14.5-14.7
 # s (serially 15.9-16.5 against 16.2-16.8 s).
 _PROBE_BLOCK = 1 << 17
+# The first block smaller, and each next one twice the last up to _PROBE_BLOCK: the workers
+# wait for the first block's search (each later one is done beside the QPs of the one before):
+# the unreduced M = 2's took 1.86 s for 131,072 witnesses, 1.21 s for 8,192, most of it the
+# search's one-time set-up.
+_FIRST_PROBE_BLOCK = 1 << 13
 
 
 @dataclass(slots=True)
@@ -127,7 +132,7 @@ class Coverage:
         """
         ex = self.ex
         todo = [p for p in ex.probes if not p.covered]
-        blocks = [todo[lo : lo + _PROBE_BLOCK] for lo in range(0, len(todo), _PROBE_BLOCK)]
+        blocks = _growing_blocks(todo)
         if blocks:
             self._search_near(blocks[0], rings=1)
         dropped, queued, solved, new = set(), set(), [], False
@@ -229,3 +234,13 @@ class Coverage:
             for d in rng.standard_normal((4, ex.ldp.nf))
         ]
         return self.seed_points(np.reshape(seeds, (-1, ex.ldp.nf))) | new
+
+
+def _growing_blocks(probes: list[Probe]) -> list[list[Probe]]:
+    """``probes`` in consecutive blocks of ``_FIRST_PROBE_BLOCK``, twice that, ... up to
+    ``_PROBE_BLOCK``."""
+    blocks, lo, size = [], 0, _FIRST_PROBE_BLOCK
+    while lo < len(probes):
+        blocks.append(probes[lo : lo + size])
+        lo, size = lo + size, min(2 * size, _PROBE_BLOCK)
+    return blocks
