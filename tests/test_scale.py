@@ -67,8 +67,19 @@ class _Recording:
                 in_flight.pop(0)
                 return inner.result(handle)
 
-            def active_sets(self, points, meanwhile=None):
-                return inner.active_sets(points, meanwhile)
+            pieces = inner.pieces
+
+            def active_sets(self, points):
+                return inner.active_sets(points)
+
+            def sharing(self, common):
+                return inner.sharing(common)
+
+            def map(self, fn, common, items):
+                return inner.map(fn, common, items)
+
+            def map_on_subproblems(self, fn, common, items):
+                return inner.map_on_subproblems(fn, common, items)
 
             def beside(self, fn, args, here):
                 return inner.beside(fn, args, here)
@@ -91,20 +102,18 @@ def test_frontier_in_bounded_chunks_gives_the_same_partition(serial, size, depth
     assert 1 < rec.most_in_flight <= size * depth or size * depth == 1
 
 
-def test_witnesses_in_growing_blocks_give_the_same_partition(serial, monkeypatch):
-    """The coverage checks' witnesses in blocks of 2, 4, 8, 8, ... (the first searched alone,
-    each next one beside the QPs of the one before): the partition of a single block."""
+def test_witnesses_in_pieces_give_the_same_partition(serial, monkeypatch):
+    """The coverage checks' searches and QPs in pieces of 3 witnesses, blocks of 8: the
+    partition of the default pieces."""
     from tiltgen.explicit.solver import coverage
 
-    monkeypatch.setattr(coverage, "_FIRST_PROBE_BLOCK", 2)
+    monkeypatch.setattr(coverage, "_SEARCH_PIECE", 3)
     monkeypatch.setattr(coverage, "_PROBE_BLOCK", 8)
-    assert [len(b) for b in coverage._growing_blocks(list(range(29)))] == [2, 4, 8, 8, 7]
-    blocks, growing = [], coverage._growing_blocks
-    monkeypatch.setattr(
-        coverage, "_growing_blocks", lambda probes: blocks.append(growing(probes)) or blocks[-1]
-    )
-    part = solve(_problem(), progress=False)
-    assert len(blocks[0]) > 3
+    rec = _InPieces(1)
+    part = solve(_problem(), progress=False, cluster=rec)
+    solving = [n for fn, n in rec.calls if fn == "_solve_uncovered"]
+    searching = [n for fn, n in rec.calls if fn == "_covered_piece"]
+    assert max(solving) == 3 and len(solving) > 1 and searching
     assert part.content_hash() == serial.content_hash()
 
 
@@ -228,9 +237,10 @@ def test_an_evaluator_closed_beside_another_of_the_same_problem_leaves_it_workin
         first.close()
         handle = second.submit([()], [np.zeros(ldp.nf)])
         assert len(second.result(handle).outcomes) == 1
-        common = (np.arange(3.0),)
-        for _ in range(5):  # each call sends and then cancels the same common arguments
-            assert second.map(np.add, common, [(1.0,), (2.0,)])[1].tolist() == [2.0, 3.0, 4.0]
+        for _ in range(5):  # each context sends and then cancels the same common arguments
+            with second.sharing((np.arange(3.0),)) as common:
+                out = second.map(np.add, common, [(1.0,), (2.0,)])
+            assert out[1].tolist() == [2.0, 3.0, 4.0]
         second.close()
 
 
@@ -246,7 +256,8 @@ def test_items_dealt_to_workers_go_straight_to_them():
         evaluator = cluster.evaluator(_ldp(), Tolerances())
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            out = evaluator.map(np.add, (1.0,), [(big,), (2 * big,)])
+            with evaluator.sharing((1.0,)) as one:
+                out = evaluator.map(np.add, one, [(big,), (2 * big,)])
         evaluator.close()
     assert [float(x[-1]) for x in out] == [2.0, 3.0]
     assert not [w for w in caught if "large graph" in str(w.message)]
@@ -266,7 +277,8 @@ def test_map_deals_items_to_whichever_of_the_worker_and_the_owner_is_free():
     with DaskCluster(jobs=2) as cluster:
         evaluator = cluster.evaluator(_ldp(), Tolerances())
         worker_pid = next(iter(cluster.client.run(os.getpid).values()))
-        out = evaluator.map(_piece_and_process, (worker_pid,), [(k,) for k in range(24)])
+        with evaluator.sharing((worker_pid,)) as common:
+            out = evaluator.map(_piece_and_process, common, [(k,) for k in range(24)])
         _assert_only_the_problem_held(cluster, evaluator)
         evaluator.close()
     assert [k for k, _ in out] == list(range(24))
@@ -276,10 +288,9 @@ def test_map_deals_items_to_whichever_of_the_worker_and_the_owner_is_free():
 
 
 @pytest.mark.parametrize("n_points", [3, 9000])
-def test_qps_at_points_let_the_owner_work_meanwhile(n_points, monkeypatch):
-    """The QPs at points dealt out (or, for few, solved here) give the serial answers; the
-    owner's own work given with them runs once, while the workers go on taking pieces (more than
-    they hold at a time), and the owner takes pieces only once it is done."""
+def test_qps_at_points_dealt_out_give_the_serial_answers(n_points, monkeypatch):
+    """The QPs at points dealt out to the worker and the owner (or, for few, solved here) give
+    the serial answers."""
     from tiltgen.explicit.solver import distributed
     from tiltgen.explicit.solver.distributed import DaskCluster
 
@@ -287,49 +298,16 @@ def test_qps_at_points_let_the_owner_work_meanwhile(n_points, monkeypatch):
     ldp = _ldp()
     points = np.random.default_rng(3).uniform(-1.0, 1.0, size=(n_points, ldp.nf))
     expected = SerialEvaluator(ldp, Tolerances()).active_sets(points)
-    events, sent = [], []
-    dealt_out = n_points > 256
+    sent, here = [], []
     with DaskCluster(jobs=2) as cluster:
         evaluator = cluster.evaluator(ldp, Tolerances())
         owners, sends = evaluator.local.active_set_at, evaluator._send
-        evaluator.local.active_set_at = lambda t: events.append("qp") or owners(t)
+        evaluator.local.active_set_at = lambda t: here.append(1) or owners(t)
         evaluator._send = lambda *args: sent.append(1) or sends(*args)
-
-        def meanwhile() -> None:
-            events.append("meanwhile")
-            deadline = time.monotonic() + 60.0
-            while dealt_out and len(sent) <= 2 * len(evaluator.nthreads):
-                assert time.monotonic() < deadline, "no pieces sent while the owner worked"
-                time.sleep(0.01)
-            events.append("done")
-
-        got = evaluator.active_sets(points, meanwhile)
+        got = evaluator.active_sets(points)
         evaluator.close()
     assert got == expected
-    assert events.count("meanwhile") == 1
-    assert events[:2] == ["meanwhile", "done"]
-    assert events.count("qp") > (0 if dealt_out else 2)  # the owner took pieces too
-
-
-def test_an_error_of_the_owners_work_meanwhile_is_raised_by_the_map(monkeypatch):
-    """The owner's work beside the workers' pieces raises where the QPs were asked for, and
-    the pieces sent are released."""
-    from tiltgen.explicit.solver import distributed
-    from tiltgen.explicit.solver.distributed import DaskCluster
-
-    monkeypatch.setattr(distributed, "_SPLIT_POINTS", 256)
-    ldp = _ldp()
-    points = np.random.default_rng(4).uniform(-1.0, 1.0, size=(2000, ldp.nf))
-
-    def meanwhile() -> None:
-        raise ArithmeticError("the owner's search failed")
-
-    with DaskCluster(jobs=2) as cluster:
-        evaluator = cluster.evaluator(ldp, Tolerances())
-        with pytest.raises(ArithmeticError, match="search failed"):
-            evaluator.active_sets(points, meanwhile)
-        _assert_only_the_problem_held(cluster, evaluator)
-        evaluator.close()
+    assert (len(sent) > 2, len(here) > 0) == ((True, True) if n_points > 256 else (False, True))
 
 
 def _fails_at(bad: int, k: int) -> int:
@@ -338,22 +316,26 @@ def _fails_at(bad: int, k: int) -> int:
     return k
 
 
-def test_a_workers_failing_piece_is_raised_by_the_map_and_releases_the_rest():
-    """A piece that fails on a worker (its result fetched in Dask's callback thread) raises in
-    the owner's map, and the other pieces and their items are released."""
+@pytest.mark.parametrize(("owner_evaluates", "bad"), [(False, 3), (None, 5)])
+def test_a_failing_piece_is_raised_by_the_map_and_releases_the_rest(owner_evaluates, bad):
+    """A piece that fails on a worker (its result fetched in Dask's callback thread), or in the
+    owner (which takes the last piece first), raises in the owner's map, and the other pieces
+    and their items are released."""
     from tiltgen.explicit.solver.distributed import DaskCluster
 
-    with DaskCluster(jobs=2, owner_evaluates=False) as cluster:
+    with DaskCluster(jobs=2, owner_evaluates=owner_evaluates) as cluster:
         evaluator = cluster.evaluator(_ldp(), Tolerances())
-        assert evaluator.map(_fails_at, (-1,), [(k,) for k in range(6)]) == list(range(6))
-        with pytest.raises(ValueError, match="no piece 3"):
-            evaluator.map(_fails_at, (3,), [(k,) for k in range(6)])
+        with evaluator.sharing((-1,)) as none:
+            assert evaluator.map(_fails_at, none, [(k,) for k in range(6)]) == list(range(6))
+        with pytest.raises(ValueError, match=f"no piece {bad}"), evaluator.sharing((bad,)) as one:
+            evaluator.map(_fails_at, one, [(k,) for k in range(6)])
         _assert_only_the_problem_held(cluster, evaluator)
         evaluator.close()
 
 
 class _InPieces:
-    """A cluster evaluating in this process whose adjacency pairs come in ``pieces`` parts."""
+    """A cluster evaluating in this process whose maps come in ``pieces`` parts (the adjacency's
+    pairs; ``calls``: the function and the items of each map)."""
 
     def __init__(self, pieces: int) -> None:
         self.pieces, self.calls = pieces, []
@@ -365,8 +347,12 @@ class _InPieces:
             pieces = rec.pieces
 
             def map(self, fn, common, items):
-                rec.calls.append(len(items))
+                rec.calls.append((fn.__name__, len(items)))
                 return super().map(fn, common, items)
+
+            def map_on_subproblems(self, fn, common, items):
+                rec.calls.append((fn.__name__, len(items)))
+                return super().map_on_subproblems(fn, common, items)
 
         return Evaluator(ldp, tol)
 
@@ -378,7 +364,7 @@ def test_adjacency_in_pieces_gives_the_same_partition(serial, monkeypatch):
     monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
     rec = _InPieces(3)
     part = solve(_problem(), progress=False, cluster=rec)
-    assert rec.calls == [3]
+    assert [n for fn, n in rec.calls if fn == "_adjacent_pairs"] == [3]
     assert part.content_hash() == serial.content_hash()
     np.testing.assert_array_equal(part.adjacency, serial.adjacency)
 

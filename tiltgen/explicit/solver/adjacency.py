@@ -22,13 +22,17 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable, Iterator, Sequence
-from typing import Any, NamedTuple, Protocol
+from contextlib import AbstractContextManager
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
 from tiltgen.explicit.checked_daqp import ClosestPoint, FallbackLP
 from tiltgen.explicit.polytope import concatenated_ranges, reverse_row_pairs
 from tiltgen.explicit.tolerances import AdjacencyTolerances, Tolerances
+
+if TYPE_CHECKING:
+    from tiltgen.explicit.solver.evaluation import Shared
 
 __all__ = ["Hints", "PairMap", "facet_adjacency"]
 
@@ -52,11 +56,13 @@ _BALL_PAIRS = 1 << 17  # candidate pairs per containment test at the hint points
 class PairMap(Protocol):
     """Where the candidate pairs are tested: ``pieces`` parts of them, each
     ``fn(*common, *item)`` for ``item`` in ``items``, the results in order (on workers, with
-    ``common`` sent to each once)."""
+    ``common`` sent to each once: :meth:`.evaluation.Evaluator.map`)."""
 
     pieces: int
 
-    def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list: ...
+    def sharing(self, common: tuple) -> AbstractContextManager[Shared]: ...
+
+    def map(self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]) -> list: ...
 
 
 class Hints(NamedTuple):
@@ -119,7 +125,8 @@ def facet_adjacency(
             # The pieces differ in cost (0.8-2.6 s there); the map evens out their dealing.
             ends = [k * u.size // pieces for k in range(pieces + 1)]
             items = [(u[lo:hi], v[lo:hi], grouped) for lo, hi in itertools.pairwise(ends)]
-            adjacent = np.concatenate(pair_map.map(_adjacent_pairs, common, items))
+            with pair_map.sharing(common) as shared:
+                adjacent = np.concatenate(pair_map.map(_adjacent_pairs, shared, items))
     neighbours: list[set[int]] = [set() for _ in range(nr)]
     for i, j in zip(region[u[adjacent]].tolist(), region[v[adjacent]].tolist(), strict=True):
         neighbours[i].add(j)

@@ -59,10 +59,23 @@ class Containment(Protocol):
         ...
 
 
+class Store(Protocol):
+    """What the tests read of a :class:`~.region_store.RegionStore` (or of its
+    :class:`~.region_store.StoreArrays`, on a worker)."""
+
+    def __len__(self) -> int: ...
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def graph(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def across(self) -> np.ndarray: ...
+
+
 class PlainContainment:
     """The definition of :class:`Containment`: every region's ``max(A t - b) <= tol``."""
 
-    def __init__(self, store: RegionStore, tol: float) -> None:
+    def __init__(self, store: Store, tol: float) -> None:
         self.store, self.tol = store, tol
 
     def in_any(self, points: np.ndarray) -> np.ndarray:
@@ -74,8 +87,11 @@ class PlainContainment:
         return np.array([self._inside(points[k], j) for k, j in each], dtype=bool)
 
     def _inside(self, t: np.ndarray, j: int) -> bool:
-        region = self.store.regions[j]
-        return bool((region.A @ t - region.b).max(initial=-np.inf) <= self.tol)
+        rows, offsets = self.store.rows()
+        block = rows[offsets[j] : offsets[j + 1]]
+        # The region's own A and b, bit for bit (a contiguous copy multiplies as A does).
+        A, b = np.ascontiguousarray(block[:, :-1]), -block[:, -1]
+        return bool((A @ t - b).max(initial=-np.inf) <= self.tol)
 
 
 class TunedContainment(PlainContainment):
@@ -120,24 +136,56 @@ def covered_near(
 
     Witnesses and samples nearly always lie there, which saves scanning every region: the region
     of the set itself is tried for all points at once, then the others for the points still
-    open. The work is the pairs tried, whatever the number of regions.
+    open. The work is the pairs tried, whatever the number of regions. The sets are looked up
+    here (:func:`near_start`), the rest reads arrays only (:func:`covered_from`).
     """
-    out = np.zeros(points.shape[0], dtype=bool)
+    own, near = near_start(store, actives)
+    return covered_from(store, containment, points, own, near, rings, walk)
+
+
+def near_start(store: RegionStore, actives: Sequence[tuple[int, ...]]) -> tuple[np.ndarray, Pairs]:
+    """Per active set, its region (-1 if none: :meth:`RegionStore.by_active`); and for the sets
+    without one, the regions of the sets one constraint apart (:meth:`RegionStore.near`, once
+    per distinct set), as pairs (the set's index, region)."""
     own = np.array([store.by_active.get(active, -1) for active in actives], dtype=np.intp)
+    index: list[int] = []
+    regions: list[int] = []
+    near_of: dict[tuple[int, ...], list[int]] = {}
+    for k in np.flatnonzero(own < 0).tolist():
+        active = actives[k]
+        near = near_of.get(active)
+        if near is None:
+            near = near_of[active] = store.near(active)
+        index.extend([k] * len(near))
+        regions.extend(near)
+    return own, Pairs(np.array(index, dtype=np.intp), np.array(regions, dtype=np.intp))
+
+
+def covered_from(
+    store: Store,
+    containment: Containment,
+    points: np.ndarray,
+    own: np.ndarray,
+    near: Pairs,
+    rings: int = 1,
+    walk: int = 0,
+) -> np.ndarray:
+    """:func:`covered_near` from its look-ups (:func:`near_start`): per point, its set's region
+    ``own[k]`` (or -1) and, for points without one, the regions ``near`` of the sets one
+    constraint apart."""
+    out = np.zeros(points.shape[0], dtype=bool)
     tried = Pairs(np.flatnonzero(own >= 0), own[own >= 0])
     _mark(out, containment, points, tried)
     # The neighbours of a set's region are its links in the graph; those of a set without one
-    # are looked up.
+    # were looked up.
     indptr, indices = store.graph()
     by_graph = np.flatnonzero((own >= 0) & ~out)
     degree = indptr[own[by_graph] + 1] - indptr[own[by_graph]]
     step, _starts = concatenated_ranges(indptr[own[by_graph]], degree)
-    index, regions = [np.repeat(by_graph, degree)], [indices[step]]
-    for k in np.flatnonzero(own < 0).tolist():
-        near = store.near(actives[k])
-        index.append(np.full(len(near), k, dtype=np.intp))
-        regions.append(np.array(near, dtype=np.intp))
-    near_pairs = Pairs(np.concatenate(index), np.concatenate(regions))
+    near_pairs = Pairs(
+        np.concatenate((np.repeat(by_graph, degree), near.index)),
+        np.concatenate((indices[step], near.regions)),
+    )
     _mark(out, containment, points, near_pairs)
     if walk:
         start = np.flatnonzero((own >= 0) & ~out)
@@ -149,7 +197,7 @@ def covered_near(
 
 
 def walk_across(
-    store: RegionStore, tol: float, points: np.ndarray, start: np.ndarray, steps: int
+    store: Store, tol: float, points: np.ndarray, start: np.ndarray, steps: int
 ) -> np.ndarray:
     """Per point (rows): whether a walk from region ``start[k]`` finds a region containing it
     (within ``tol``), each step crossing the most violated facet that has a region across it
@@ -193,7 +241,7 @@ def walk_across(
 
 def _search_rings(
     out: np.ndarray,
-    store: RegionStore,
+    store: Store,
     containment: Containment,
     points: np.ndarray,
     tried: Pairs,
@@ -238,7 +286,7 @@ def _mark(out: np.ndarray, containment: Containment, points: np.ndarray, pairs: 
         out[pairs.index[containment.in_pairs(points, pairs)]] = True
 
 
-def any_by_region(store: RegionStore, points: np.ndarray, tol: float) -> np.ndarray:
+def any_by_region(store: Store, points: np.ndarray, tol: float) -> np.ndarray:
     """:meth:`Containment.in_any` region by region, each point dropped once covered (fewer
     products than all rows times all points)."""
     n = points.shape[0]
@@ -257,7 +305,7 @@ def any_by_region(store: RegionStore, points: np.ndarray, tol: float) -> np.ndar
     return out
 
 
-def any_all_rows(store: RegionStore, points: np.ndarray, tol: float) -> np.ndarray:
+def any_all_rows(store: Store, points: np.ndarray, tol: float) -> np.ndarray:
     """:meth:`Containment.in_any` against all regions' rows at once, in chunks of points that
     keep each product on one BLAS thread."""
     n = points.shape[0]
@@ -275,7 +323,7 @@ def any_all_rows(store: RegionStore, points: np.ndarray, tol: float) -> np.ndarr
     return inside.any(axis=0)
 
 
-def pairs_gathered(store: RegionStore, points: np.ndarray, pairs: Pairs, tol: float) -> np.ndarray:
+def pairs_gathered(store: Store, points: np.ndarray, pairs: Pairs, tol: float) -> np.ndarray:
     """:meth:`Containment.in_pairs` with the rows of all pairs gathered (in chunks of bounded
     size), one row product each."""
     rows, offsets = store.rows()
@@ -305,7 +353,7 @@ def _gathered_excess(
     return np.einsum("ij,ij->i", rows[row], lifted[np.repeat(k, sizes)]), row, starts
 
 
-def pairs_by_region(store: RegionStore, points: np.ndarray, pairs: Pairs, tol: float) -> np.ndarray:
+def pairs_by_region(store: Store, points: np.ndarray, pairs: Pairs, tol: float) -> np.ndarray:
     """:meth:`Containment.in_pairs` region by region: one matrix product per region for all its
     points (in chunks that keep each product on one BLAS thread)."""
     rows, offsets = store.rows()

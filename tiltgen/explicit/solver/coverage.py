@@ -8,18 +8,26 @@ A sample outside every region that a witness beyond the feasible set shows infea
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import partial
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tiltgen.explicit.solver.containment import TunedContainment, covered_near
+from tiltgen.explicit.solver.containment import (
+    Pairs,
+    TunedContainment,
+    covered_from,
+    covered_near,
+    near_start,
+)
 from tiltgen.explicit.solver.cuts import Cuts, InfeasibleCuts
-from tiltgen.explicit.solver.region_store import RegionStore
+from tiltgen.explicit.solver.evaluation import active_sets_at
+from tiltgen.explicit.solver.region_store import RegionStore, StoreArrays
 
 if TYPE_CHECKING:
     from tiltgen.explicit.solver.exploration import Explorer
+    from tiltgen.explicit.solver.subproblems import Subproblems
 
 # Speed tuning: up to this many region rows in all, testing containment of a point costs less
 # than a QP.
@@ -35,16 +43,15 @@ _RINGS = 4
 # finds 73 % of the points the rings would (of 109,490 such witnesses of that partition, 79,492
 # in 0.8 s, where the rings took 64 s); one of them needed more than 16 steps.
 _WALK_STEPS = 16
-# Witnesses are searched in blocks of this many (their points are recomputed, not kept: 25 MB
-# a block); each block's QPs are dealt out to the workers and end together: in blocks of 32,768
-# the unreduced M = 2's coverage checks took two jobs 16.4-18.2 s, in blocks of 131,072 14.5-14.7
-# s (serially 15.9-16.5 against 16.2-16.8 s).
+# The searches near the witnesses' sets go in pieces of this many witnesses, each on any
+# evaluator (the points computed there from the store's arrays, sent once): the same pieces
+# whatever the number of evaluators, so that the same arithmetic decides each witness.
+_SEARCH_PIECE = 1 << 14
+# The QPs at the witnesses that no region near their set contains go in blocks of this many
+# (their points are recomputed, not kept: 25 MB a block); each block's QPs are dealt out to the
+# evaluators and end together: in blocks of 32,768 the unreduced M = 2's coverage checks took
+# two jobs 16.4-18.2 s, in blocks of 131,072 14.5-14.7 s (serially 15.9-16.5 against 16.2-16.8 s).
 _PROBE_BLOCK = 1 << 17
-# The first block smaller, and each next one twice the last up to _PROBE_BLOCK: the workers
-# wait for the first block's search (each later one is done beside the QPs of the one before):
-# the unreduced M = 2's took 1.86 s for 131,072 witnesses, 1.21 s for 8,192, most of it the
-# search's one-time set-up.
-_FIRST_PROBE_BLOCK = 1 << 13
 
 
 @dataclass(slots=True)
@@ -126,34 +133,41 @@ class Coverage:
         thin regions jumped over) gets the QP solved there: it is dropped if the QP is
         infeasible (the facet bounds the feasible set), else the QP's active set is queued and
         its region searched, with the regions up to ``_RINGS`` steps from it; only what is still
-        open is tested against all regions. The witnesses go in blocks, the next block searched
-        here while workers solve this one's QPs. Returns the feasible witnesses that no region
-        contains and whose set was not just queued, and whether a set was queued.
+        open is tested against all regions. The searches and the QPs go to the evaluators in
+        pieces (:func:`_solve_uncovered`, :func:`_covered_piece`), in blocks. Returns the
+        feasible witnesses that no region contains and whose set was not just queued, and
+        whether a set was queued.
         """
         ex = self.ex
-        todo = [p for p in ex.probes if not p.covered]
-        blocks = _growing_blocks(todo)
-        if blocks:
-            self._search_near(blocks[0], rings=1)
         dropped, queued, solved, new = set(), set(), [], False
-        for k, block in enumerate(blocks):
-            ask = [p for p in block if not p.covered and not p.solved]
-            points = self.points(ask)
-            following = blocks[k + 1] if k + 1 < len(blocks) else []
-            actives = ex.active_sets_at(points, partial(self._search_near, following, 1))
-            for probe, point, active in zip(ask, points, actives, strict=True):
-                if active is None:
-                    ex.infeasible_probes.append(probe)
-                    dropped.add(id(probe))
-                    continue
-                probe.near, probe.solved = active, True
-                if ex.push(active, point):
-                    new = True
-                    queued.add(id(probe))
-                    continue
-                solved.append(probe)
-        ex.probes = [p for p in ex.probes if id(p) not in dropped]
-        self._search_near(solved, rings=_RINGS)
+        with ex.evaluator.sharing(self._search_common()) as common:
+            todo = [p for p in ex.probes if not p.covered]
+            for lo in range(0, len(todo), _PROBE_BLOCK):
+                block = todo[lo : lo + _PROBE_BLOCK]
+                pieces = _SearchPieces(ex.store, block, rings=1, solve=True)
+                results = ex.evaluator.map_on_subproblems(_solve_uncovered, common, pieces)
+                covered = np.concatenate([np.zeros(0, dtype=bool), *(r[0] for r in results)])
+                for probe, hit in zip(block, covered.tolist(), strict=True):
+                    probe.covered = hit
+                ask = [p for p in block if not p.covered and not p.solved]
+                actives = [a for _, piece, _ in results for a in piece]
+                ex.n_qp_fallback += sum(n for _, _, n in results)
+                for probe, point, active in zip(ask, self.points(ask), actives, strict=True):
+                    if active is None:
+                        ex.infeasible_probes.append(probe)
+                        dropped.add(id(probe))
+                        continue
+                    probe.near, probe.solved = active, True
+                    if ex.push(active, point):
+                        new = True
+                        queued.add(id(probe))
+                        continue
+                    solved.append(probe)
+            ex.probes = [p for p in ex.probes if id(p) not in dropped]
+            pieces = _SearchPieces(ex.store, solved, rings=_RINGS)
+            hits = [np.zeros(0, dtype=bool), *ex.evaluator.map(_covered_piece, common, pieces)]
+            for probe, hit in zip(solved, np.concatenate(hits).tolist(), strict=True):
+                probe.covered = hit
         open_probes = [p for p in ex.probes if not p.covered and id(p) not in queued]
         hits = self.containment.in_any(self.points(open_probes))
         for probe, hit in zip(open_probes, hits.tolist(), strict=True):
@@ -164,17 +178,11 @@ class Coverage:
         """The witnesses' points (rows)."""
         return witness_points(self.ex.store, probes, self.ex.settings.tolerances.witness)
 
-    def _search_near(self, probes: list[Probe], rings: int) -> None:
-        """Mark the ``probes`` that a region of their ``near`` set or its neighbours (``rings``
-        of them, and a walk across facets before more than one, see
-        :func:`.containment.covered_near`) contains, in blocks."""
-        walk = _WALK_STEPS if rings > 1 else 0
-        for lo in range(0, len(probes), _PROBE_BLOCK):
-            block = probes[lo : lo + _PROBE_BLOCK]
-            near, points = [p.near for p in block], self.points(block)
-            hits = covered_near(self.ex.store, self.containment, points, near, rings, walk)
-            for probe, hit in zip(block, hits.tolist(), strict=True):
-                probe.covered = hit
+    def _search_common(self) -> tuple[StoreArrays, float, float]:
+        """What every piece of the searches near the witnesses' sets reads: the store's arrays,
+        the containment's tolerance and the witnesses' step."""
+        step = self.ex.settings.tolerances.witness
+        return self.ex.store.arrays(), self.containment.tol, step
 
     def uncovered(self, points: np.ndarray) -> np.ndarray:
         """The points (rows) that no region contains and where the QP is feasible.
@@ -236,11 +244,79 @@ class Coverage:
         return self.seed_points(np.reshape(seeds, (-1, ex.ldp.nf))) | new
 
 
-def _growing_blocks(probes: list[Probe]) -> list[list[Probe]]:
-    """``probes`` in consecutive blocks of ``_FIRST_PROBE_BLOCK``, twice that, ... up to
-    ``_PROBE_BLOCK``."""
-    blocks, lo, size = [], 0, _FIRST_PROBE_BLOCK
-    while lo < len(probes):
-        blocks.append(probes[lo : lo + size])
-        lo, size = lo + size, min(2 * size, _PROBE_BLOCK)
-    return blocks
+class _SearchPieces(Sequence[tuple]):
+    """The items of :func:`_covered_piece` (``solve``: of :func:`_solve_uncovered`) for
+    ``probes``, each made (the sets looked up in the store) when an evaluator takes it: the
+    look-ups of the unreduced M = 2's witnesses took 1.8 s, which the workers' first pieces
+    now overlap."""
+
+    def __init__(
+        self, store: RegionStore, probes: list[Probe], rings: int, solve: bool = False
+    ) -> None:
+        self.store, self.probes, self.rings, self.solve = store, probes, rings, solve
+
+    def __len__(self) -> int:
+        return -(-len(self.probes) // _SEARCH_PIECE)
+
+    def __getitem__(self, k: int) -> tuple:  # type: ignore[override]
+        if not 0 <= k < len(self):
+            raise IndexError(k)
+        piece = self.probes[k * _SEARCH_PIECE : (k + 1) * _SEARCH_PIECE]
+        own, near = near_start(self.store, [p.near for p in piece])
+        walk = _WALK_STEPS if self.rings > 1 else 0
+        item = (self.rings, walk, *probe_facets(piece), own, *near)
+        if not self.solve:
+            return item
+        return (*item, np.fromiter((p.solved for p in piece), dtype=bool, count=len(piece)))
+
+
+def _covered_piece(
+    arrays: StoreArrays,
+    tol: float,
+    step: float,
+    rings: int,
+    walk: int,
+    source: np.ndarray,
+    facet: np.ndarray,
+    own: np.ndarray,
+    near_index: np.ndarray,
+    near_regions: np.ndarray,
+) -> np.ndarray:
+    """On any evaluator: per witness (beyond facet ``facet[k]`` of region ``source[k]``), whether
+    a region near its set contains it (:func:`.containment.covered_from` of the set's region
+    ``own[k]`` and the regions of sets one constraint apart, ``near_regions`` for the witnesses
+    ``near_index``). Arrays in and out: a list goes through Dask's messages item by item."""
+    return _search(arrays, tol, step, rings, walk, source, facet, own, near_index, near_regions)[0]
+
+
+def _solve_uncovered(
+    sub: Subproblems, *piece: Any
+) -> tuple[np.ndarray, list[tuple[int, ...] | None], int]:
+    """On any evaluator (``sub``: its subproblems): :func:`_covered_piece` of ``piece[:-1]``,
+    and the QP's active set at each witness not covered there and not ``solved`` before
+    (``piece[-1]``) with the QPs the reference solver decided (:func:`.evaluation.active_sets_at`):
+    the search and the QPs of a witness in one piece, so that neither waits for the other."""
+    *search, solved = piece
+    covered, points = _search(*search)
+    actives, fallbacks = active_sets_at(sub, points[~covered & ~solved])
+    return covered, actives, fallbacks
+
+
+def _search(
+    arrays: StoreArrays,
+    tol: float,
+    step: float,
+    rings: int,
+    walk: int,
+    source: np.ndarray,
+    facet: np.ndarray,
+    own: np.ndarray,
+    near_index: np.ndarray,
+    near_regions: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_covered_piece`, and the witnesses (rows)."""
+    normals, on = arrays.facet_points(source, facet)
+    points = beyond_facets(on, normals, step)
+    near = Pairs(near_index, near_regions)
+    containment = TunedContainment(arrays, tol)
+    return covered_from(arrays, containment, points, own, near, rings, walk), points

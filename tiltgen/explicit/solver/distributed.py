@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import threading
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from functools import partial
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -21,6 +22,7 @@ import numpy as np
 from tiltgen.explicit.solver.evaluation import (
     ChunkResult,
     Evaluator,
+    Shared,
     active_sets_at,
     evaluate_chunk,
 )
@@ -239,46 +241,41 @@ class DaskEvaluator:
     def pieces(self) -> int:
         return _PIECES_PER_THREAD * self.threads
 
-    def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list:
-        """``fn(*common, *item)`` per item, the items dealt out to the worker threads and the
-        owner (see :meth:`_deal`), ``common`` sent once to each worker."""
+    @contextmanager
+    def sharing(self, common: tuple) -> Iterator[Shared]:
         shared = _scatter(self.client, common)
         try:
-            return self._deal(items, (_call, fn, shared), lambda *item: fn(*common, *item))
+            yield Shared(common, shared)
         finally:
             self.client.cancel([shared])
 
-    def active_sets(
-        self, points: np.ndarray, meanwhile: Callable[[], None] | None = None
-    ) -> tuple[list[tuple[int, ...] | None], int]:
+    def map(self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]) -> list:
+        """``fn(*common, *item)`` per item, the items dealt out to the worker threads and the
+        owner (see :meth:`_deal`)."""
+        return self._deal(items, (_call, fn, common.remote), lambda *item: fn(*common.here, *item))
+
+    def map_on_subproblems(
+        self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]
+    ) -> list:
+        task = (_call_on_subproblems, fn, self.problem, common.remote)
+        return self._deal(items, task, lambda *item: fn(self.local, *common.here, *item))
+
+    def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
         pieces = min(self.pieces, points.shape[0] // _SPLIT_POINTS)
         if pieces <= 1:
-            if meanwhile is not None:
-                meanwhile()
             return active_sets_at(self.local, points)
         items = [(part,) for part in np.array_split(points, pieces)]
-        here = partial(active_sets_at, self.local)
-        parts = self._deal(items, (_active_sets, self.problem), here, meanwhile)
+        parts = self._deal(items, (_active_sets, self.problem), partial(active_sets_at, self.local))
         return [a for actives, _ in parts for a in actives], sum(n for _, n in parts)
 
-    def _deal(
-        self,
-        items: Sequence[tuple],
-        task: tuple,
-        here: Callable[..., Any],
-        meanwhile: Callable[[], None] | None = None,
-    ) -> list:
+    def _deal(self, items: Sequence[tuple], task: tuple, here: Callable[..., Any]) -> list:
         """Per item ``task[0](*task[1:], *item)`` on the worker threads, and where the owner
         evaluates too, ``here(*item)`` in this process; the results in the order of the items.
 
         The workers take items from the front, ``_ITEMS_IN_FLIGHT`` per thread at most, and
         the owner takes them from the back whenever it would wait: whoever is faster takes
         more, and all end together to within about one item (the owner has the phase's serial
-        work to do first, and the items differ in cost). ``meanwhile()`` runs in a thread of
-        its own beside the dealing, and the owner takes items only once it is done: run in its
-        place, it left the workers idle once their first items were done (the unreduced M = 2's
-        coverage checks: a block's QPs and the next block's search near their regions, 0.76 s
-        of it, took two jobs 1.49 s where the owner alone took 1.91 s).
+        work to do first, and the items differ in cost).
         """
         out: list[Any] = [None] * len(items)
         front, back = 0, len(items)
@@ -289,7 +286,6 @@ class DaskEvaluator:
         def busy(worker: str | None) -> int:
             return sum(w == worker and not h.finished() for h, (_, _, w) in running.items())
 
-        side = None if meanwhile is None else _Beside(meanwhile)
         try:
             while front < back or running:
                 while front < back:
@@ -299,7 +295,7 @@ class DaskEvaluator:
                     args, future = self._send(task, items[front], w)
                     running[_Fetched(future)] = (front, args, w)
                     front += 1
-                if self.owner_evaluates and front < back and (side is None or side.done()):
+                if self.owner_evaluates and front < back:
                     back -= 1
                     out[back] = here(*items[back])
                 else:
@@ -312,8 +308,6 @@ class DaskEvaluator:
         finally:
             self.client.cancel([f for _, args, _ in running.values() for f in args])
             self.client.cancel([h.future for h in running])
-            if side is not None:
-                side.join()  # its error raised, unless the workers' is
         return out
 
     def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
@@ -379,29 +373,6 @@ class _Fetched:
         return self._out
 
 
-class _Beside:
-    """``fn()`` in a thread of its own, started at once; its error raised where it is joined."""
-
-    def __init__(self, fn: Callable[[], None]) -> None:
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, args=(fn,), daemon=True)
-        self._thread.start()
-
-    def _run(self, fn: Callable[[], None]) -> None:
-        try:
-            fn()
-        except BaseException as exc:  # raised in the thread that joins
-            self._error = exc
-
-    def done(self) -> bool:
-        return not self._thread.is_alive()
-
-    def join(self) -> None:
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-
-
 def _wait_any(handles: Sequence[_Fetched]) -> None:
     """Until the result of one of ``handles`` that a worker is done with is here, or else until
     one still running is done (its thread free)."""
@@ -447,6 +418,13 @@ def _scatter(client: Client, items: tuple) -> Any:
 def _call(fn: Callable[..., Any], common: tuple, *item: Any) -> Any:
     """On a worker: ``fn(*common, *item)``."""
     return fn(*common, *item)
+
+
+def _call_on_subproblems(
+    fn: Callable[..., Any], problem: tuple[str, LDPForm, Tolerances], common: tuple, *item: Any
+) -> Any:
+    """On a worker: ``fn(sub, *common, *item)`` with this thread's subproblems."""
+    return fn(_subproblems(problem), *common, *item)
 
 
 def _evaluate(

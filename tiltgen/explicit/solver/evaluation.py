@@ -12,7 +12,8 @@ bounded by the chunk.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -109,6 +110,14 @@ def active_sets_at(
     return [sub.active_set_at(t) for t in points], sub.n_qp_fallback - before
 
 
+class Shared(NamedTuple):
+    """Arguments that every item of a map reads (:meth:`Evaluator.sharing`): ``here`` in this
+    process, ``remote`` where the workers have them (None without workers)."""
+
+    here: tuple
+    remote: Any = None
+
+
 class Evaluator(Protocol):
     """Evaluates chunks of candidates, up to ``depth`` of them in flight at once (submitted and
     not yet collected by :meth:`result`)."""
@@ -137,13 +146,27 @@ class Evaluator(Protocol):
         """The result of a submitted chunk (waits for it)."""
         ...
 
-    def active_sets(
-        self, points: np.ndarray, meanwhile: Callable[[], None] | None = None
-    ) -> tuple[list[tuple[int, ...] | None], int]:
+    def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
         """:func:`active_sets_at` of the points (each QP on its own: the answers do not depend
-        on where they are computed); ``meanwhile()`` runs in this process (in a thread of its
-        own while workers solve them, before this process takes any) once: the coverage checks'
-        containment tests of the next block."""
+        on where they are computed)."""
+        ...
+
+    pieces: int  # the parts worth cutting a map into (one per evaluator and more)
+
+    def sharing(self, common: tuple) -> AbstractContextManager[Shared]:
+        """``common`` sent once to every worker, for the maps within the context."""
+        ...
+
+    def map(self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]) -> list:
+        """``fn(*common, *item)`` for each item (on the workers and here), the results in
+        order; ``common`` from :meth:`sharing`."""
+        ...
+
+    def map_on_subproblems(
+        self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]
+    ) -> list:
+        """:meth:`map` of ``fn(sub, *common, *item)``, ``sub`` the :class:`Subproblems` of the
+        problem where the item runs (QPs at points within a piece of work)."""
         ...
 
     def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
@@ -157,8 +180,8 @@ class Evaluator(Protocol):
 
 
 class SerialEvaluator:
-    """:class:`Evaluator` in this process: one chunk at a time, of the stacked batch size (and
-    an :class:`.adjacency.PairMap` of one piece)."""
+    """:class:`Evaluator` in this process: one chunk at a time, of the stacked batch size, and
+    maps of one piece."""
 
     depth = 1
     pieces = 1
@@ -182,15 +205,20 @@ class SerialEvaluator:
         actives, hints = handle  # type: ignore[misc]
         return evaluate_chunk(self.sub, actives, hints)
 
-    def active_sets(
-        self, points: np.ndarray, meanwhile: Callable[[], None] | None = None
-    ) -> tuple[list[tuple[int, ...] | None], int]:
-        if meanwhile is not None:
-            meanwhile()
+    def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
         return active_sets_at(self.sub, points)
 
-    def map(self, fn: Callable[..., Any], common: tuple, items: Sequence[tuple]) -> list:
-        return [fn(*common, *item) for item in items]
+    @contextmanager
+    def sharing(self, common: tuple) -> Iterator[Shared]:
+        yield Shared(common)
+
+    def map(self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]) -> list:
+        return [fn(*common.here, *item) for item in items]
+
+    def map_on_subproblems(
+        self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]
+    ) -> list:
+        return [fn(self.sub, *common.here, *item) for item in items]
 
     def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
         return fn(*args), here()

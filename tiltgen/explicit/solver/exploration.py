@@ -165,13 +165,10 @@ class Explorer:
             # The owner's own work per chunk: what bounds the speed-up of many workers.
             self.seconds_owner += time.perf_counter() - t0
 
-    def active_sets_at(
-        self, points: np.ndarray, meanwhile: Callable[[], None] | None = None
-    ) -> list[tuple[int, ...] | None]:
+    def active_sets_at(self, points: np.ndarray) -> list[tuple[int, ...] | None]:
         """The QP's optimal active set at each point (rows; None where it is infeasible),
-        computed by the evaluator (on its workers, where there are many points, while this
-        process runs ``meanwhile()``)."""
-        actives, fallbacks = self.evaluator.active_sets(points, meanwhile)
+        computed by the evaluator (on its workers, where there are many points)."""
+        actives, fallbacks = self.evaluator.active_sets(points)
         self.n_qp_fallback += fallbacks
         return actives
 
@@ -545,7 +542,7 @@ def _adjacency(
         hints=hints,
         laws=laws,
         tol=ex.settings.tolerances,
-        pair_map=ex.evaluator if hasattr(ex.evaluator, "map") else None,
+        pair_map=ex.evaluator,
     )
 
 

@@ -51,6 +51,36 @@ def box_rows(box: np.ndarray, nf: int) -> tuple[np.ndarray, np.ndarray]:
     return np.vstack((eye, -eye))[box], np.ones(box.size)  # as .region_rows makes them
 
 
+@dataclass(frozen=True, slots=True)
+class StoreArrays:
+    """What the containment tests read of a :class:`RegionStore`, as arrays: its stacked rows
+    and their offsets, its graph, the region across each row and the points on the facets.
+    A snapshot, sent to the workers whole (the methods are the store's)."""
+
+    stacked: np.ndarray
+    offsets: np.ndarray
+    indptr: np.ndarray
+    indices: np.ndarray
+    across_rows: np.ndarray
+    on: np.ndarray
+
+    def __len__(self) -> int:
+        return self.offsets.size - 1
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.stacked, self.offsets
+
+    def graph(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.indptr, self.indices
+
+    def across(self) -> np.ndarray:
+        return self.across_rows
+
+    def facet_points(self, source: np.ndarray, facet: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        at = self.offsets[source] + facet
+        return self.stacked[at, :-1], self.on[at]
+
+
 class RegionStore:
     """The regions in the order found, by active set and by the subsets one constraint smaller,
     and all their rows ``[A | -b]`` (``[A | -b] (t; 1) <= 0`` inside; box facets left out, so
@@ -122,14 +152,24 @@ class RegionStore:
         """The rows of ``A`` and the points on the facets ``facet[k]`` (rows of region
         ``source[k]``'s ``A``) the witnesses are taken from: ``(normals, points)``."""
         rows, offsets = self.rows()
+        at = offsets[source] + facet
+        return rows[at, :-1], self._facet_points()[at]
+
+    def _facet_points(self) -> np.ndarray:
+        """The points on all rows' facets (the rows of :meth:`rows`)."""
+        _, offsets = self.rows()
         done = self._on_done
         if done < len(self.regions):
             lo, hi = int(offsets[done]), int(offsets[-1])
             self._on = _room_for(self._on, lo, hi)
             self._on[lo:hi] = np.vstack([r.on for r in self.regions[done:]])
             self._on_done = len(self.regions)
-        at = offsets[source] + facet
-        return rows[at, :-1], self._on[at]
+        return self._on[: offsets[-1]]
+
+    def arrays(self) -> StoreArrays:
+        """The store as the containment tests read it, now (:class:`StoreArrays`)."""
+        rows, offsets = self.rows()
+        return StoreArrays(rows, offsets, *self.graph(), self.across(), self._facet_points())
 
     def graph(self) -> tuple[np.ndarray, np.ndarray]:
         """The regions' :meth:`near` relation as adjacency lists: region ``j``'s neighbours are
