@@ -1,5 +1,6 @@
 """Large, unreduced mp-QPs of the tiltrotor's shape, serial against --jobs 2 (Dask) and against
-PPOPT, side by side in one run; then the tiltrotor with control horizon M = 2 with two jobs.
+PPOPT, side by side in one run; then the tiltrotor with control horizon M = 2 with two jobs and
+serially (one run each).
 
 The unreduced problems are the condensed QP of eq. (8)-(16) of the default configuration with
 every input and state row kept (24 states, 4 inputs, horizon 5, M = 1 and M = 2; rows on x_a
@@ -248,13 +249,19 @@ def main(argv: list[str] | None = None) -> None:
             return
         path = tmp / "tiltrotor_M2.npz"
         save_mpqp(tiltrotor(2, unreduced=False), path)
+        # One run each (4-8 minutes serially), the two-job one first: the target's run.
         two = run_child(path, JOBS, tmp / "m2")
+        one = run_child(path, 0, tmp / "m2-serial")
         workers = ", ".join(f"{w / 1e9:.2f}" for w in two["workers_peak"])
         print(
             f"tiltrotor M = 2 ({JOBS} jobs): {two['regions']} regions in "
             f"{two['seconds'] / 60:.1f} min, peak of the owner {two['peak'] / 1e9:.2f} GB "
             f"(target 4), of the workers {workers} GB; "
-            f"verify {verdict(path, tmp / 'm2')}",
+            f"verify {verdict(path, tmp / 'm2')}; serially {one['seconds'] / 60:.1f} min "
+            f"({one['peak'] / 1e9:.2f} GB), speed-up {one['seconds'] / two['seconds']:.2f} "
+            f"(one run each; exploration / coverage checks / adjacency {_phases(one)} s serial, "
+            f"{_phases(two)} s with {JOBS} jobs; "
+            f"{'same' if one['hash'] == two['hash'] else 'DIFFERENT'} partitions)",
             flush=True,
         )
 

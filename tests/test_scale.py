@@ -130,11 +130,13 @@ def _assert_only_the_problem_held(cluster, evaluator) -> None:
 
 @pytest.fixture
 def deal_every_map(monkeypatch):
-    """The adjacency's pairs and the QPs at points dealt out however few there are."""
-    from tiltgen.explicit.solver import adjacency, distributed
+    """The adjacency's pairs, the QPs at points and the coverage checks' witnesses dealt out
+    however few there are."""
+    from tiltgen.explicit.solver import adjacency, coverage, distributed
 
     monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
     monkeypatch.setattr(distributed, "_SPLIT_POINTS", 1)
+    monkeypatch.setattr(coverage, "_SEARCH_PIECE", 64)
 
 
 def _ldp() -> LDPForm:
@@ -178,7 +180,7 @@ def test_dask_local_cluster_gives_the_serial_partition(
     assert _dask_settings() == settings
     assert part.content_hash() == serial.content_hash()
     assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]
-    assert {"_call", "_active_sets", "region_laws"} <= set(sent)
+    assert {"_call", "_active_sets", "_call_on_subproblems", "region_laws"} <= set(sent)
 
 
 def test_synth_on_a_running_scheduler_gives_the_serial_partition(serial, tmp_path, deal_every_map):

@@ -243,22 +243,30 @@ class DaskEvaluator:
 
     @contextmanager
     def sharing(self, common: tuple) -> Iterator[Shared]:
-        shared = _scatter(self.client, common)
+        sent = _SentOnce(self.client, common)
         try:
-            yield Shared(common, shared)
+            yield Shared(common, sent)
         finally:
-            self.client.cancel([shared])
+            sent.cancel()
 
     def map(self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]) -> list:
         """``fn(*common, *item)`` per item, the items dealt out to the worker threads and the
-        owner (see :meth:`_deal`)."""
-        return self._deal(items, (_call, fn, common.remote), lambda *item: fn(*common.here, *item))
+        owner (see :meth:`_deal`); one item runs here where the owner evaluates (a small
+        problem's map: the unreduced M = 1's coverage checks took 0.2 s with two jobs dealt
+        out against 0.1 s serially)."""
+        here = partial(_call, fn, common.here)
+        if len(items) == 1 and self.owner_evaluates:
+            return [here(*items[0])]
+        return self._deal(items, (_call, fn, common.remote.futures()), here)
 
     def map_on_subproblems(
         self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]
     ) -> list:
-        task = (_call_on_subproblems, fn, self.problem, common.remote)
-        return self._deal(items, task, lambda *item: fn(self.local, *common.here, *item))
+        here = partial(fn, self.local, *common.here)
+        if len(items) == 1 and self.owner_evaluates:
+            return [here(*items[0])]
+        task = (_call_on_subproblems, fn, self.problem, common.remote.futures())
+        return self._deal(items, task, here)
 
     def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
         pieces = min(self.pieces, points.shape[0] // _SPLIT_POINTS)
@@ -333,6 +341,23 @@ class DaskEvaluator:
 
     def close(self) -> None:
         self.client.cancel(self.problem)
+
+
+class _SentOnce:
+    """``common`` on every worker, sent when a map first deals out an item (a map that runs
+    here sends nothing); released by :meth:`cancel`."""
+
+    def __init__(self, client: Client, common: tuple) -> None:
+        self.client, self.common, self._futures = client, common, None
+
+    def futures(self) -> Any:
+        if self._futures is None:
+            self._futures = _scatter(self.client, self.common)
+        return self._futures
+
+    def cancel(self) -> None:
+        if self._futures is not None:
+            self.client.cancel([self._futures])
 
 
 class _Fetched:

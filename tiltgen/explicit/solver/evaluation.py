@@ -112,7 +112,8 @@ def active_sets_at(
 
 class Shared(NamedTuple):
     """Arguments that every item of a map reads (:meth:`Evaluator.sharing`): ``here`` in this
-    process, ``remote`` where the workers have them (None without workers)."""
+    process, ``remote`` the evaluator's handle to their copies on its workers (None without
+    workers)."""
 
     here: tuple
     remote: Any = None
