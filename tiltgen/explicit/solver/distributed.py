@@ -251,9 +251,8 @@ class DaskEvaluator:
 
     def map(self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]) -> list:
         """``fn(*common, *item)`` per item, the items dealt out to the worker threads and the
-        owner (see :meth:`_deal`); one item runs here where the owner evaluates (a small
-        problem's map: the unreduced M = 1's coverage checks took 0.2 s with two jobs dealt
-        out against 0.1 s serially)."""
+        owner (see :meth:`_deal`); one item runs here where the owner evaluates (sending it
+        would only add the round trip)."""
         here = partial(_call, fn, common.here)
         if len(items) == 1 and self.owner_evaluates:
             return [here(*items[0])]
