@@ -263,36 +263,22 @@ class _SearchPieces(Sequence[tuple]):
             raise IndexError(k)
         piece = self.probes[k * _SEARCH_PIECE : (k + 1) * _SEARCH_PIECE]
         own, near = near_start(self.store, [p.near for p in piece])
-        walk = _WALK_STEPS if self.rings > 1 else 0
-        item = (self.rings, walk, *probe_facets(piece), own, *near)
+        item = (self.rings, *probe_facets(piece), own, *near)
         if not self.solve:
             return item
         return (*item, np.fromiter((p.solved for p in piece), dtype=bool, count=len(piece)))
 
 
-def _covered_piece(
-    arrays: StoreArrays,
-    tol: float,
-    step: float,
-    rings: int,
-    walk: int,
-    source: np.ndarray,
-    facet: np.ndarray,
-    own: np.ndarray,
-    near_index: np.ndarray,
-    near_regions: np.ndarray,
-) -> np.ndarray:
-    """On any evaluator: per witness (beyond facet ``facet[k]`` of region ``source[k]``), whether
-    a region near its set contains it (:func:`.containment.covered_from` of the set's region
-    ``own[k]`` and the regions of sets one constraint apart, ``near_regions`` for the witnesses
-    ``near_index``). Arrays in and out: a list goes through Dask's messages item by item."""
-    return _search(arrays, tol, step, rings, walk, source, facet, own, near_index, near_regions)[0]
+def _covered_piece(*piece: Any) -> np.ndarray:
+    """On any evaluator: the coverage of :func:`_search` (arrays in and out: a list goes through
+    Dask's messages item by item)."""
+    return _search(*piece)[0]
 
 
 def _solve_uncovered(
     sub: Subproblems, *piece: Any
 ) -> tuple[np.ndarray, list[tuple[int, ...] | None], int]:
-    """On any evaluator (``sub``: its subproblems): :func:`_covered_piece` of ``piece[:-1]``,
+    """On any evaluator (``sub``: its subproblems): :func:`_search` of ``piece[:-1]``,
     and the QP's active set at each witness not covered there and not ``solved`` before
     (``piece[-1]``) with the QPs the reference solver decided (:func:`.evaluation.active_sets_at`):
     the search and the QPs of a witness in one piece, so that neither waits for the other."""
@@ -307,16 +293,20 @@ def _search(
     tol: float,
     step: float,
     rings: int,
-    walk: int,
     source: np.ndarray,
     facet: np.ndarray,
     own: np.ndarray,
     near_index: np.ndarray,
     near_regions: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_covered_piece`, and the witnesses (rows)."""
+    """Per witness (beyond facet ``facet[k]`` of region ``source[k]``): whether a region near
+    its set contains it (:func:`.containment.covered_from` with ``rings``, and the walk across
+    facets before more than one, of the set's region ``own[k]`` and the regions of sets one
+    constraint apart, ``near_regions`` for the witnesses ``near_index``); and the witnesses
+    (rows)."""
     normals, on = arrays.facet_points(source, facet)
     points = beyond_facets(on, normals, step)
     near = Pairs(near_index, near_regions)
+    walk = _WALK_STEPS if rings > 1 else 0
     containment = TunedContainment(arrays, tol)
     return covered_from(arrays, containment, points, own, near, rings, walk), points

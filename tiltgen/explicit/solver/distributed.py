@@ -251,21 +251,24 @@ class DaskEvaluator:
 
     def map(self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]) -> list:
         """``fn(*common, *item)`` per item, the items dealt out to the worker threads and the
-        owner (see :meth:`_deal`); one item runs here where the owner evaluates (sending it
-        would only add the round trip)."""
-        here = partial(_call, fn, common.here)
-        if len(items) == 1 and self.owner_evaluates:
-            return [here(*items[0])]
-        return self._deal(items, (_call, fn, common.remote.futures()), here)
+        owner (see :meth:`_deal_shared`)."""
+        return self._deal_shared(items, (_call, fn), common, partial(_call, fn, common.here))
 
     def map_on_subproblems(
         self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]
     ) -> list:
-        here = partial(fn, self.local, *common.here)
+        task = (_call_on_subproblems, fn, self.problem)
+        return self._deal_shared(items, task, common, partial(fn, self.local, *common.here))
+
+    def _deal_shared(
+        self, items: Sequence[tuple], task: tuple, common: Shared, here: Callable[..., Any]
+    ) -> list:
+        """:meth:`_deal` of ``task`` with the workers' copies of ``common`` as its last
+        argument, sent only when an item is dealt out: one item runs here where the owner
+        evaluates (sending it would only add the round trip)."""
         if len(items) == 1 and self.owner_evaluates:
             return [here(*items[0])]
-        task = (_call_on_subproblems, fn, self.problem, common.remote.futures())
-        return self._deal(items, task, here)
+        return self._deal(items, (*task, common.remote.futures()), here)
 
     def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
         pieces = min(self.pieces, points.shape[0] // _SPLIT_POINTS)

@@ -45,6 +45,15 @@ def _room_for(buffer: np.ndarray, lo: int, hi: int) -> np.ndarray:
     return grown
 
 
+def _at_facets(
+    rows: np.ndarray, offsets: np.ndarray, on: np.ndarray, source: np.ndarray, facet: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The normals (rows of ``[A | -b]`` without ``-b``) and points ``on`` of the facets
+    ``facet[k]`` of regions ``source[k]``."""
+    at = offsets[source] + facet
+    return rows[at, :-1], on[at]
+
+
 def box_rows(box: np.ndarray, nf: int) -> tuple[np.ndarray, np.ndarray]:
     """The rows ``A t <= b`` of the box facets ``box`` (indices into ``[I; -I] t <= 1``)."""
     eye = np.eye(nf)
@@ -77,8 +86,7 @@ class StoreArrays:
         return self.across_rows
 
     def facet_points(self, source: np.ndarray, facet: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        at = self.offsets[source] + facet
-        return self.stacked[at, :-1], self.on[at]
+        return _at_facets(self.stacked, self.offsets, self.on, source, facet)
 
 
 class RegionStore:
@@ -152,8 +160,7 @@ class RegionStore:
         """The rows of ``A`` and the points on the facets ``facet[k]`` (rows of region
         ``source[k]``'s ``A``) the witnesses are taken from: ``(normals, points)``."""
         rows, offsets = self.rows()
-        at = offsets[source] + facet
-        return rows[at, :-1], self._facet_points()[at]
+        return _at_facets(rows, offsets, self._facet_points(), source, facet)
 
     def _facet_points(self) -> np.ndarray:
         """The points on all rows' facets (the rows of :meth:`rows`)."""
