@@ -8,7 +8,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-__all__ = ["concatenated_ranges", "contains_matrix", "reverse_row_pairs"]
+__all__ = ["concatenated_ranges", "contains_matrix", "reverse_row_pairs", "sorted_unique"]
 
 
 # contains_matrix multiplies blocks of rows by at least this many points at a time (or all the
@@ -90,6 +90,17 @@ def concatenated_ranges(starts: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarr
     return np.repeat(starts - begins, sizes) + np.arange(int(sizes.sum())), begins
 
 
+def sorted_unique(x: np.ndarray) -> np.ndarray:
+    """``np.unique`` of a 1-D array, which is sorted in place (no second copy of a large one):
+    numpy 2.4's hashing took 0.6-0.9 s for 10^6 integers where the sort takes 10-15 ms (the
+    rings' pair keys, the adjacency's pair codes)."""
+    x.sort()
+    first = np.empty(x.size, dtype=bool)
+    first[:1] = True
+    np.not_equal(x[1:], x[:-1], out=first[1:])
+    return x[first]
+
+
 # Speed tuning: the window searches compare at most about this many entries at a time
 # (bounded memory).
 _WINDOW_ENTRIES = 1 << 20
@@ -152,18 +163,13 @@ def reverse_row_pairs(
             found_v.append(v)
         else:
             # unique per block too: 0.05 GB less at the peak of the M = 2 tiltrotor's search
-            codes.append(np.unique(_pair_codes(u, v, once_by, rank)))
+            codes.append(sorted_unique(_pair_codes(u, v, once_by, rank)))
     if key is None:
         return np.concatenate(found_u), np.concatenate(found_v)
-    # Rows taken in both orientations meet twice (np.unique would hold three copies).
+    # Rows taken in both orientations meet twice.
     code = np.concatenate(codes)
     del codes
-    code.sort()
-    first = np.empty(code.size, dtype=bool)
-    first[:1] = True
-    np.not_equal(code[1:], code[:-1], out=first[1:])
-    code = code[first]
-    del first
+    code = sorted_unique(code)
     u = code // n
     code %= n  # in place: its rank of v (the codes are the bulk of the memory here)
     return u, by_rank[code]

@@ -46,6 +46,7 @@ _ENTRIES = 1 << 14
 # instead of gathering every pair's rows (4-5x faster from the unreduced M = 1's 1.4 million on).
 _GROUPED = 1 << 16
 _LAW_PAIRS = 1 << 14  # candidate pairs per vectorised law comparison
+_LAW_KEYS = 3  # projections of the laws on a hyperplane (see _LawKeys)
 # Candidate pairs per piece at least where the pairs are dealt out (fewer: tested in this
 # process). Every worker gets the facets' rows first: the unreduced M = 1's 7,803 pairs (0.15 s)
 # took two jobs 0.23-0.27 s in 8 pieces against 0.18-0.23 s here, alternately in one cluster.
@@ -238,10 +239,25 @@ def _candidate_pairs(
     if law_keys is None:
         u, v = reverse_row_pairs(x, tol.match, once_by=region[idx])
     else:
-        key = law_keys.project(region[idx], x[:, :-1], x[:, -1])
+        # Searched along the first key; the others rule out most of what that leaves.
+        keys = law_keys.project(region[idx], x[:, :-1], x[:, -1])
         slack = law_keys.slack(x[:, -1], tol.match)
-        u, v = reverse_row_pairs(x, tol.match, key, slack, once_by=region[idx])
+        u, v = reverse_row_pairs(x, tol.match, keys[:, 0], slack, once_by=region[idx])
+        u, v = _near_keys(keys[:, 1:], slack, u, v)
     return idx[u], idx[v]
+
+
+def _near_keys(
+    keys: np.ndarray, slack: float, u: np.ndarray, v: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs ``(u, v)`` whose ``keys`` (rows: one column per key) all differ by at most
+    ``slack``, in blocks of ``_LAW_PAIRS`` (bounded temporaries)."""
+    keep = np.ones(u.size, dtype=bool)
+    for lo in range(0, u.size, _LAW_PAIRS):
+        uu, vv = u[lo : lo + _LAW_PAIRS], v[lo : lo + _LAW_PAIRS]
+        gap = np.abs(keys[uu] - keys[vv]).max(axis=1, initial=0.0)
+        keep[lo : lo + uu.size] = gap <= slack
+    return u[keep], v[keep]
 
 
 class _LawKeys:
@@ -250,8 +266,10 @@ class _LawKeys:
 
     On the hyperplane ``a't = b`` (``a`` unit) of a facet of region ``r``, its law is
     ``R = [Kt_r - (Kt_r a) a' | (Kt_r a) b + ct_r]`` (the same for ``(-a, -b)``); the laws of
-    two regions sharing a piece of it are equal there. :meth:`project` is one fixed random
-    projection of ``R`` (unit), so that candidate pairs can be searched by it.
+    two regions sharing a piece of it are equal there. :meth:`project` gives ``_LAW_KEYS`` fixed
+    random projections of ``R`` (unit), so that candidate pairs can be searched by the first and
+    sifted by the others: on the M = 2 tiltrotor's partition the first leaves 10.9 million
+    pairs, whose laws agree for 0.53 million, and telling them apart by :meth:`agree` took 23 s.
     """
 
     def __init__(
@@ -270,27 +288,29 @@ class _LawKeys:
         scale = np.abs(self.ct).max(axis=1, initial=0.0) + sums
         self.bound = tol.law_rtol * max(1.0, float(scale.max(initial=0.0)))
         nz, nf = self.ct.shape[1], self.Kt.shape[2]
-        L = np.random.default_rng(54321).standard_normal(nz * (nf + 1))
-        L /= np.linalg.norm(L)
-        self.L_K, self.L_c = L[: nz * nf].reshape(nz, nf), L[nz * nf :]
+        L = np.random.default_rng(54321).standard_normal((_LAW_KEYS, nz * (nf + 1)))
+        L /= np.linalg.norm(L, axis=1, keepdims=True)
+        self.L_K, self.L_c = L[:, : nz * nf].reshape(_LAW_KEYS, nz, nf), L[:, nz * nf :]
         self.K_norm = float(np.sqrt((self.Kt**2).sum(axis=(1, 2))).max(initial=0.0))
 
     def project(self, r: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """``<R, L>`` of the rows ``a't = b`` of regions ``r``:
+        """``<R, L>`` of the rows ``a't = b`` of regions ``r`` for each key's ``L`` (columns):
         ``<Kt_r, L_K> + ct_r L_c + (Kt_r a) (b L_c - L_K a)``."""
-        per_region = np.einsum("rzf,zf->r", self.Kt, self.L_K) + self.ct @ self.L_c
+        per_region = np.einsum("rzf,lzf->rl", self.Kt, self.L_K) + self.ct @ self.L_c.T
         out = per_region[r]
         for lo in range(0, r.size, _LAW_PAIRS):
             rr, aa = r[lo : lo + _LAW_PAIRS], a[lo : lo + _LAW_PAIRS]
             Ka = np.einsum("pzf,pf->pz", self.Kt[rr], aa)
-            w = b[lo : lo + _LAW_PAIRS, None] * self.L_c - aa @ self.L_K.T
-            out[lo : lo + rr.size] += np.einsum("pz,pz->p", Ka, w)
+            w = b[lo : lo + _LAW_PAIRS, None, None] * self.L_c - np.einsum(
+                "lzf,pf->plz", self.L_K, aa
+            )
+            out[lo : lo + rr.size] += np.einsum("pz,plz->pl", Ka, w)
         return out
 
     def slack(self, b: np.ndarray, match: float) -> float:
-        """A bound on ``|project(u) - project(v)|`` for every pair of rows within ``match`` of
-        each other's negative whose laws :meth:`agree`: ``|R_u - R_v| <= sqrt(nz) bound`` on
-        ``u``'s hyperplane (each component's difference is at most ``bound`` in l1), plus
+        """A bound on each key's ``|project(u) - project(v)|`` for every pair of rows within
+        ``match`` of each other's negative whose laws :meth:`agree`: ``|R_u - R_v| <= sqrt(nz)
+        bound`` on ``u``'s hyperplane (each component's difference is at most ``bound`` in l1), plus
         what ``v``'s row being off ``u``'s by ``match`` moves ``R_v``
         (``|Kt| (4 + max |b|) match``), with room for round-off."""
         nz = self.ct.shape[1]

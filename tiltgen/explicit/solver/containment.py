@@ -16,7 +16,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from tiltgen.explicit.polytope import concatenated_ranges, contains_matrix
+from tiltgen.explicit.polytope import concatenated_ranges, contains_matrix, sorted_unique
 from tiltgen.explicit.solver.region_store import RegionStore
 
 # Speed tuning, not tolerances: the thresholds that choose among equivalent strategies.
@@ -260,11 +260,11 @@ def _search_rings(
     first = np.flatnonzero(np.diff(by_point, prepend=-1))[::_RING_POINTS]
     for lo, hi in zip(first.tolist(), [*first[1:].tolist(), by_point.size], strict=True):
         k, j = by_point[lo:hi], regions[lo:hi]
-        seen = np.unique(k * nr + j)  # sorted pair keys, kept sorted by merging
+        seen = sorted_unique(k * nr + j)  # sorted pair keys, kept sorted by merging
         for ring in range(rings):
             degree = indptr[j + 1] - indptr[j]
             step, _starts = concatenated_ranges(indptr[j], degree)
-            key = np.unique(np.repeat(k, degree) * nr + indices[step])
+            key = sorted_unique(np.repeat(k, degree) * nr + indices[step])
             # Binary searches in the sorted keys seen, not np.isin and np.union1d: those sort
             # everything seen again at every ring (60 % of the search on the default problem).
             at = np.searchsorted(seen, key)
