@@ -81,8 +81,8 @@ class _Recording:
             def map_on_subproblems(self, fn, common, items):
                 return inner.map_on_subproblems(fn, common, items)
 
-            def beside(self, fn, args, here):
-                return inner.beside(fn, args, here)
+            def map_beside(self, fn, common, items, here):
+                return inner.map_beside(fn, common, items, here)
 
             def close(self) -> None:
                 pass
@@ -103,16 +103,16 @@ def test_frontier_in_bounded_chunks_gives_the_same_partition(serial, size, depth
 
 
 def test_witnesses_in_pieces_give_the_same_partition(serial, monkeypatch):
-    """The coverage checks' searches and QPs in pieces of 3 witnesses, blocks of 8: the
-    partition of the default pieces."""
+    """The coverage checks' searches and QPs in pieces of 3 witnesses, their sets queued in
+    blocks of 8: the partition of the default pieces."""
     from tiltgen.explicit.solver import coverage
 
     monkeypatch.setattr(coverage, "_SEARCH_PIECE", 3)
     monkeypatch.setattr(coverage, "_PROBE_BLOCK", 8)
     rec = _InPieces(1)
     part = solve(_problem(), progress=False, cluster=rec)
-    solving = [n for fn, n in rec.calls if fn == "_solve_uncovered"]
-    searching = [n for fn, n in rec.calls if fn == "_covered_piece"]
+    solving = [n for fn, sizes in rec.calls if fn == "_solve_uncovered" for n in sizes]
+    searching = [n for fn, sizes in rec.calls if fn == "_covered_piece" for n in sizes]
     assert max(solving) == 3 and len(solving) > 1 and searching
     assert part.content_hash() == serial.content_hash()
 
@@ -130,13 +130,14 @@ def _assert_only_the_problem_held(cluster, evaluator) -> None:
 
 @pytest.fixture
 def deal_every_map(monkeypatch):
-    """The adjacency's pairs, the QPs at points and the coverage checks' witnesses dealt out
-    however few there are."""
-    from tiltgen.explicit.solver import adjacency, coverage, distributed
+    """The adjacency's pairs, the QPs at points, the coverage checks' witnesses and the laws
+    dealt out however few there are."""
+    from tiltgen.explicit.solver import adjacency, coverage, distributed, exploration
 
     monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
     monkeypatch.setattr(distributed, "_SPLIT_POINTS", 1)
     monkeypatch.setattr(coverage, "_SEARCH_PIECE", 64)
+    monkeypatch.setattr(exploration, "_LAW_REGIONS", 5)
 
 
 def _ldp() -> LDPForm:
@@ -151,7 +152,7 @@ def test_dask_local_cluster_gives_the_serial_partition(
 ):
     """Two evaluators on a LocalCluster (two workers, or the owner and one worker), chunks
     given to whichever is free, the adjacency's pairs and the coverage checks' QPs at points
-    split between them, the laws on a worker: the same regions in the same order."""
+    split between them, the laws in pieces: the same regions in the same order."""
     from tiltgen.explicit.solver import distributed
     from tiltgen.explicit.solver.distributed import DaskCluster, DaskEvaluator
 
@@ -159,7 +160,7 @@ def test_dask_local_cluster_gives_the_serial_partition(
     send = DaskEvaluator._send
 
     def recording_send(self, task, item, worker):
-        sent.append(task[0].__name__)
+        sent.append(task[1 if task[0] is distributed._call else 0].__name__)
         return send(self, task, item, worker)
 
     monkeypatch.setattr(DaskEvaluator, "_send", recording_send)
@@ -180,7 +181,8 @@ def test_dask_local_cluster_gives_the_serial_partition(
     assert _dask_settings() == settings
     assert part.content_hash() == serial.content_hash()
     assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]
-    assert {"_call", "_active_sets", "_call_on_subproblems", "region_laws"} <= set(sent)
+    maps = {"_adjacent_pairs", "_covered_piece", "_region_laws"}
+    assert maps | {"_active_sets", "_call_on_subproblems"} <= set(sent)
 
 
 def test_synth_on_a_running_scheduler_gives_the_serial_partition(serial, tmp_path, deal_every_map):
@@ -337,7 +339,7 @@ def test_a_failing_piece_is_raised_by_the_map_and_releases_the_rest(owner_evalua
 
 class _InPieces:
     """A cluster evaluating in this process whose maps come in ``pieces`` parts (the adjacency's
-    pairs; ``calls``: the function and the items of each map)."""
+    pairs; ``calls``: the function of each map and the sizes of its items' second arrays)."""
 
     def __init__(self, pieces: int) -> None:
         self.pieces, self.calls = pieces, []
@@ -349,11 +351,11 @@ class _InPieces:
             pieces = rec.pieces
 
             def map(self, fn, common, items):
-                rec.calls.append((fn.__name__, len(items)))
+                rec.calls.append((fn.__name__, [np.size(item[1]) for item in items]))
                 return super().map(fn, common, items)
 
             def map_on_subproblems(self, fn, common, items):
-                rec.calls.append((fn.__name__, len(items)))
+                rec.calls.append((fn.__name__, [np.size(item[1]) for item in items]))
                 return super().map_on_subproblems(fn, common, items)
 
         return Evaluator(ldp, tol)
@@ -366,7 +368,7 @@ def test_adjacency_in_pieces_gives_the_same_partition(serial, monkeypatch):
     monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
     rec = _InPieces(3)
     part = solve(_problem(), progress=False, cluster=rec)
-    assert [n for fn, n in rec.calls if fn == "_adjacent_pairs"] == [3]
+    assert [len(sizes) for fn, sizes in rec.calls if fn == "_adjacent_pairs"] == [3]
     assert part.content_hash() == serial.content_hash()
     np.testing.assert_array_equal(part.adjacency, serial.adjacency)
 

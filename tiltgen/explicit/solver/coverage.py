@@ -47,10 +47,11 @@ _WALK_STEPS = 16
 # evaluator (the points computed there from the store's arrays, sent once): the same pieces
 # whatever the number of evaluators, so that the same arithmetic decides each witness.
 _SEARCH_PIECE = 1 << 14
-# The QPs at the witnesses that no region near their set contains go in blocks of this many
-# (their points are recomputed, not kept: 25 MB a block); each block's QPs are dealt out to the
-# evaluators and end together: in blocks of 32,768 the unreduced M = 2's coverage checks took
-# two jobs 16.4-18.2 s, in blocks of 131,072 14.5-14.7 s (serially 15.9-16.5 against 16.2-16.8 s).
+# The witnesses whose QP a search left open are queued in blocks of this many (their points
+# are recomputed, not kept: 25 MB a block). The searches and QPs themselves are one map:
+# dealt out in blocks, every block's end left an evaluator idle (the unreduced M = 2's coverage
+# checks took two jobs 16.4-18.2 s in blocks of 32,768 witnesses, 14.5-14.7 s in blocks of
+# 131,072).
 _PROBE_BLOCK = 1 << 17
 
 
@@ -134,7 +135,7 @@ class Coverage:
         infeasible (the facet bounds the feasible set), else the QP's active set is queued and
         its region searched, with the regions up to ``_RINGS`` steps from it; only what is still
         open is tested against all regions. The searches and the QPs go to the evaluators in
-        pieces (:func:`_solve_uncovered`, :func:`_covered_piece`), in blocks. Returns the
+        pieces (:func:`_solve_uncovered`, :func:`_covered_piece`), one map each. Returns the
         feasible witnesses that no region contains and whose set was not just queued, and
         whether a set was queued.
         """
@@ -142,17 +143,19 @@ class Coverage:
         dropped, queued, solved, new = set(), set(), [], False
         with ex.evaluator.sharing(self._search_common()) as common:
             todo = [p for p in ex.probes if not p.covered]
-            for lo in range(0, len(todo), _PROBE_BLOCK):
-                block = todo[lo : lo + _PROBE_BLOCK]
-                pieces = _SearchPieces(ex.store, block, rings=1, solve=True)
-                results = ex.evaluator.map_on_subproblems(_solve_uncovered, common, pieces)
-                covered = np.concatenate([np.zeros(0, dtype=bool), *(r[0] for r in results)])
-                for probe, hit in zip(block, covered.tolist(), strict=True):
-                    probe.covered = hit
-                ask = [p for p in block if not p.covered and not p.solved]
-                actives = [a for _, piece, _ in results for a in piece]
-                ex.n_qp_fallback += sum(n for _, _, n in results)
-                for probe, point, active in zip(ask, self.points(ask), actives, strict=True):
+            pieces = _SearchPieces(ex.store, todo, rings=1, solve=True)
+            results = ex.evaluator.map_on_subproblems(_solve_uncovered, common, pieces)
+            covered = np.concatenate([np.zeros(0, dtype=bool), *(r[0] for r in results)])
+            for probe, hit in zip(todo, covered.tolist(), strict=True):
+                probe.covered = hit
+            ask = [p for p in todo if not p.covered and not p.solved]
+            actives = [a for _, piece, _ in results for a in piece]
+            ex.n_qp_fallback += sum(n for _, _, n in results)
+            del results, covered
+            for lo in range(0, len(ask), _PROBE_BLOCK):
+                block, block_actives = ask[lo : lo + _PROBE_BLOCK], actives[lo : lo + _PROBE_BLOCK]
+                points = self.points(block)
+                for probe, point, active in zip(block, points, block_actives, strict=True):
                     if active is None:
                         ex.infeasible_probes.append(probe)
                         dropped.add(id(probe))

@@ -254,6 +254,19 @@ class DaskEvaluator:
         owner (see :meth:`_deal_shared`)."""
         return self._deal_shared(items, (_call, fn), common, partial(_call, fn, common.here))
 
+    def map_beside(
+        self,
+        fn: Callable[..., Any],
+        common: Shared,
+        items: Sequence[tuple],
+        here: Callable[[], Any],
+    ) -> tuple[list, Any]:
+        mine: list = []
+        out = self._deal_shared(
+            items, (_call, fn), common, partial(_call, fn, common.here), lambda: mine.append(here())
+        )
+        return out, mine[0]
+
     def map_on_subproblems(
         self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]
     ) -> list:
@@ -261,14 +274,21 @@ class DaskEvaluator:
         return self._deal_shared(items, task, common, partial(fn, self.local, *common.here))
 
     def _deal_shared(
-        self, items: Sequence[tuple], task: tuple, common: Shared, here: Callable[..., Any]
+        self,
+        items: Sequence[tuple],
+        task: tuple,
+        common: Shared,
+        here: Callable[..., Any],
+        first: Callable[[], Any] | None = None,
     ) -> list:
         """:meth:`_deal` of ``task`` with the workers' copies of ``common`` as its last
         argument, sent only when an item is dealt out: one item runs here where the owner
-        evaluates (sending it would only add the round trip)."""
+        evaluates (sending it would only add the round trip), after ``first``."""
         if len(items) == 1 and self.owner_evaluates:
+            if first is not None:
+                first()
             return [here(*items[0])]
-        return self._deal(items, (*task, common.remote.futures()), here)
+        return self._deal(items, (*task, common.remote.futures()), here, first)
 
     def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
         pieces = min(self.pieces, points.shape[0] // _SPLIT_POINTS)
@@ -278,9 +298,16 @@ class DaskEvaluator:
         parts = self._deal(items, (_active_sets, self.problem), partial(active_sets_at, self.local))
         return [a for actives, _ in parts for a in actives], sum(n for _, n in parts)
 
-    def _deal(self, items: Sequence[tuple], task: tuple, here: Callable[..., Any]) -> list:
+    def _deal(
+        self,
+        items: Sequence[tuple],
+        task: tuple,
+        here: Callable[..., Any],
+        first: Callable[[], Any] | None = None,
+    ) -> list:
         """Per item ``task[0](*task[1:], *item)`` on the worker threads, and where the owner
         evaluates too, ``here(*item)`` in this process; the results in the order of the items.
+        ``first()`` runs in this process once the first items are out, before it takes any.
 
         The workers take items from the front, ``_ITEMS_IN_FLIGHT`` per thread at most, and
         the owner takes them from the back whenever it would wait: whoever is faster takes
@@ -305,7 +332,10 @@ class DaskEvaluator:
                     args, future = self._send(task, items[front], w)
                     running[_Fetched(future)] = (front, args, w)
                     front += 1
-                if self.owner_evaluates and front < back:
+                if first is not None:
+                    first()
+                    first = None
+                elif self.owner_evaluates and front < back:
                     back -= 1
                     out[back] = here(*items[back])
                 else:
@@ -315,19 +345,12 @@ class DaskEvaluator:
                     out[k] = handle.result()  # a worker's error: its items released below
                     del running[handle]
                     self.client.cancel(args)
+            if first is not None:  # no items
+                first()
         finally:
             self.client.cancel([f for _, args, _ in running.values() for f in args])
             self.client.cancel([h.future for h in running])
         return out
-
-    def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
-        worker = next(iter(self.nthreads))
-        sent, future = self._send((fn,), args, worker)
-        try:
-            mine = here()
-            return future.result(), mine
-        finally:
-            self.client.cancel(sent)
 
     def _send(self, task: tuple, item: tuple, worker: str | None) -> tuple[list, Any]:
         """``task[0](*task[1:], *item)`` submitted to ``worker`` (None: any), the item sent

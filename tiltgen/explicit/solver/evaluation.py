@@ -170,9 +170,16 @@ class Evaluator(Protocol):
         problem where the item runs (QPs at points within a piece of work)."""
         ...
 
-    def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
-        """``(fn(*args), here())``: ``fn`` on a worker while ``here`` runs in this process (the
-        partition's assembly: the laws on a worker, the rows in theta here)."""
+    def map_beside(
+        self,
+        fn: Callable[..., Any],
+        common: Shared,
+        items: Sequence[tuple],
+        here: Callable[[], Any],
+    ) -> tuple[list, Any]:
+        """``(map(fn, common, items), here())``: ``here`` in this process while the workers
+        take the first items, then the items left (the partition's assembly: the rows in
+        theta here, the laws in pieces)."""
         ...
 
     def close(self) -> None:
@@ -221,8 +228,15 @@ class SerialEvaluator:
     ) -> list:
         return [fn(self.sub, *common.here, *item) for item in items]
 
-    def beside(self, fn: Callable[..., Any], args: tuple, here: Callable[[], Any]) -> tuple:
-        return fn(*args), here()
+    def map_beside(
+        self,
+        fn: Callable[..., Any],
+        common: Shared,
+        items: Sequence[tuple],
+        here: Callable[[], Any],
+    ) -> tuple[list, Any]:
+        mine = here()
+        return self.map(fn, common, items), mine
 
     def close(self) -> None:
         pass

@@ -23,6 +23,7 @@ whatever the witnesses found.
 
 from __future__ import annotations
 
+import itertools
 import sys
 import time
 from collections import deque
@@ -67,6 +68,8 @@ if TYPE_CHECKING:
 
 # Regions mapped to theta at a time when the partition is assembled (bounded temporaries).
 _ASSEMBLY_REGIONS = 4096
+# Regions per piece of the laws (the same pieces whatever the evaluators: the same arithmetic).
+_LAW_REGIONS = 8192
 # From this many regions on, the freed exploration state is handed back to the system (the
 # M = 2 tiltrotor's 78,821 regions: 0.6 GB of the peak).
 _RETURN_REGIONS = 20_000
@@ -453,13 +456,24 @@ def _assemble(ex: Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
     if nr:
         rows = ldp.rows[np.concatenate([r.active for r in regions]).astype(np.intp)]
         actives = rows.astype(np.int64)
-        # The laws on a worker while the rows are mapped here (both a few seconds on the
-        # unreduced M = 2, whose owner works alone in the assembly).
-        (K, c), (A, b) = ex.evaluator.beside(
-            region_laws,
-            (mpqp, actives, active_offsets, ldp.free),
-            partial(_theta_rows, regions, ldp, row_offsets),
-        )
+        # The laws in pieces on the workers while the rows are mapped here, then on every
+        # evaluator (both 4-6 s on the M = 2 tiltrotor, whose owner works alone in the
+        # assembly; laws on one worker beside the rows kept it waiting 4 s).
+        ends = [*range(0, nr, _LAW_REGIONS), nr]
+        pieces = [
+            (
+                actives[active_offsets[lo] : active_offsets[hi]],
+                active_offsets[lo : hi + 1] - active_offsets[lo],
+            )
+            for lo, hi in itertools.pairwise(ends)
+        ]
+        with ex.evaluator.sharing((mpqp, ldp.free)) as common:
+            laws, (A, b) = ex.evaluator.map_beside(
+                _region_laws, common, pieces, partial(_theta_rows, regions, ldp, row_offsets)
+            )
+        K = np.concatenate([K for K, _ in laws])
+        c = np.concatenate([c for _, c in laws])
+        del laws
     else:
         A, b = np.zeros((0, nth)), np.zeros(0)
         K, c = np.zeros((0, nz, nth)), np.zeros((0, nz))
@@ -490,6 +504,13 @@ def _assemble(ex: Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
         interior_points=interior,
         meta=meta,
     ).sealed()
+
+
+def _region_laws(
+    mpqp: MPQP, free: np.ndarray, active_sets: np.ndarray, offsets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """On any evaluator: :func:`.laws.region_laws` of a piece of the regions."""
+    return region_laws(mpqp, active_sets, offsets, free)
 
 
 def _theta_rows(
