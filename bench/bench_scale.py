@@ -247,23 +247,28 @@ def main(argv: list[str] | None = None) -> None:
             compare(f"tiltrotor_unreduced_M{M}", tiltrotor(M, unreduced=True), tmp, have_ppopt)
         if args.skip_m2 or os.environ.get("TILTGEN_BENCH_SKIP_M2"):
             return
-        path = tmp / "tiltrotor_M2.npz"
-        save_mpqp(tiltrotor(2, unreduced=False), path)
-        # One run each (4-8 minutes serially), the two-job one first: the target's run.
-        two = run_child(path, JOBS, tmp / "m2")
-        one = run_child(path, 0, tmp / "m2-serial")
-        workers = ", ".join(f"{w / 1e9:.2f}" for w in two["workers_peak"])
-        print(
-            f"tiltrotor M = 2 ({JOBS} jobs): {two['regions']} regions in "
-            f"{two['seconds'] / 60:.1f} min, peak of the owner {two['peak'] / 1e9:.2f} GB "
-            f"(target 4), of the workers {workers} GB; "
-            f"verify {verdict(path, tmp / 'm2')}; serially {one['seconds'] / 60:.1f} min "
-            f"({one['peak'] / 1e9:.2f} GB), speed-up {one['seconds'] / two['seconds']:.2f} "
-            f"(one run each; exploration / coverage checks / adjacency {_phases(one)} s serial, "
-            f"{_phases(two)} s with {JOBS} jobs; "
-            f"{'same' if one['hash'] == two['hash'] else 'DIFFERENT'} partitions)",
-            flush=True,
-        )
+        tiltrotor_m2_row(tmp)
+
+
+def tiltrotor_m2_row(tmp: Path) -> None:
+    """The M = 2 tiltrotor's row: one run each (4-8 minutes serially), the two-job one first
+    (the target's run)."""
+    path = tmp / "tiltrotor_M2.npz"
+    save_mpqp(tiltrotor(2, unreduced=False), path)
+    two = run_child(path, JOBS, tmp / "m2")
+    one = run_child(path, 0, tmp / "m2-serial")
+    workers = ", ".join(f"{w / 1e9:.2f}" for w in two["workers_peak"])
+    print(
+        f"tiltrotor M = 2 ({JOBS} jobs): {two['regions']} regions in "
+        f"{two['seconds'] / 60:.1f} min, peak of the owner {two['peak'] / 1e9:.2f} GB "
+        f"(target 4), of the workers {workers} GB; "
+        f"verify {verdict(path, tmp / 'm2')}; serially {one['seconds'] / 60:.1f} min "
+        f"({one['peak'] / 1e9:.2f} GB), speed-up {one['seconds'] / two['seconds']:.2f} "
+        f"(one run each; exploration / coverage checks / adjacency {_phases(one)} s serial, "
+        f"{_phases(two)} s with {JOBS} jobs; "
+        f"{'same' if one['hash'] == two['hash'] else 'DIFFERENT'} partitions)",
+        flush=True,
+    )
 
 
 if __name__ == "__main__":
