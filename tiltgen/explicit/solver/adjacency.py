@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 import numpy as np
 
 from tiltgen.explicit.checked_daqp import ClosestPoint, FallbackLP
-from tiltgen.explicit.polytope import concatenated_ranges, reverse_row_pairs
+from tiltgen.explicit.polytope import concatenated_ranges, reverse_row_pairs, sorted_unique
 from tiltgen.explicit.tolerances import AdjacencyTolerances, Tolerances
 
 if TYPE_CHECKING:
@@ -128,14 +128,12 @@ def facet_adjacency(
             items = [(u[lo:hi], v[lo:hi], grouped) for lo, hi in itertools.pairwise(ends)]
             with pair_map.sharing(common) as shared:
                 adjacent = np.concatenate(pair_map.map(_adjacent_pairs, shared, items))
-    neighbours: list[set[int]] = [set() for _ in range(nr)]
-    for i, j in zip(region[u[adjacent]].tolist(), region[v[adjacent]].tolist(), strict=True):
-        neighbours[i].add(j)
-        neighbours[j].add(i)
+    # Both orders of each adjacent pair of regions, once each, sorted by region, then neighbour.
+    i, j = region[u[adjacent]], region[v[adjacent]]
+    code = sorted_unique(np.concatenate((i * nr + j, j * nr + i)))
     offsets = np.zeros(nr + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum([len(n) for n in neighbours])
-    flat = np.array([j for n in neighbours for j in sorted(n)], dtype=np.int64)
-    return flat, offsets
+    offsets[1:] = np.cumsum(np.bincount(code // nr, minlength=nr))
+    return code % nr, offsets
 
 
 class _HintPoints:
