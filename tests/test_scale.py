@@ -291,6 +291,41 @@ def test_map_deals_items_to_whichever_of_the_worker_and_the_owner_is_free():
     assert sum(by_worker) <= 8 and by_worker == sorted(by_worker, reverse=True)
 
 
+def test_map_beside_runs_the_owners_step_first_then_shares_the_items():
+    """``map_beside``: the owner's own step runs in the owner while the worker takes items from
+    the front; the owner then takes the last ones; the results in order; no items, the step
+    all the same (serially too)."""
+    from tiltgen.explicit.solver.distributed import DaskCluster
+
+    def step() -> tuple[int, float]:
+        time.sleep(1.0)
+        return os.getpid(), time.time()
+
+    with DaskCluster(jobs=2) as cluster:
+        evaluator = cluster.evaluator(_ldp(), Tolerances())
+        worker_pid = next(iter(cluster.client.run(os.getpid).values()))
+        with evaluator.sharing((0,)) as common:
+            out, (pid, done) = evaluator.map_beside(
+                _piece_at, common, [(k,) for k in range(24)], step
+            )
+            assert evaluator.map_beside(_piece_at, common, [], step)[0] == []
+        _assert_only_the_problem_held(cluster, evaluator)
+        evaluator.close()
+    assert pid == os.getpid()
+    assert [k for k, _, _ in out] == list(range(24))
+    by_worker = [p == worker_pid for _, p, _ in out]
+    assert by_worker[0] and not by_worker[-1] and by_worker == sorted(by_worker, reverse=True)
+    assert out[0][2] < done < out[-1][2]  # the worker's first item during the step, ours after
+    serial = SerialEvaluator(_ldp(), Tolerances())
+    with serial.sharing((0,)) as common:
+        assert serial.map_beside(_piece_at, common, [(0,), (1,)], step)[1][0] == os.getpid()
+
+
+def _piece_at(_: int, k: int) -> tuple[int, int, float]:
+    time.sleep(0.02)
+    return k, os.getpid(), time.time()
+
+
 @pytest.mark.parametrize("n_points", [3, 9000])
 def test_qps_at_points_dealt_out_give_the_serial_answers(n_points, monkeypatch):
     """The QPs at points dealt out to the worker and the owner (or, for few, solved here) give
