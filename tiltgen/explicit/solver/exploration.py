@@ -471,8 +471,7 @@ def _assemble(ex: Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
             laws, (A, b) = ex.evaluator.map_beside(
                 _region_laws, common, pieces, partial(_theta_rows, regions, ldp, row_offsets)
             )
-        K = np.concatenate([K for K, _ in laws])
-        c = np.concatenate([c for _, c in laws])
+        K, c = (np.concatenate(part) for part in zip(*laws, strict=True))
         del laws
     else:
         A, b = np.zeros((0, nth)), np.zeros(0)
