@@ -298,6 +298,7 @@ def test_reverse_row_pairs_finds_all(window, monkeypatch):
     key = rng.standard_normal(300)
     key[171] = key[170]
     key[100:150] = key[:50] + 1e-3 * rng.standard_normal(50)
+    second = key + 1e-3 * rng.standard_normal(300)  # close for most pairs key_tol keeps
     for key_tol in (1e-4, 1e-3, 10.0):
         ku, kv = reverse_row_pairs(rows, 1e-6, key, key_tol)
         wanted = np.abs(key[u] - key[v]) <= key_tol
@@ -312,6 +313,12 @@ def test_reverse_row_pairs_finds_all(window, monkeypatch):
             np.testing.assert_array_equal(ou, u[once])
             np.testing.assert_array_equal(ov, v[once])
         assert (170, 171) in set(zip(ku.tolist(), kv.tolist(), strict=True))
+        # Keys in columns: searched along the first, the pairs within key_tol in every one.
+        keys = np.column_stack((key, second))
+        both = wanted & (np.abs(second[u] - second[v]) <= key_tol)
+        cu, cv = reverse_row_pairs(rows, 1e-6, keys, key_tol, once_by=group)
+        np.testing.assert_array_equal(cu, u[both & (group[u] < group[v])])
+        np.testing.assert_array_equal(cv, v[both & (group[u] < group[v])])
     assert 0 < np.count_nonzero(np.abs(key[u] - key[v]) <= 1e-3) < u.size
     # A single row on the negative side of the orienting direction: no query row at all.
     lone = rows[:1] * (-1.0 if rows[0] @ d > 0 else 1.0)

@@ -7,7 +7,9 @@ import io
 import os
 import platform
 import sys
+import threading
 import time
+from collections.abc import Generator
 
 import numpy as np
 import pytest
@@ -72,8 +74,8 @@ class _Recording:
             def active_sets(self, points):
                 return inner.active_sets(points)
 
-            def sharing(self, common):
-                return inner.sharing(common)
+            def sharing(self, common, ahead=False):
+                return inner.sharing(common, ahead)
 
             def map(self, fn, common, items):
                 return inner.map(fn, common, items)
@@ -81,8 +83,8 @@ class _Recording:
             def map_on_subproblems(self, fn, common, items):
                 return inner.map_on_subproblems(fn, common, items)
 
-            def map_beside(self, fn, common, items, here):
-                return inner.map_beside(fn, common, items, here)
+            def map_beside(self, fn, common, items, steps):
+                return inner.map_beside(fn, common, items, steps)
 
             def close(self) -> None:
                 pass
@@ -131,10 +133,11 @@ def _assert_only_the_problem_held(cluster, evaluator) -> None:
 @pytest.fixture
 def deal_every_map(monkeypatch):
     """The adjacency's pairs, the QPs at points, the coverage checks' witnesses and the laws
-    dealt out however few there are."""
+    dealt out however few there are, the facets' rows sent ahead."""
     from tiltgen.explicit.solver import adjacency, coverage, distributed, exploration
 
     monkeypatch.setattr(adjacency, "_SPLIT_PAIRS", 1)
+    monkeypatch.setattr(adjacency, "_AHEAD_ROWS", 1)
     monkeypatch.setattr(distributed, "_SPLIT_POINTS", 1)
     monkeypatch.setattr(coverage, "_SEARCH_PIECE", 64)
     monkeypatch.setattr(exploration, "_LAW_REGIONS", 5)
@@ -164,6 +167,14 @@ def test_dask_local_cluster_gives_the_serial_partition(
         return send(self, task, item, worker)
 
     monkeypatch.setattr(DaskEvaluator, "_send", recording_send)
+    ahead = []
+    send_common = distributed._SentOnce._send
+
+    def recording_send_common(self):
+        ahead.append(threading.current_thread() is not threading.main_thread())
+        return send_common(self)
+
+    monkeypatch.setattr(distributed._SentOnce, "_send", recording_send_common)
     settings = _dask_settings()
     with DaskCluster(jobs=2, owner_evaluates=owner_evaluates) as cluster:
         # By default the owner is one of the two evaluators: one worker process.
@@ -183,6 +194,7 @@ def test_dask_local_cluster_gives_the_serial_partition(
     assert part.meta["ldp_solves"] == serial.meta["ldp_solves"]
     maps = {"_adjacent_pairs", "_covered_piece", "_region_laws"}
     assert maps | {"_active_sets", "_call_on_subproblems"} <= set(sent)
+    assert any(ahead) and not all(ahead)  # the adjacency's rows sent ahead, the others not
 
 
 def test_synth_on_a_running_scheduler_gives_the_serial_partition(serial, tmp_path, deal_every_map):
@@ -291,38 +303,43 @@ def test_map_deals_items_to_whichever_of_the_worker_and_the_owner_is_free():
     assert sum(by_worker) <= 8 and by_worker == sorted(by_worker, reverse=True)
 
 
-def test_map_beside_runs_the_owners_step_first_then_shares_the_items():
-    """``map_beside``: the owner's own step runs in the owner while the worker takes items from
-    the front; the owner then takes the last ones; the results in order; no items, the step
-    all the same (serially too)."""
-    from tiltgen.explicit.solver.distributed import DaskCluster
+def test_map_beside_keeps_the_worker_fed_through_the_owners_steps():
+    """``map_beside``: the owner's own steps run in the owner while the worker takes items from
+    the front, topped up between the steps (more than it holds at once); the owner then takes
+    the last ones; the results in order, the steps' return value; no items, the steps all the
+    same (serially too)."""
+    from tiltgen.explicit.solver.distributed import _ITEMS_IN_FLIGHT, DaskCluster
 
-    def step() -> tuple[int, float]:
-        time.sleep(1.0)
+    def steps() -> Generator[None, None, tuple[int, float]]:
+        for _ in range(10):
+            time.sleep(0.1)
+            yield
         return os.getpid(), time.time()
 
     with DaskCluster(jobs=2) as cluster:
         evaluator = cluster.evaluator(_ldp(), Tolerances())
         worker_pid = next(iter(cluster.client.run(os.getpid).values()))
-        with evaluator.sharing((0,)) as common:
+        with evaluator.sharing((0.05,)) as common:
             out, (pid, done) = evaluator.map_beside(
-                _piece_at, common, [(k,) for k in range(24)], step
+                _piece_at, common, [(k,) for k in range(40)], steps()
             )
-            assert evaluator.map_beside(_piece_at, common, [], step)[0] == []
+            assert evaluator.map_beside(_piece_at, common, [], steps())[0] == []
         _assert_only_the_problem_held(cluster, evaluator)
         evaluator.close()
     assert pid == os.getpid()
-    assert [k for k, _, _ in out] == list(range(24))
+    assert [k for k, _, _ in out] == list(range(40))
     by_worker = [p == worker_pid for _, p, _ in out]
     assert by_worker[0] and not by_worker[-1] and by_worker == sorted(by_worker, reverse=True)
-    assert out[0][2] < done < out[-1][2]  # the worker's first item during the step, ours after
+    during = sum(p == worker_pid and t < done for _, p, t in out)
+    assert during > 2 * _ITEMS_IN_FLIGHT  # fed between the steps, not only before them
+    assert done < out[-1][2]  # the owner's items after its steps
     serial = SerialEvaluator(_ldp(), Tolerances())
-    with serial.sharing((0,)) as common:
-        assert serial.map_beside(_piece_at, common, [(0,), (1,)], step)[1][0] == os.getpid()
+    with serial.sharing((0.0,)) as common:
+        assert serial.map_beside(_piece_at, common, [(0,), (1,)], steps())[1][0] == os.getpid()
 
 
-def _piece_at(_: int, k: int) -> tuple[int, int, float]:
-    time.sleep(0.02)
+def _piece_at(seconds: float, k: int) -> tuple[int, int, float]:
+    time.sleep(seconds)
     return k, os.getpid(), time.time()
 
 

@@ -114,16 +114,17 @@ def reverse_row_pairs(
     once_by: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """All index pairs ``(u, v)`` with ``|rows[u] + rows[v]| <= tol`` (Euclidean), both orders,
-    ordered by ``u``, then by ``v``'s place along a fixed direction; with ``key`` (one number per
-    row), only those with ``|key[u] - key[v]| <= key_tol``; with ``once_by`` (one number per
-    row), only those with ``once_by[u] < once_by[v]``.
+    ordered by ``u``, then by ``v``'s place along a fixed direction; with ``key`` (one number
+    per row, or a row of them: columns), only those with ``|key[u] - key[v]| <= key_tol`` in
+    every column; with ``once_by`` (one number per row), only those with
+    ``once_by[u] < once_by[v]``.
 
     Rows are sorted along one fixed direction ``w`` (unit): ``|rows[u] + rows[v]| <= tol``
     implies ``|rows[u] @ w + rows[v] @ w| <= tol``, so the partners of ``u`` lie in one window of
-    the sorted projections. A second direction discards most of the window, and only the rest
-    is compared in full. With a key, the pairs are searched along a coordinate that combines it
-    with the rows (:func:`_keyed_coordinates`), which skips the rows of one hyperplane whose keys
-    differ instead of enumerating them.
+    the sorted projections. A second direction and the keys discard most of the window, and
+    only the rest is compared in full. With a key, the pairs are searched along a coordinate
+    that combines its first column with the rows (:func:`_keyed_coordinates`), which skips the
+    rows of one hyperplane whose keys differ instead of enumerating them.
     """
     n = rows.shape[0]
     if n == 0:
@@ -134,7 +135,9 @@ def reverse_row_pairs(
         queries = targets = np.arange(n)
         query_at, target_at = -at, at
     else:
-        queries, targets, query_at, target_at = _keyed_coordinates(rows, tol, key, key_tol)
+        key = np.asarray(key, dtype=float).reshape(n, -1)
+        first, rest = np.ascontiguousarray(key[:, 0]), key[:, 1:]
+        queries, targets, query_at, target_at = _keyed_coordinates(rows, tol, first, key_tol)
         width = 2.0
         # Found in the order without a key (by u, then v's rank along the first direction), as
         # one sorted code per pair, gathered block by block (10^7 pairs on a large partition).
@@ -147,8 +150,13 @@ def reverse_row_pairs(
         u, v = queries[u], targets[v]
         near = np.abs(proj[u, 1] + proj[v, 1]) <= tol
         if key is not None:
-            near &= np.abs(key[u] - key[v]) <= key_tol
+            near &= np.abs(first[u] - first[v]) <= key_tol
         u, v = u[near], v[near]
+        if key is not None and rest.shape[1]:
+            # Before the rows are gathered: on the M = 2 tiltrotor's partition the first key
+            # leaves 10.9 million pairs, the others 1.3 million.
+            near = (np.abs(rest[u] - rest[v]) <= key_tol).all(axis=1)
+            u, v = u[near], v[near]
         close = np.zeros(u.size, dtype=bool)
         step = 1 << 16
         for k in range(0, u.size, step):

@@ -51,6 +51,10 @@ _LAW_KEYS = 3  # projections of the laws on a hyperplane (see _LawKeys)
 # process). Every worker gets the facets' rows first: the unreduced M = 1's 7,803 pairs (0.15 s)
 # took two jobs 0.23-0.27 s in 8 pieces against 0.18-0.23 s here, alternately in one cluster.
 _SPLIT_PAIRS = 8192
+# Candidate rows from which the facets' rows are sent to the workers ahead, while the candidate
+# pairs are found: below, pairs too few to deal out are common (the unreduced M = 1: 0.27 ->
+# 0.30 s with its rows sent ahead for nothing).
+_AHEAD_ROWS = 1 << 15
 _BALL_PAIRS = 1 << 17  # candidate pairs per containment test at the hint points
 
 
@@ -61,7 +65,7 @@ class PairMap(Protocol):
 
     pieces: int
 
-    def sharing(self, common: tuple) -> AbstractContextManager[Shared]: ...
+    def sharing(self, common: tuple, ahead: bool = False) -> AbstractContextManager[Shared]: ...
 
     def map(self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]) -> list: ...
 
@@ -105,35 +109,49 @@ def facet_adjacency(
     At, bt, center, half, free = _normalised_rows(np.asarray(A, float), np.asarray(b, float),
                                                   theta_lb, theta_ub)  # fmt: skip
     law_keys = None if laws is None else _LawKeys(laws, center, half, free, tol.adjacency)
-    u, v = _candidate_pairs(At, bt, region, candidates, tol.adjacency, law_keys)
     facets = _FacetRows(At, bt, region, row_offsets)
     if At.shape[1] <= 2:
+        u, v = _candidate_pairs(At, bt, region, candidates, tol.adjacency, law_keys)
         keep = _agreeing(facets, law_keys, u, v)
         u, v = u[keep], v[keep]
         adjacent = _overlap_on_line(facets, u, v, tol)
     else:
         at = None if hints is None else _HintPoints(hints, b.size, center, half, free)
-        grouped = _grouped(facets, u, v)
-        pieces = 1 if pair_map is None else min(pair_map.pieces, u.size // _SPLIT_PAIRS)
         common = (facets, tol, law_keys, at)
-        if pieces <= 1:
-            adjacent = _adjacent_pairs(*common, u, v, grouped)
+        if pair_map is None:
+            u, v = _candidate_pairs(At, bt, region, candidates, tol.adjacency, law_keys)
+            adjacent = _adjacent_pairs(*common, u, v, _grouped(facets, u, v))
         else:
-            # Consecutive pairs (sorted by u: those of a few hundred regions) in each piece, as
-            # in one serial pass: the hint tests go region by region over the regions a piece
-            # meets, and pieces dealt out in turn met nearly all of them (the unreduced M = 2's
-            # pairs took 48 such pieces 105 s against 82 s in one pass; consecutive, 83 s).
-            # The pieces differ in cost (0.8-2.6 s there); the map evens out their dealing.
-            ends = [k * u.size // pieces for k in range(pieces + 1)]
-            items = [(u[lo:hi], v[lo:hi], grouped) for lo, hi in itertools.pairwise(ends)]
-            with pair_map.sharing(common) as shared:
-                adjacent = np.concatenate(pair_map.map(_adjacent_pairs, shared, items))
+            # The rows go to the workers while the candidate pairs are found (the M = 2
+            # tiltrotor's: 2.6 s beside 4 s), where there are rows enough for pieces.
+            n_rows = b.size if candidates is None else int(np.count_nonzero(candidates))
+            with pair_map.sharing(common, ahead=n_rows >= _AHEAD_ROWS) as shared:
+                u, v = _candidate_pairs(At, bt, region, candidates, tol.adjacency, law_keys)
+                adjacent = _pairs_in_pieces(pair_map, shared, u, v, _grouped(facets, u, v))
     # Both orders of each adjacent pair of regions, once each, sorted by region, then neighbour.
     i, j = region[u[adjacent]], region[v[adjacent]]
     code = sorted_unique(np.concatenate((i * nr + j, j * nr + i)))
     offsets = np.zeros(nr + 1, dtype=np.int64)
     offsets[1:] = np.cumsum(np.bincount(code // nr, minlength=nr))
     return code % nr, offsets
+
+
+def _pairs_in_pieces(
+    pair_map: PairMap, shared: Shared, u: np.ndarray, v: np.ndarray, grouped: bool
+) -> np.ndarray:
+    """:func:`_adjacent_pairs` of the pairs ``(u, v)`` in parts on ``pair_map`` (here, for too
+    few pairs to deal out)."""
+    pieces = min(pair_map.pieces, u.size // _SPLIT_PAIRS)
+    if pieces <= 1:
+        return _adjacent_pairs(*shared.here, u, v, grouped)
+    # Consecutive pairs (sorted by u: those of a few hundred regions) in each piece, as in one
+    # serial pass: the hint tests go region by region over the regions a piece meets, and
+    # pieces dealt out in turn met nearly all of them (the unreduced M = 2's pairs took 48
+    # such pieces 105 s against 82 s in one pass; consecutive, 83 s). The pieces differ in
+    # cost (0.8-2.6 s there); the map evens out their dealing.
+    ends = [k * u.size // pieces for k in range(pieces + 1)]
+    items = [(u[lo:hi], v[lo:hi], grouped) for lo, hi in itertools.pairwise(ends)]
+    return np.concatenate(pair_map.map(_adjacent_pairs, shared, items))
 
 
 class _HintPoints:
@@ -240,22 +258,8 @@ def _candidate_pairs(
         # Searched along the first key; the others rule out most of what that leaves.
         keys = law_keys.project(region[idx], x[:, :-1], x[:, -1])
         slack = law_keys.slack(x[:, -1], tol.match)
-        u, v = reverse_row_pairs(x, tol.match, keys[:, 0], slack, once_by=region[idx])
-        u, v = _near_keys(keys[:, 1:], slack, u, v)
+        u, v = reverse_row_pairs(x, tol.match, keys, slack, once_by=region[idx])
     return idx[u], idx[v]
-
-
-def _near_keys(
-    keys: np.ndarray, slack: float, u: np.ndarray, v: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The pairs ``(u, v)`` whose ``keys`` (rows: one column per key) all differ by at most
-    ``slack``, in blocks of ``_LAW_PAIRS`` (bounded temporaries)."""
-    keep = np.ones(u.size, dtype=bool)
-    for lo in range(0, u.size, _LAW_PAIRS):
-        uu, vv = u[lo : lo + _LAW_PAIRS], v[lo : lo + _LAW_PAIRS]
-        gap = np.abs(keys[uu] - keys[vv]).max(axis=1, initial=0.0)
-        keep[lo : lo + uu.size] = gap <= slack
-    return u[keep], v[keep]
 
 
 class _LawKeys:

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import threading
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from contextlib import contextmanager
 from functools import partial
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -43,6 +43,8 @@ _IN_FLIGHT = 6
 _LOCAL = threading.local()
 # The owner's own slot among the evaluators' (DaskCluster(owner_evaluates=True)).
 _OWNER = "owner"
+_DONE = object()  # the end of the owner's steps (see DaskEvaluator._deal)
+T = TypeVar("T")
 # Pieces of a map (the adjacency's pairs, the QPs at points) per evaluator, and those sent to a
 # worker thread at a time: the workers and the owner take them as they finish the last, so that
 # they end together (the owner has the phase's serial work to do first) to within about the
@@ -242,8 +244,8 @@ class DaskEvaluator:
         return _PIECES_PER_THREAD * self.threads
 
     @contextmanager
-    def sharing(self, common: tuple) -> Iterator[Shared]:
-        sent = _SentOnce(self.client, common)
+    def sharing(self, common: tuple, ahead: bool = False) -> Iterator[Shared]:
+        sent = _SentOnce(self.client, common, ahead)
         try:
             yield Shared(common, sent)
         finally:
@@ -259,11 +261,15 @@ class DaskEvaluator:
         fn: Callable[..., Any],
         common: Shared,
         items: Sequence[tuple],
-        here: Callable[[], Any],
-    ) -> tuple[list, Any]:
-        mine: list = []
+        steps: Generator[None, None, T],
+    ) -> tuple[list, T]:
+        mine: list[T] = []
+
+        def owner() -> Generator[None, None, None]:
+            mine.append((yield from steps))
+
         out = self._deal_shared(
-            items, (_call, fn), common, partial(_call, fn, common.here), lambda: mine.append(here())
+            items, (_call, fn), common, partial(_call, fn, common.here), owner()
         )
         return out, mine[0]
 
@@ -279,16 +285,16 @@ class DaskEvaluator:
         task: tuple,
         common: Shared,
         here: Callable[..., Any],
-        first: Callable[[], Any] | None = None,
+        steps: Iterator[None] | None = None,
     ) -> list:
         """:meth:`_deal` of ``task`` with the workers' copies of ``common`` as its last
         argument, sent only when an item is dealt out: one item runs here where the owner
-        evaluates (sending it would only add the round trip), after ``first``."""
+        evaluates (sending it would only add the round trip), after ``steps``."""
         if len(items) == 1 and self.owner_evaluates:
-            if first is not None:
-                first()
+            for _ in steps or ():
+                pass
             return [here(*items[0])]
-        return self._deal(items, (*task, common.remote.futures()), here, first)
+        return self._deal(items, (*task, common.remote.futures()), here, steps)
 
     def active_sets(self, points: np.ndarray) -> tuple[list[tuple[int, ...] | None], int]:
         pieces = min(self.pieces, points.shape[0] // _SPLIT_POINTS)
@@ -303,11 +309,13 @@ class DaskEvaluator:
         items: Sequence[tuple],
         task: tuple,
         here: Callable[..., Any],
-        first: Callable[[], Any] | None = None,
+        steps: Iterator[None] | None = None,
     ) -> list:
         """Per item ``task[0](*task[1:], *item)`` on the worker threads, and where the owner
         evaluates too, ``here(*item)`` in this process; the results in the order of the items.
-        ``first()`` runs in this process once the first items are out, before it takes any.
+        The owner's own ``steps`` run here first, one at a time, the workers' items topped up
+        between them (run in one go, the M = 2 tiltrotor's rows in theta left the worker idle
+        for 4.4 s once its first law pieces were done).
 
         The workers take items from the front, ``_ITEMS_IN_FLIGHT`` per thread at most, and
         the owner takes them from the back whenever it would wait: whoever is faster takes
@@ -324,7 +332,7 @@ class DaskEvaluator:
             return sum(w == worker and not h.finished() for h, (_, _, w) in running.items())
 
         try:
-            while front < back or running:
+            while front < back or running or steps is not None:
                 while front < back:
                     w = min(self.nthreads, key=busy)
                     if busy(w) >= _ITEMS_IN_FLIGHT * self.nthreads[w]:
@@ -332,21 +340,19 @@ class DaskEvaluator:
                     args, future = self._send(task, items[front], w)
                     running[_Fetched(future)] = (front, args, w)
                     front += 1
-                if first is not None:
-                    first()
-                    first = None
+                if steps is not None:
+                    if next(steps, _DONE) is _DONE:
+                        steps = None
                 elif self.owner_evaluates and front < back:
                     back -= 1
                     out[back] = here(*items[back])
-                else:
+                elif running:
                     _wait_any(list(running))
                 for handle in [h for h in running if h.done()]:
                     k, args, _ = running[handle]
                     out[k] = handle.result()  # a worker's error: its items released below
                     del running[handle]
                     self.client.cancel(args)
-            if first is not None:  # no items
-                first()
         finally:
             self.client.cancel([f for _, args, _ in running.values() for f in args])
             self.client.cancel([h.future for h in running])
@@ -370,17 +376,40 @@ class DaskEvaluator:
 
 class _SentOnce:
     """``common`` on every worker, sent when a map first deals out an item (a map that runs
-    here sends nothing); released by :meth:`cancel`."""
+    here sends nothing), or (``ahead``) from the start in a thread of its own (the sending
+    waits on sockets, the owner's work beside it on the interpreter little); released by
+    :meth:`cancel`."""
 
-    def __init__(self, client: Client, common: tuple) -> None:
-        self.client, self.common, self._futures = client, common, None
+    def __init__(self, client: Client, common: tuple, ahead: bool = False) -> None:
+        self.client, self.common = client, common
+        self._futures: Any = None
+        self._error: BaseException | None = None
+        self._sender: threading.Thread | None = None
+        if ahead:
+            self._sender = threading.Thread(target=self._send, daemon=True)
+            self._sender.start()
+
+    def _send(self) -> None:
+        try:
+            self._futures = _scatter(self.client, self.common)
+        except BaseException as exc:  # raised where the futures are asked for
+            self._error = exc
+
+    def _joined(self) -> None:
+        if self._sender is not None:
+            self._sender.join()
+            self._sender = None
 
     def futures(self) -> Any:
-        if self._futures is None:
-            self._futures = _scatter(self.client, self.common)
+        self._joined()
+        if self._futures is None and self._error is None:
+            self._send()
+        if self._error is not None:
+            raise self._error
         return self._futures
 
     def cancel(self) -> None:
+        self._joined()
         if self._futures is not None:
             self.client.cancel([self._futures])
 

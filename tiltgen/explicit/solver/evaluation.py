@@ -12,9 +12,9 @@ bounded by the chunk.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from contextlib import AbstractContextManager, contextmanager
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, TypeVar
 
 import numpy as np
 
@@ -22,6 +22,8 @@ from tiltgen.explicit.solver.ldp import LDPForm
 from tiltgen.explicit.solver.region_rows import BOX
 from tiltgen.explicit.solver.subproblems import Status, Subproblems
 from tiltgen.explicit.tolerances import Tolerances
+
+T = TypeVar("T")
 
 
 class Queued(NamedTuple):
@@ -154,8 +156,9 @@ class Evaluator(Protocol):
 
     pieces: int  # the parts worth cutting a map into (one per evaluator and more)
 
-    def sharing(self, common: tuple) -> AbstractContextManager[Shared]:
-        """``common`` sent once to every worker, for the maps within the context."""
+    def sharing(self, common: tuple, ahead: bool = False) -> AbstractContextManager[Shared]:
+        """``common`` sent once to every worker, for the maps within the context: when a map
+        first deals out an item, or (``ahead``) from now on, while this process goes on."""
         ...
 
     def map(self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]) -> list:
@@ -175,16 +178,26 @@ class Evaluator(Protocol):
         fn: Callable[..., Any],
         common: Shared,
         items: Sequence[tuple],
-        here: Callable[[], Any],
-    ) -> tuple[list, Any]:
-        """``(map(fn, common, items), here())``: ``here`` in this process while the workers
-        take the first items, then the items left (the partition's assembly: the rows in
-        theta here, the laws in pieces)."""
+        steps: Generator[None, None, T],
+    ) -> tuple[list, T]:
+        """``(map(fn, common, items), result)``: the generator ``steps`` run to its end in this
+        process, ``result`` its return value, while the workers take items (kept fed between
+        its steps); then the items left (the partition's assembly: the rows in theta here,
+        the laws in pieces)."""
         ...
 
     def close(self) -> None:
         """Release what the evaluator holds (workers' copies of the problem)."""
         ...
+
+
+def run_steps(steps: Generator[None, None, T]) -> T:
+    """The return value of the generator ``steps``, run to its end."""
+    while True:
+        try:
+            next(steps)
+        except StopIteration as stop:
+            return stop.value
 
 
 class SerialEvaluator:
@@ -217,7 +230,7 @@ class SerialEvaluator:
         return active_sets_at(self.sub, points)
 
     @contextmanager
-    def sharing(self, common: tuple) -> Iterator[Shared]:
+    def sharing(self, common: tuple, ahead: bool = False) -> Iterator[Shared]:
         yield Shared(common)
 
     def map(self, fn: Callable[..., Any], common: Shared, items: Sequence[tuple]) -> list:
@@ -233,9 +246,9 @@ class SerialEvaluator:
         fn: Callable[..., Any],
         common: Shared,
         items: Sequence[tuple],
-        here: Callable[[], Any],
-    ) -> tuple[list, Any]:
-        mine = here()
+        steps: Generator[None, None, T],
+    ) -> tuple[list, T]:
+        mine = run_steps(steps)
         return self.map(fn, common, items), mine
 
     def close(self) -> None:

@@ -27,9 +27,8 @@ import itertools
 import sys
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import asdict, dataclass, field
-from functools import partial
 from typing import TYPE_CHECKING
 
 import daqp
@@ -469,7 +468,7 @@ def _assemble(ex: Explorer, ldp: LDPForm, mpqp: MPQP, meta: dict) -> Partition:
         ]
         with ex.evaluator.sharing((mpqp, ldp.free)) as common:
             laws, (A, b) = ex.evaluator.map_beside(
-                _region_laws, common, pieces, partial(_theta_rows, regions, ldp, row_offsets)
+                _region_laws, common, pieces, _theta_rows(regions, ldp, row_offsets)
             )
         K, c = (np.concatenate(part) for part in zip(*laws, strict=True))
         del laws
@@ -514,10 +513,10 @@ def _region_laws(
 
 def _theta_rows(
     regions: list[Region], ldp: LDPForm, row_offsets: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """All regions' facets (the box's included) in ``theta``, ``_ASSEMBLY_REGIONS`` regions at a
-    time (the mapping works row by row and region by region: the same rows as all at once, and
-    temporaries of bounded size)."""
+) -> Generator[None, None, tuple[np.ndarray, np.ndarray]]:
+    """All regions' facets (the box's included) in ``theta``, ``_ASSEMBLY_REGIONS`` regions a
+    step (:meth:`.evaluation.Evaluator.map_beside`; the mapping works row by row and region by
+    region: the same rows as all at once, and temporaries of bounded size)."""
     A, b = np.empty((int(row_offsets[-1]), ldp.center.size)), np.empty(int(row_offsets[-1]))
     for lo in range(0, len(regions), _ASSEMBLY_REGIONS):
         hi = min(lo + _ASSEMBLY_REGIONS, len(regions))
@@ -528,6 +527,7 @@ def _theta_rows(
             np.concatenate([b for _, b in facets]),
             row_offsets[lo : hi + 1] - row_offsets[lo],
         )
+        yield
     return A, b
 
 
