@@ -596,6 +596,31 @@ def test_freed_small_blocks_go_back_to_the_system():
     assert all(s.sum() == 512 for s in survivors)
 
 
+def test_a_solve_collects_garbage_less_often_and_restores_the_thresholds(monkeypatch):
+    """Within a solve the youngest generation is collected after many more allocations than
+    Python's default; the thresholds are restored afterwards, also when the solve fails."""
+    import gc
+
+    from tiltgen.explicit.mpqp import MPQPError
+    from tiltgen.explicit.solver import exploration
+
+    seen = []
+    run = exploration.Explorer.run
+
+    def recording_run(self):
+        seen.append(gc.get_threshold())
+        return run(self)
+
+    monkeypatch.setattr(exploration.Explorer, "run", recording_run)
+    before = gc.get_threshold()
+    solve(examples.double_integrator(), progress=False)
+    assert seen and seen[0][0] >= 50 * before[0] and seen[0][1:] == before[1:]
+    assert gc.get_threshold() == before
+    with pytest.raises(MPQPError):
+        solve(examples.infeasible_everywhere(), progress=False)
+    assert gc.get_threshold() == before
+
+
 def test_dask_cluster_that_does_not_come_up_restores_the_configuration():
     """No scheduler at the address: the error, and Dask's settings as they were."""
     import dask

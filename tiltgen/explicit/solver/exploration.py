@@ -58,7 +58,7 @@ from tiltgen.explicit.solver.ldp import LDPForm, to_ldp
 from tiltgen.explicit.solver.reduction import RowReduction, reduce_rows
 from tiltgen.explicit.solver.region_rows import DUAL, PRIMAL
 from tiltgen.explicit.solver.region_store import Region, RegionStore
-from tiltgen.explicit.solver.run_control import RunControl, return_freed_memory
+from tiltgen.explicit.solver.run_control import RunControl, fewer_collections, return_freed_memory
 from tiltgen.explicit.solver.subproblems import Status, Subproblems
 from tiltgen.explicit.tolerances import Tolerances
 
@@ -248,6 +248,7 @@ class Explorer:
             self.push(neighbour, witnesses[facet])
 
 
+@fewer_collections()
 def solve(
     mpqp: MPQP,
     *,

@@ -14,14 +14,22 @@ import gc
 import resource
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
 from tqdm import tqdm
 
-__all__ = ["RunControl", "SolveStopped", "return_freed_memory"]
+__all__ = ["RunControl", "SolveStopped", "fewer_collections", "return_freed_memory"]
+
+# Allocations between two collections of the youngest generation during a solve (Python's
+# default: 700). The exploration's state is millions of small objects (a million witnesses on
+# the M = 2 tiltrotor); with the default, 19 full collections took 5.9 s of its exploration
+# with two jobs (up to 0.9 s each, the worker idle meanwhile), all collections 7.5 s; with
+# 50,000, one full collection and 2.2 s in all.
+_YOUNG_COLLECTION = 50_000
 
 
 class SolveStopped(Exception):
@@ -37,6 +45,20 @@ def peak_memory_bytes() -> int:
     """The peak resident memory of this process (Linux reports kB, macOS bytes)."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return int(peak if sys.platform == "darwin" else peak * 1024)
+
+
+@contextmanager
+def fewer_collections() -> Iterator[None]:
+    """Python's garbage collector run less often within the context (``_YOUNG_COLLECTION``
+    allocations between the collections of the youngest generation, and so fewer full ones),
+    its thresholds restored on exit: cycles are freed later, and each collection costs
+    little more."""
+    thresholds = gc.get_threshold()
+    gc.set_threshold(max(_YOUNG_COLLECTION, thresholds[0]), *thresholds[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*thresholds)
 
 
 def return_freed_memory() -> None:
