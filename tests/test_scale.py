@@ -338,6 +338,29 @@ def test_map_beside_keeps_the_worker_fed_through_the_owners_steps():
         assert serial.map_beside(_piece_at, common, [(0,), (1,)], steps())[1][0] == os.getpid()
 
 
+def test_map_keeps_the_worker_fed_while_the_owner_runs_a_dear_item():
+    """The workers are topped up while the owner runs an item of its own: with the owner's
+    items twelve times the worker's, the worker finishes more items during the owner's first
+    than it holds at once; the results in order."""
+    from tiltgen.explicit.solver.distributed import _ITEMS_IN_FLIGHT, DaskCluster
+
+    with DaskCluster(jobs=2) as cluster:
+        evaluator = cluster.evaluator(_ldp(), Tolerances())
+        worker_pid = next(iter(cluster.client.run(os.getpid).values()))
+        with evaluator.sharing((os.getpid(),)) as common:
+            out = evaluator.map(_dear_here, common, [(k,) for k in range(40)])
+        _assert_only_the_problem_held(cluster, evaluator)
+        evaluator.close()
+    assert [k for k, _, _ in out] == list(range(40))
+    first_here = min(t for _, p, t in out if p == os.getpid())
+    during = sum(p == worker_pid and t < first_here for _, p, t in out)
+    assert during > 2 * _ITEMS_IN_FLIGHT
+
+
+def _dear_here(owner_pid: int, k: int) -> tuple[int, int, float]:
+    return _piece_at(0.6 if os.getpid() == owner_pid else 0.05, k)
+
+
 def _piece_at(seconds: float, k: int) -> tuple[int, int, float]:
     time.sleep(seconds)
     return k, os.getpid(), time.time()

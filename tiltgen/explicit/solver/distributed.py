@@ -13,6 +13,7 @@ from __future__ import annotations
 import threading
 import uuid
 from collections.abc import Callable, Generator, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from functools import partial
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
@@ -320,42 +321,60 @@ class DaskEvaluator:
         The workers take items from the front, ``_ITEMS_IN_FLIGHT`` per thread at most, and
         the owner takes them from the back whenever it would wait: whoever is faster takes
         more, and all end together to within about one item (the owner has the phase's serial
-        work to do first, and the items differ in cost).
+        work to do first, and the items differ in cost). The owner's item runs in a thread of
+        its own, so that the workers are topped up while it runs: topped up only between the
+        owner's items, the worker waited 0.9-1.5 s while the owner ran the dearest of the M = 2
+        tiltrotor's adjacency pieces (1.9 s serially against 0.3-1.5 s for the others).
         """
         out: list[Any] = [None] * len(items)
         front, back = 0, len(items)
         # Items sent out, by handle: their index, their scattered arguments and their worker
         # (a worker's slot free once it is done, the item kept here until its result is).
         running: dict[_Fetched, tuple[int, list, str | None]] = {}
+        # The owner's item and its index. ``wake`` is set whenever an item here or on a worker
+        # finishes or its result arrives (after the state it reports), and cleared before the
+        # state is read, so that no change is missed.
+        mine: Future | None = None
+        mine_at = -1
+        wake = threading.Event()
 
         def busy(worker: str | None) -> int:
             return sum(w == worker and not h.finished() for h, (_, _, w) in running.items())
 
-        try:
-            while front < back or running or steps is not None:
-                while front < back:
-                    w = min(self.nthreads, key=busy)
-                    if busy(w) >= _ITEMS_IN_FLIGHT * self.nthreads[w]:
-                        break
-                    args, future = self._send(task, items[front], w)
-                    running[_Fetched(future)] = (front, args, w)
-                    front += 1
-                if steps is not None:
-                    if next(steps, _DONE) is _DONE:
-                        steps = None
-                elif self.owner_evaluates and front < back:
-                    back -= 1
-                    out[back] = here(*items[back])
-                elif running:
-                    _wait_any(list(running))
-                for handle in [h for h in running if h.done()]:
-                    k, args, _ = running[handle]
-                    out[k] = handle.result()  # a worker's error: its items released below
-                    del running[handle]
-                    self.client.cancel(args)
-        finally:
-            self.client.cancel([f for _, args, _ in running.values() for f in args])
-            self.client.cancel([h.future for h in running])
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="owner-item") as pool:
+            try:
+                while front < back or running or steps is not None or mine is not None:
+                    wake.clear()
+                    while front < back:
+                        w = min(self.nthreads, key=busy)
+                        if busy(w) >= _ITEMS_IN_FLIGHT * self.nthreads[w]:
+                            break
+                        args, future = self._send(task, items[front], w)
+                        future.add_done_callback(lambda _: wake.set())
+                        running[_Fetched(future, wake)] = (front, args, w)
+                        front += 1
+                    if steps is not None:
+                        if next(steps, _DONE) is _DONE:
+                            steps = None
+                    else:
+                        if mine is None and self.owner_evaluates and front < back:
+                            back -= 1
+                            mine, mine_at = pool.submit(here, *items[back]), back
+                            mine.add_done_callback(lambda _: wake.set())
+                        if not (mine is not None and mine.done()) and not any(
+                            h.done() for h in running
+                        ):
+                            wake.wait()
+                    if mine is not None and mine.done():
+                        out[mine_at], mine = mine.result(), None
+                    for handle in [h for h in running if h.done()]:
+                        k, args, _ = running[handle]
+                        out[k] = handle.result()  # a worker's error: its items released below
+                        del running[handle]
+                        self.client.cancel(args)
+            finally:
+                self.client.cancel([f for _, args, _ in running.values() for f in args])
+                self.client.cancel([h.future for h in running])
         return out
 
     def _send(self, task: tuple, item: tuple, worker: str | None) -> tuple[list, Any]:
@@ -422,9 +441,10 @@ class _Fetched:
     exploration with two jobs; the QPs at 32,768 points, in pieces of 1,024, gained nothing
     from the worker (0.37-0.39 s against 0.42 s in the owner alone)."""
 
-    def __init__(self, future: Any) -> None:
+    def __init__(self, future: Any, wake: threading.Event | None = None) -> None:
         self.future = future
         self.fetched = threading.Event()
+        self._wake = wake
         self._out: Any = None
         self._error: BaseException | None = None
         future.add_done_callback(self._fetch)
@@ -436,6 +456,8 @@ class _Fetched:
             self._error = exc
         finally:
             self.fetched.set()
+            if self._wake is not None:
+                self._wake.set()
 
     def finished(self) -> bool:
         """Whether the worker is done with it (its thread is free)."""
