@@ -26,6 +26,7 @@ from tiltgen.explicit.solver.evaluation import (
     Shared,
     active_sets_at,
     evaluate_chunk,
+    run_steps,
 )
 from tiltgen.explicit.solver.ldp import LDPForm
 from tiltgen.explicit.solver.subproblems import Subproblems
@@ -286,14 +287,14 @@ class DaskEvaluator:
         task: tuple,
         common: Shared,
         here: Callable[..., Any],
-        steps: Iterator[None] | None = None,
+        steps: Generator[None, None, None] | None = None,
     ) -> list:
         """:meth:`_deal` of ``task`` with the workers' copies of ``common`` as its last
         argument, sent only when an item is dealt out: one item runs here where the owner
         evaluates (sending it would only add the round trip), after ``steps``."""
         if len(items) == 1 and self.owner_evaluates:
-            for _ in steps or ():
-                pass
+            if steps is not None:
+                run_steps(steps)
             return [here(*items[0])]
         return self._deal(items, (*task, common.remote.futures()), here, steps)
 
@@ -310,7 +311,7 @@ class DaskEvaluator:
         items: Sequence[tuple],
         task: tuple,
         here: Callable[..., Any],
-        steps: Iterator[None] | None = None,
+        steps: Generator[None, None, None] | None = None,
     ) -> list:
         """Per item ``task[0](*task[1:], *item)`` on the worker threads, and where the owner
         evaluates too, ``here(*item)`` in this process; the results in the order of the items.
@@ -350,7 +351,6 @@ class DaskEvaluator:
                         if busy(w) >= _ITEMS_IN_FLIGHT * self.nthreads[w]:
                             break
                         args, future = self._send(task, items[front], w)
-                        future.add_done_callback(lambda _: wake.set())
                         running[_Fetched(future, wake)] = (front, args, w)
                         front += 1
                     if steps is not None:
@@ -447,6 +447,8 @@ class _Fetched:
         self._wake = wake
         self._out: Any = None
         self._error: BaseException | None = None
+        if wake is not None:  # when its thread is free, and again when its result is here
+            future.add_done_callback(lambda _: wake.set())
         future.add_done_callback(self._fetch)
 
     def _fetch(self, future: Any) -> None:
